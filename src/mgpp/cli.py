@@ -1,0 +1,173 @@
+"""`mgpp` command line: a thin layer over the subpackages (sim -> data -> ...)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+from mgpp import __version__
+
+QUICKSTART_TASK = "bimanual_handover_item_easy"
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from mgpp.sim.tasks import task_info, task_names
+
+    for name in task_names():
+        info = task_info(name)
+        print(f"{name}  [{info.source}]")
+        print(f"    {info.description}")
+        print(
+            f"    roles: stabilizing={info.stabilizing_arm}  acting={info.acting_arm}  variations={info.variations}"
+        )
+        for template in info.instruction_templates:
+            print(f'    instruction: "{template}"')
+    return 0
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from mgpp.data.collect import CollectConfig, collect
+    from mgpp.data.dataset import format_summary, summarize
+
+    cfg = CollectConfig(
+        task=args.task,
+        episodes=args.episodes,
+        out=Path(args.out),
+        seed=args.seed,
+        resolution=args.resolution,
+        cameras=tuple(args.cameras or _cameras()),
+        keep_failed=args.keep_failed,
+        fast_render=not args.no_fast_render,
+    )
+    t0 = time.time()
+    try:
+        collect(cfg)
+    except KeyboardInterrupt:
+        print(
+            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
+        )
+        return 130
+    print(format_summary(summarize(cfg.out)))
+    print(f"collected in {time.time() - t0:.0f} s -> {cfg.out}")
+    return 0
+
+
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from mgpp.data.dataset import format_summary, incomplete_writes, summarize, validate_dataset
+
+    if args.action == "inspect":
+        print(format_summary(summarize(Path(args.dir))))
+        return 0
+    problems = validate_dataset(Path(args.dir))
+    for line in incomplete_writes(Path(args.dir)):
+        print(f"note: {line}")
+    for line in problems:
+        print(f"error: {line}", file=sys.stderr)
+    if problems:
+        print(f"{len(problems)} problem(s) in {args.dir}", file=sys.stderr)
+        return 1
+    print(f"{args.dir}: all episode files valid")
+    return 0
+
+
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    """The main job at this stage: collect a few demos and summarise them."""
+    out = Path(args.out)
+    print(f"mgpp quickstart: {args.episodes} expert demos of {args.task} at {args.resolution}px -> {out}")
+    print("(about a minute on a 2-core CPU; training and evaluation join this job as they land)")
+    ns = argparse.Namespace(
+        task=args.task,
+        episodes=args.episodes,
+        out=out / "demos",
+        seed=0,
+        resolution=args.resolution,
+        cameras=None,
+        keep_failed=False,
+        no_fast_render=False,
+    )
+    return _cmd_collect(ns)
+
+
+def _cameras() -> tuple[str, ...]:
+    from mgpp.sim.types import CAMERAS
+
+    return CAMERAS
+
+
+def _task_arg(name: str) -> str:
+    from mgpp.sim.tasks import task_names
+
+    if name not in task_names():
+        raise argparse.ArgumentTypeError(f"unknown task {name!r}; `mgpp tasks` lists them")
+    return name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mgpp",
+        description=textwrap.dedent(
+            """\
+            ManiGaussian++ re-implemented: bimanual manipulation on MuJoCo/robosuite.
+            Two Franka Pandas, six cameras, RLBench2-style tasks and scripted experts."""
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"mgpp {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("tasks", help="list tasks with instructions and arm roles")
+    s.set_defaults(func=_cmd_tasks)
+
+    s = sub.add_parser(
+        "collect",
+        help="collect scripted expert demonstrations to disk (resumable)",
+        description="Run a task's scripted expert on seeds S, S+1, ... and store the successful demos, one HDF5 "
+        "file per episode plus manifest.json. Interrupt any time; the same command resumes.",
+    )
+    s.add_argument("--task", required=True, type=_task_arg, help="task name (see `mgpp tasks`)")
+    s.add_argument("--episodes", type=int, required=True, help="number of successful demos to keep")
+    s.add_argument("--out", required=True, help="dataset folder (created; reused to resume)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the first attempt (default 0)")
+    s.add_argument("--resolution", type=int, default=128, help="square image size, 8..256 (default 128)")
+    s.add_argument("--cameras", nargs="+", default=None, help="cameras to store (default: all six)")
+    s.add_argument("--keep-failed", action="store_true", help="also store failed attempts under failed/")
+    s.add_argument("--no-fast-render", action="store_true", help="render full-detail meshes (slower)")
+    s.set_defaults(func=_cmd_collect)
+
+    s = sub.add_parser("dataset", help="inspect or validate a dataset folder")
+    s.add_argument(
+        "action", choices=["inspect", "validate"], help="inspect: summary; validate: check every file"
+    )
+    s.add_argument("dir", help="dataset folder")
+    s.set_defaults(func=_cmd_dataset)
+
+    s = sub.add_parser("quickstart", help="the main job at a small scale (what `make demo` runs)")
+    s.add_argument(
+        "--task", default=QUICKSTART_TASK, type=_task_arg, help=f"task (default {QUICKSTART_TASK})"
+    )
+    s.add_argument("--episodes", type=int, default=3, help="demos to collect (default 3)")
+    s.add_argument("--resolution", type=int, default=128, help="image size (default 128)")
+    s.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    s.set_defaults(func=_cmd_quickstart)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, KeyError, RuntimeError, FileNotFoundError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"mgpp {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""Pick a headless OpenGL backend for MuJoCo before mujoco is imported.
+
+EGL (Mesa llvmpipe on CPU machines, the driver on GPU machines) is preferred; OSMesa is the fallback.
+An explicit ``MUJOCO_GL`` wins. Probing runs in a child process because a failed EGL initialisation can
+leave the current process unable to try another backend.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+_PROBE = "from mujoco.rendering.classic import gl_context as g; c = g.GLContext(8, 8); c.make_current()"
+
+
+def _works(backend: str) -> bool:
+    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+def select_gl_backend() -> str:
+    """Set MUJOCO_GL/PYOPENGL_PLATFORM (once per process tree) and return the backend name."""
+    chosen = os.environ.get("MUJOCO_GL")
+    if not chosen:
+        chosen = next((b for b in ("egl", "osmesa") if _works(b)), "egl")
+        os.environ["MUJOCO_GL"] = chosen
+    os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
+    return chosen
+
+
+if __name__ == "__main__":  # `python -m mgpp.sim.gl`: the install-time check the Makefile runs
+    backend = select_gl_backend()
+    if not _works(backend):
+        sys.exit(f"mgpp: headless rendering with MUJOCO_GL={backend} failed; install Mesa EGL or libosmesa6")
+    print(f"mgpp: headless rendering works with MUJOCO_GL={backend}")
