@@ -1,0 +1,184 @@
+"""A dataset folder: ``manifest.json`` plus ``episodes/episode_000000.h5`` ...
+
+The manifest is the index a loader reads without opening every episode; the episode files stay the source of
+truth, and ``validate_dataset`` checks the two agree.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mgpp.data.episode import SCHEMA_VERSION, EpisodeError, EpisodeRecord, read_episode, validate_episode
+
+MANIFEST = "manifest.json"
+EPISODES = "episodes"
+MANIFEST_FIELDS = (
+    "schema_version",
+    "task",
+    "cameras",
+    "resolution",
+    "instruction_variations",
+    "roles",
+    "episodes",
+)
+ENTRY_FIELDS = ("index", "seed", "success", "file", "num_frames", "num_keyframes", "num_control_steps")
+
+
+def _episode_file(index: int) -> str:
+    return f"{EPISODES}/episode_{index:06d}.h5"
+
+
+def episode_path(dataset_dir: Path, index: int) -> Path:
+    return Path(dataset_dir) / _episode_file(index)
+
+
+def episode_entry(index: int, rec: EpisodeRecord) -> dict:
+    """The manifest entry of episode ``index`` (``file`` relative to the dataset folder)."""
+    return {
+        "index": index,
+        "seed": int(rec.seed),
+        "success": bool(rec.success),
+        "file": _episode_file(index),
+        "num_frames": int(len(rec.frame_index)),
+        "num_keyframes": int(len(rec.keyframes)),
+        "num_control_steps": rec.num_control_steps,
+    }
+
+
+def load_manifest(dataset_dir: Path) -> dict:
+    path = Path(dataset_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    missing = [k for k in MANIFEST_FIELDS if k not in manifest]
+    if missing:
+        raise ValueError(f"{path}: missing fields {missing}")
+    if manifest["schema_version"] != SCHEMA_VERSION:
+        raise ValueError(f"{path}: schema_version {manifest['schema_version']}, expected {SCHEMA_VERSION}")
+    return manifest
+
+
+def write_manifest(dataset_dir: Path, manifest: dict) -> None:
+    """Write atomically (tmp + fsync + os.replace), so readers never see a half-written manifest."""
+    missing = [k for k in MANIFEST_FIELDS if k not in manifest]
+    if missing:
+        raise ValueError(f"manifest: missing fields {missing}")
+    path = Path(dataset_dir) / MANIFEST
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(manifest, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _disk_bytes(dataset_dir: Path) -> int:
+    return sum(p.stat().st_size for p in Path(dataset_dir).rglob("*") if p.is_file())
+
+
+def summarize(dataset_dir: Path) -> dict:
+    """Counts from the manifest plus the bytes on disk; no episode file is opened."""
+    m = load_manifest(dataset_dir)
+    eps = m["episodes"]
+    n = len(eps)
+    return {
+        "dir": str(dataset_dir),
+        "task": m["task"],
+        "episodes": n,
+        "successes": sum(bool(e["success"]) for e in eps),
+        "success_rate": float(np.mean([bool(e["success"]) for e in eps])) if n else 0.0,
+        "stored_frames": sum(int(e["num_frames"]) for e in eps),
+        "keyframes_mean": float(np.mean([e["num_keyframes"] for e in eps])) if n else 0.0,
+        "control_steps_mean": float(np.mean([e["num_control_steps"] for e in eps])) if n else 0.0,
+        "cameras": list(m["cameras"]),
+        "resolution": m["resolution"],
+        "instruction_variations": len(m["instruction_variations"]),
+        "mib": _disk_bytes(dataset_dir) / 2**20,
+        "per_episode": [{k: e[k] for k in ENTRY_FIELDS} for e in eps],
+    }
+
+
+def format_summary(summary: dict, max_rows: int = 20) -> str:
+    """Human-readable summary; the per-episode table is shown only for up to ``max_rows`` episodes."""
+    s = summary
+    lines = [
+        f"dataset {s['dir']}  task {s['task']}",
+        f"  episodes {s['episodes']}  success {s['successes']}/{s['episodes']}"
+        f" ({100 * s['success_rate']:.1f}%)",
+        f"  stored frames {s['stored_frames']}  keyframes/episode {s['keyframes_mean']:.1f}"
+        f"  control steps/episode {s['control_steps_mean']:.1f}",
+        f"  cameras {', '.join(s['cameras'])} at {s['resolution']}x{s['resolution']}"
+        f"  instruction variations {s['instruction_variations']}",
+        f"  on disk {s['mib']:.2f} MiB",
+    ]
+    if 0 < s["episodes"] <= max_rows:
+        lines.append("  index    seed  success  frames  keyframes  steps")
+        for e in s["per_episode"]:
+            lines.append(
+                f"  {e['index']:5d} {e['seed']:7d}  {'yes' if e['success'] else 'no':>7s}"
+                f"  {e['num_frames']:6d}  {e['num_keyframes']:9d}  {e['num_control_steps']:5d}"
+            )
+    return "\n".join(lines)
+
+
+def incomplete_writes(dataset_dir: Path) -> list[str]:
+    """One line per leftover ``.tmp`` file: a write that was interrupted (not an error; redo that episode)."""
+    d = Path(dataset_dir)
+    tmps = sorted(d.glob("*.tmp")) + sorted((d / EPISODES).glob("*.tmp"))
+    return [f"{p}: incomplete (interrupted write), will be redone" for p in tmps]
+
+
+def validate_dataset(dataset_dir: Path) -> list[str]:
+    """One line per problem (empty when the dataset is good): every episode file is validated and compared
+    with its manifest entry; manifest entries without files and files without entries are reported.
+
+    Leftover ``.tmp`` files are not problems here (an interrupted collection just redoes them); list them
+    with ``incomplete_writes``.
+    """
+    d = Path(dataset_dir)
+    problems: list[str] = []
+    try:
+        manifest = load_manifest(d)
+    except (OSError, ValueError) as e:
+        problems.append(f"{d / MANIFEST}: cannot load manifest ({e})")
+        manifest = None
+    files = {p.name: p for p in sorted((d / EPISODES).glob("*.h5"))}
+    listed: set[str] = set()
+    for entry in manifest["episodes"] if manifest else []:
+        path = d / entry.get("file", "")
+        if path.name in listed:
+            problems.append(f"{path}: listed twice in manifest")
+        listed.add(path.name)
+        if path != episode_path(d, entry.get("index", -1)):
+            problems.append(f"{path}: manifest index {entry.get('index')} does not match the file name")
+        if not path.is_file():
+            problems.append(f"{path}: in manifest but file missing")
+            continue
+        try:
+            validate_episode(path)
+            rec = read_episode(path, load_images=False)
+        except EpisodeError as e:
+            problems.append(str(e))
+            continue
+        actual = episode_entry(entry.get("index", -1), rec)
+        diffs = [
+            f"{k} {entry.get(k)!r} vs file {actual[k]!r}" for k in ENTRY_FIELDS if entry.get(k) != actual[k]
+        ]
+        for k in ("task", "resolution", "cameras"):
+            if getattr(rec, k) != manifest[k]:
+                diffs.append(f"{k} {manifest[k]!r} vs file {getattr(rec, k)!r}")
+        if diffs:
+            problems.append(f"{path}: manifest disagrees with file: {'; '.join(diffs)}")
+    for name, path in files.items():
+        if name not in listed:
+            try:
+                validate_episode(path)
+                problems.append(f"{path}: not listed in manifest")
+            except EpisodeError as e:
+                problems.append(f"{e}; also not listed in manifest")
+    return problems
