@@ -1,0 +1,225 @@
+"""Expert demonstration collection: seeded, resumable, one atomic HDF5 file per kept episode.
+
+The dense trajectory is recorded cheaply (proprioception and the MuJoCo state per control step); only
+after the episode, when the keyframes are known, are the stored frames (keyframes plus every 10th
+control step) re-rendered by restoring their states. So no camera is rendered for frames nobody keeps.
+
+Resuming: attempts are made with seeds ``seed, seed + 1, ...``; the manifest records every attempt,
+so a rerun of the same command continues with the next untried seed and ends with exactly N kept
+episodes. A file that was renamed into place but not yet entered in the manifest is adopted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mgpp.data.dataset import (
+    EPISODES,
+    episode_entry,
+    episode_path,
+    incomplete_writes,
+    load_manifest,
+    write_manifest,
+)
+from mgpp.data.episode import (
+    SCHEMA_VERSION,
+    EpisodeError,
+    EpisodeRecord,
+    dense_from_observations,
+    read_episode,
+    validate_episode,
+    write_episode,
+)
+from mgpp.data.keyframes import discover_keyframes, stored_frame_indices
+from mgpp.sim.types import ARMS, CAMERAS
+
+_ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
+FAILED = "failed"  # folder for failed attempts kept with --keep-failed
+
+
+@dataclass
+class CollectConfig:
+    task: str
+    episodes: int  # successful demos to keep
+    out: Path
+    seed: int = 0  # first attempt's seed; attempt k uses seed + k
+    resolution: int = 128  # square images
+    cameras: tuple[str, ...] = CAMERAS
+    keep_failed: bool = False  # also store failed attempts, under failed/ (never counted as episodes)
+    frame_every: int = 10  # PerAct2 demo augmentation: store every 10th control step besides keyframes
+    max_attempts_factor: int = 3  # give up after episodes * factor + 5 attempts (an expert that fails a lot)
+    fast_render: bool = True  # decimated meshes, no shadows/MSAA
+    progress: bool = True
+
+
+def record_episode(env, seed: int, frame_every: int = 10) -> tuple[EpisodeRecord, str | None]:
+    """Run the task expert from `seed` and return the episode (images rendered at stored frames only)."""
+    from mgpp.sim.experts import run_expert
+
+    env.reset(seed, images=False)
+    observations = [env.observe([])]
+    states = [env.sim_state()]
+
+    def on_step() -> None:
+        observations.append(env.observe([]))
+        states.append(env.sim_state())
+
+    run = run_expert(env, on_step)
+    dense = dense_from_observations(observations, np.stack(states))
+    keyframes = discover_keyframes(dense["gripper_open"], dense["joint_vel"])
+    stored = stored_frame_indices(len(observations), keyframes, every=frame_every)
+    frames: dict[str, dict[str, list]] = {cam: {} for cam in env.cameras}
+    for i in stored:
+        env.set_sim_state(states[i])
+        for cam, f in env.observe().cameras.items():
+            for name in ("rgb", "depth", "seg", "intrinsics", "extrinsics"):
+                frames[cam].setdefault(name, []).append(getattr(f, name))
+    waypoints = _waypoint_arrays(run)
+    rec = EpisodeRecord(
+        task=env.task,
+        seed=int(seed),
+        variation=env.variation,
+        instruction=env.instruction(),
+        success=bool(run.success),
+        resolution=env.resolution,
+        cameras=list(env.cameras),
+        dense=dense,
+        keyframes=np.array(keyframes, np.int64),
+        frame_index=np.array(stored, np.int64),
+        frames={cam: {k: np.stack(v) for k, v in fields.items()} for cam, fields in frames.items()},
+        waypoints=waypoints,
+        instance_names=dict(env.instance_names),
+        roles={"stabilizing": env.info.stabilizing_arm, "acting": env.info.acting_arm},
+    )
+    return rec, run.error
+
+
+def _waypoint_arrays(run) -> dict[str, np.ndarray]:
+    def per_arm(field: str, width: tuple[int, ...]) -> np.ndarray:
+        rows = [[getattr(wp.action.arms[a], field) for a in ARMS] for wp in run.waypoints]
+        return np.array(rows, np.float64).reshape(-1, 2, *width)
+
+    return {
+        "arm_pos": per_arm("pos", (3,)),
+        "arm_quat": per_arm("quat", (4,)),
+        "gripper_open": per_arm("gripper_open", ()),
+        "ignore_collisions": per_arm("ignore_collisions", ()),
+        "active_arm": np.array([_ACTIVE_ARM[wp.arm] for wp in run.waypoints], np.int8),
+        "reached_step": np.array(run.reached_steps, np.int64),
+    }
+
+
+def _new_manifest(cfg: CollectConfig, env) -> dict:
+    info = env.info
+    variations = []
+    for v in range(info.variations):
+        env.env.set_variation(v)
+        variations.append(env.env.instruction())
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "task": cfg.task,
+        "cameras": list(cfg.cameras),
+        "resolution": cfg.resolution,
+        "instruction_variations": variations,
+        "roles": {"stabilizing": info.stabilizing_arm, "acting": info.acting_arm},
+        "episodes": [],
+        "attempts": [],  # every expert attempt: seed, success, error (failed ones are not stored)
+        "first_seed": cfg.seed,
+    }
+
+
+def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
+    want = {"task": cfg.task, "resolution": cfg.resolution, "cameras": list(cfg.cameras)}
+    for key, value in want.items():
+        if manifest[key] != value:
+            raise ValueError(
+                f"{out}: holds {key}={manifest[key]!r} but this collection asks for {value!r}; use another --out"
+            )
+    if manifest.get("first_seed", cfg.seed) != cfg.seed:
+        raise ValueError(
+            f"{out}: was collected from --seed {manifest['first_seed']}, not {cfg.seed}; "
+            "resume with the same seed or use another --out"
+        )
+
+
+def _adopt_orphans(out: Path, manifest: dict) -> None:
+    """Enter episode files that were written but not yet listed (killed between rename and manifest)."""
+    listed = {e["file"] for e in manifest["episodes"]}
+    for path in sorted((out / EPISODES).glob("episode_*.h5")):
+        rel = f"{EPISODES}/{path.name}"
+        if rel in listed:
+            continue
+        index = len(manifest["episodes"])
+        try:
+            validate_episode(path)
+            rec = read_episode(path, load_images=False)
+        except EpisodeError:
+            path.unlink()
+            continue
+        if path != episode_path(out, index):
+            path.unlink()  # out of order: only the next index can be an orphan of an interrupted run
+            continue
+        manifest["episodes"].append(episode_entry(index, rec))
+        if all(a["seed"] != rec.seed for a in manifest["attempts"]):
+            manifest["attempts"].append({"seed": rec.seed, "success": rec.success, "error": None})
+
+
+def collect(cfg: CollectConfig) -> dict:
+    """Collect until `cfg.episodes` episodes are stored; returns the manifest. Safe to rerun."""
+    from mgpp.sim.env import BimanualEnv
+
+    out = Path(cfg.out)
+    (out / EPISODES).mkdir(parents=True, exist_ok=True)
+    for line in incomplete_writes(out):  # leftovers of a killed write: the episode is simply redone
+        Path(line.split(": incomplete")[0]).unlink(missing_ok=True)
+    env = BimanualEnv(cfg.task, resolution=cfg.resolution, cameras=cfg.cameras, fast_render=cfg.fast_render)
+    try:
+        if (out / "manifest.json").exists():
+            manifest = load_manifest(out)
+            _check_compatible(manifest, cfg, out)
+        else:
+            manifest = _new_manifest(cfg, env)
+        _adopt_orphans(out, manifest)
+        write_manifest(out, manifest)
+        max_attempts = cfg.episodes * cfg.max_attempts_factor + 5
+        bar = tqdm(
+            total=cfg.episodes,
+            initial=min(len(manifest["episodes"]), cfg.episodes),
+            desc=f"collect {cfg.task}",
+            unit="ep",
+            disable=not cfg.progress,
+        )
+        while len(manifest["episodes"]) < cfg.episodes:
+            tried = len(manifest["attempts"])
+            if tried >= max_attempts:
+                raise RuntimeError(
+                    f"{cfg.task}: only {len(manifest['episodes'])} successful demos in {tried} attempts; "
+                    "the expert fails too often"
+                )
+            seed = cfg.seed + tried
+            t0 = time.time()
+            rec, error = record_episode(env, seed, cfg.frame_every)
+            if rec.success:
+                index = len(manifest["episodes"])
+                write_episode(episode_path(out, index), rec)
+                manifest["episodes"].append(episode_entry(index, rec))
+            elif cfg.keep_failed:  # kept for inspection, outside the episode index
+                (out / FAILED).mkdir(exist_ok=True)
+                write_episode(out / FAILED / f"seed_{seed:06d}.h5", rec)
+            manifest["attempts"].append(
+                {"seed": seed, "success": rec.success, "error": error, "seconds": round(time.time() - t0, 2)}
+            )
+            write_manifest(out, manifest)
+            if rec.success:
+                bar.update(1)
+            ok = sum(a["success"] for a in manifest["attempts"])
+            bar.set_postfix(success=f"{ok}/{len(manifest['attempts'])}", frames=len(rec.frame_index))
+        bar.close()
+        return manifest
+    finally:
+        env.close()
