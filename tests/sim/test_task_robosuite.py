@@ -1,0 +1,89 @@
+"""robosuite's TwoArmLift and TwoArmHandover behind our wrapper: unchanged task, seeded reset, experts."""
+
+import numpy as np
+import pytest
+from robosuite.environments.manipulation.two_arm_handover import TwoArmHandover
+from robosuite.environments.manipulation.two_arm_lift import TwoArmLift
+
+from mgpp.sim.env import BimanualEnv
+from mgpp.sim.experts import run_expert
+from mgpp.sim.tasks.robosuite_tasks import RobosuiteTwoArmHandover, RobosuiteTwoArmLift
+
+RES = 32
+TASKS = {"robosuite_two_arm_lift": "pot", "robosuite_two_arm_handover": "hammer"}
+EXPERT_SEEDS = (0, 7, 23)
+
+
+def make(task: str) -> BimanualEnv:
+    return BimanualEnv(task, resolution=RES, cameras=["front"], fast_render=False)
+
+
+@pytest.fixture(scope="module", params=list(TASKS))
+def env(request):
+    e = make(request.param)
+    yield e
+    e.close()
+
+
+def object_pose(env: BimanualEnv) -> np.ndarray:
+    sim = env.env.sim
+    bid = sim.model.body_name2id(env.env.task_objects()[TASKS[env.task]][0])
+    return np.concatenate([sim.data.body_xpos[bid], sim.data.body_xquat[bid]])
+
+
+@pytest.mark.parametrize(
+    ("ours", "theirs"), [(RobosuiteTwoArmLift, TwoArmLift), (RobosuiteTwoArmHandover, TwoArmHandover)]
+)
+def test_task_logic_is_robosuites(ours, theirs):
+    for name in ("reward", "_check_success", "_reset_internal", "_setup_references"):
+        assert getattr(ours, name) is getattr(theirs, name), name
+
+
+def test_reset_is_seeded(env):
+    env.reset(5)
+    pose, joints = object_pose(env), env.observe([]).arms["right"].joint_pos
+    env.reset(6)
+    assert not np.allclose(object_pose(env), pose, atol=1e-3)
+    env.reset(5)
+    np.testing.assert_allclose(object_pose(env), pose, atol=1e-9)
+    np.testing.assert_allclose(env.observe([]).arms["right"].joint_pos, joints, atol=1e-9)
+
+
+def test_handover_model_is_the_same_in_every_instance():
+    """robosuite draws the hammer's dimensions when the model is built: MODEL_SEED fixes them."""
+    first, other = make("robosuite_two_arm_handover"), make("robosuite_two_arm_handover")
+    try:
+        h0, h1 = first.env.hammer, other.env.hammer
+        dims = ("handle_length", "handle_radius", "handle_density", "handle_friction", "head_halfsize")
+        assert [getattr(h0, d) for d in dims] == [getattr(h1, d) for d in dims]
+        first.reset(11, images=False)
+        other.reset(11, images=False)
+        np.testing.assert_allclose(object_pose(other), object_pose(first), atol=1e-9)
+        assert first.env.prehensile, "robosuite's default: the hammer starts on the table"
+    finally:
+        first.close()
+        other.close()
+
+
+def test_reset_scene(env):
+    obs = env.reset(3)
+    assert not env.success()
+    seg = obs.cameras["front"].seg
+    for inst, name in env.instance_names.items():
+        if inst >= 3:  # the task objects
+            assert (seg == inst).sum() > 0, f"{name} not visible in the front camera"
+    assert env.variation == 0 and env.instruction() == env.info.instruction_templates[0]
+    assert env.info.source == "robosuite" and env.info.notes
+    obj_z = object_pose(env)[2]
+    assert env.env.table_offset[2] < obj_z < env.env.table_offset[2] + 0.1, "object rests on the table"
+
+
+@pytest.mark.parametrize("seed", EXPERT_SEEDS)
+def test_expert_succeeds(env, seed):
+    env.reset(seed, images=False)
+    start = object_pose(env)[:3]
+    run = run_expert(env)
+    assert run.error is None, run.error
+    assert run.success
+    moved = object_pose(env)[:3] - start
+    assert moved[2] > 0.1 and np.linalg.norm(moved) < 0.7, f"object moved implausibly: {moved}"
