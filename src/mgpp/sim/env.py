@@ -1,8 +1,9 @@
 """`BimanualEnv`: the benchmark as the rest of mgpp sees it.
 
 It owns one robosuite task env, renders the six cameras only when an observation is asked for, runs
-the keyframe executor, and reports success. Seeding: `reset(seed)` fully determines the scene, the
-initial robot joints and the instruction variation.
+the keyframe executor, and reports success. Seeding: `reset(seed)` determines the object placement,
+the initial robot joints and the instruction variation. What robosuite draws once when it builds a model
+(the size of robosuite's hammer, say) is fixed per task, since models are built once per env.
 """
 
 from __future__ import annotations

@@ -28,6 +28,7 @@ def controller_config() -> dict:
     cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
     arm = cfg["body_parts"]["right"]
     arm.update(input_type="absolute", input_ref_frame="world", kp=OSC_KP, interpolation=None)
+    cfg["body_parts"] = {"right": arm}  # a Panda is one "right" arm; other parts only trigger warnings
     return cfg
 
 
