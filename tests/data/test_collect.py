@@ -1,0 +1,106 @@
+"""Demo collection end to end: real simulator, real expert, files on disk, resume after a kill."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mgpp.data.collect import CollectConfig, collect, record_episode
+from mgpp.data.dataset import load_manifest, validate_dataset
+from mgpp.data.episode import read_episode
+from mgpp.sim.tasks import task_names
+
+RES = 32
+CAMS = ("front", "wrist_left")
+MGPP = [sys.executable, "-m", "mgpp.cli"]
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_short_collection_per_task(task, tmp_path):
+    collect(CollectConfig(task, 1, tmp_path, resolution=RES, cameras=CAMS, progress=False))
+    assert validate_dataset(tmp_path) == []
+    manifest = load_manifest(tmp_path)
+    assert len(manifest["episodes"]) == 1 and manifest["episodes"][0]["success"]
+    rec = read_episode(tmp_path / manifest["episodes"][0]["file"])
+    assert rec.success and rec.task == task
+    frames, keys = set(rec.frame_index.tolist()), rec.keyframes.tolist()
+    assert set(keys) <= frames and keys[-1] == rec.num_control_steps - 1
+    assert set(range(0, rec.num_control_steps, 10)) <= frames
+    assert len(rec.waypoints["active_arm"]) >= 2
+    assert rec.frames["front"]["rgb"].shape[1:] == (RES, RES, 3)
+    # every stored frame's wrist camera sits at that frame's gripper: images match their states
+    grip = rec.dense["eef_pos"][rec.frame_index, 1]  # left arm
+    cam = rec.frames["wrist_left"]["extrinsics"][:, :3, 3]
+    assert np.all(np.linalg.norm(cam - grip, axis=1) < 0.15)
+
+
+def test_same_seed_same_demo():
+    from mgpp.sim.env import BimanualEnv
+
+    env = BimanualEnv("bimanual_handover_item_easy", resolution=16, cameras=["front"])
+    try:
+        a, _ = record_episode(env, seed=5)
+        record_episode(env, seed=6)
+        b, _ = record_episode(env, seed=5)
+    finally:
+        env.close()
+    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
+    assert np.array_equal(a.keyframes, b.keyframes)
+    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
+
+
+def _collect_cmd(out: Path, episodes: int) -> list[str]:
+    return [*MGPP, "collect", "--task", "bimanual_handover_item_easy", "--episodes", str(episodes)] + [
+        *("--out", str(out), "--resolution", str(RES), "--cameras", *CAMS)
+    ]
+
+
+def test_killed_collection_resumes_to_exactly_n(tmp_path):
+    out, n = tmp_path / "ds", 3
+    proc = subprocess.Popen(_collect_cmd(out, n), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((out / "episodes").glob("episode_*.h5")):
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)  # no chance to clean up: worst case
+    proc.wait()
+    done_before = len(list((out / "episodes").glob("episode_*.h5")))
+    assert 1 <= done_before < n
+    subprocess.run(_collect_cmd(out, n), check=True, capture_output=True)
+    files = sorted((out / "episodes").glob("*"))
+    assert [p.name for p in files] == [f"episode_{i:06d}.h5" for i in range(n)]
+    manifest = json.loads((out / "manifest.json").read_text())
+    seeds = [e["seed"] for e in manifest["episodes"]]
+    assert len(seeds) == n == len(set(seeds))
+    assert validate_dataset(out) == []
+
+
+def test_cli_inspect_and_validate_reports_truncation(tmp_path):
+    out = tmp_path / "ds"
+    subprocess.run(_collect_cmd(out, 1), check=True, capture_output=True)
+    shown = subprocess.run(
+        [*MGPP, "dataset", "inspect", str(out)], capture_output=True, text=True, check=True
+    )
+    assert "episodes 1" in shown.stdout and "bimanual_handover_item_easy" in shown.stdout
+    ok = subprocess.run([*MGPP, "dataset", "validate", str(out)], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    path = out / "episodes" / "episode_000000.h5"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    bad = subprocess.run([*MGPP, "dataset", "validate", str(out)], capture_output=True, text=True)
+    assert bad.returncode == 1
+    assert "episode_000000.h5" in bad.stderr
+
+
+def test_collect_refuses_an_incompatible_folder(tmp_path):
+    out = tmp_path / "ds"
+    subprocess.run(_collect_cmd(out, 1), check=True, capture_output=True)
+    cmd = _collect_cmd(out, 1)
+    cmd[cmd.index("--resolution") + 1] = "48"
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 2 and "resolution" in res.stderr and "another --out" in res.stderr
