@@ -3,8 +3,7 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-export MUJOCO_GL ?= egl
-export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
+# Headless GL: mgpp picks EGL, else OSMesa (src/mgpp/sim/gl.py); set MUJOCO_GL to force one.
 
 .PHONY: demo test lint format bench clean-venv
 

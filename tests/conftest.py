@@ -1,4 +1,3 @@
-import os
+from mgpp.sim.gl import select_gl_backend
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+select_gl_backend()  # EGL, else OSMesa, before any test module imports mujoco

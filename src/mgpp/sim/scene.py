@@ -56,13 +56,43 @@ class TaskInfo:
     notes: list[str] = field(default_factory=list)
 
 
-class CameraRigMixin:
-    """Adds the four fixed rig cameras and fast-render model edits to a robosuite env.
+MODEL_SEED = 0  # seeds what robosuite draws once when it builds a model (e.g. its hammer's size), so
+# every process builds the same model; BimanualEnv.reset(seed) reseeds the scene itself per episode
 
-    Put it first in the bases: ``class X(CameraRigMixin, SomeRobosuiteEnv)``.
+
+class CameraRigMixin:
+    """What every mgpp task env shares on top of a robosuite two-arm env: the four fixed rig cameras,
+    fast-render model edits, our constructor defaults, and the variation/instruction defaults.
+
+    Put it first in the bases: ``class X(CameraRigMixin, SomeRobosuiteEnv)``; set ``info``.
     """
 
+    info: ClassVar[TaskInfo]
     fast_render: bool = True  # instances set it before robosuite's __init__ compiles the model
+
+    def __init__(self, seed: int | None = None, fast_render: bool = True, **kwargs):
+        self.fast_render = fast_render  # read by edit_model_xml during robosuite's __init__
+        self.variation = 0
+        defaults = dict(
+            robots=["Panda", "Panda"],
+            env_configuration="parallel",  # side by side, both facing +x (RLBench2's layout)
+            controller_configs=controller_config(),
+            use_camera_obs=False,  # BimanualEnv renders its own cameras, only when asked
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            control_freq=20,  # Hz
+            ignore_done=True,  # episodes end by success or the keyframe budget, not robosuite's horizon
+            hard_reset=False,  # keep one compiled model (and one GL context) per env
+            initialization_noise={"magnitude": 0.02, "type": "gaussian"},  # robosuite's default joint noise
+        )
+        defaults.update(kwargs)
+        super().__init__(seed=MODEL_SEED if seed is None else seed, **defaults)
+
+    def set_variation(self, variation: int) -> None:
+        self.variation = int(variation) % self.info.variations
+
+    def instruction(self) -> str:
+        return self.info.instruction_templates[0]
 
     def _load_model(self):
         super()._load_model()
@@ -84,30 +114,14 @@ class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):
     optionally `set_variation`, `task_objects` and `_extra_worldbody`.
     """
 
-    info: ClassVar[TaskInfo]
     table_full_size = (0.8, 1.2, 0.05)
     table_offset = np.array((0.0, 0.0, 0.8))
     robot_y_offset = 0.25  # robots at y = -/+ this (right, left)
 
     def __init__(self, seed: int | None = None, fast_render: bool = True, **kwargs):
-        self.fast_render = fast_render  # read by edit_model_xml during robosuite's __init__
-        self.variation = 0
         self.placement_initializer = None
         self.objects: list = []
-        defaults = dict(
-            robots=["Panda", "Panda"],
-            env_configuration="parallel",
-            controller_configs=controller_config(),
-            use_camera_obs=False,
-            has_renderer=False,
-            has_offscreen_renderer=False,
-            control_freq=20,
-            ignore_done=True,
-            hard_reset=False,
-            initialization_noise={"magnitude": 0.02, "type": "gaussian"},
-        )
-        defaults.update(kwargs)
-        super().__init__(seed=seed, **defaults)
+        super().__init__(seed=seed, fast_render=fast_render, **kwargs)
 
     # --- task hooks -------------------------------------------------------------------------
     def _make_objects(self) -> tuple[list, SequentialCompositeSampler | None]:
@@ -116,12 +130,6 @@ class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
         """Add static geometry (target areas, fixtures) to the world body."""
-
-    def set_variation(self, variation: int) -> None:
-        self.variation = int(variation) % self.info.variations
-
-    def instruction(self) -> str:
-        return self.info.instruction_templates[0]
 
     def task_objects(self) -> dict[str, list[str]]:
         """Instance name -> body names whose subtree geoms belong to it (segmentation)."""

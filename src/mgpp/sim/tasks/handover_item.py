@@ -9,6 +9,8 @@ forearms into each other, and a level, forward-pointing left hand drives its wri
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from robosuite.models.objects import BoxObject
 from robosuite.utils.placement_samplers import UniformRandomSampler
@@ -175,13 +177,10 @@ class HandoverItem(BimanualTaskEnv):
 class HandoverItemEasy(HandoverItem):
     """One red bar; the right arm picks it and hands it to the left arm (roles as in `HandoverItem`)."""
 
-    info = TaskInfo(
+    info = replace(
+        HandoverItem.info,
         name="bimanual_handover_item_easy",
-        instruction_templates=TEMPLATES,
-        stabilizing_arm="left",
-        acting_arm="right",
         description="pick the single bar and hand it to the left arm mid-air",
         variations=1,
-        notes=list(HandoverItem.info.notes),
     )
     color_names = ("red",)

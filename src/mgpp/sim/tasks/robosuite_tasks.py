@@ -2,7 +2,7 @@
 
 They are the check on our pipeline: tasks written by someone else. Only the robot layout is fixed to
 "parallel" (RLBench2's side-by-side arms; TwoArmHandover's own parallel layout puts them at y=-/+0.6),
-the controllers to absolute OSC_POSE and the model seed (MODEL_SEED). The experts read true poses.
+the controllers to absolute OSC_POSE and the model seed (scene.MODEL_SEED). The experts read true poses.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from robosuite.environments.manipulation.two_arm_handover import TwoArmHandover
 from robosuite.environments.manipulation.two_arm_lift import TwoArmLift
 
 from mgpp.sim.experts import arm_action, gripper_quat, hold, topdown_quat, waypoint
-from mgpp.sim.scene import CameraRigMixin, TaskInfo, controller_config
+from mgpp.sim.scene import CameraRigMixin, TaskInfo
 
 # --- TwoArmLift expert -------------------------------------------------------------------------------
 LIFT_PREGRASP_DZ = 0.08  # metres above a handle bar before descending onto it
@@ -31,26 +31,6 @@ HAND_TILT = np.radians(35)  # ... so the left then leans its hand away from the 
 HAND_RETREAT_DZ = 0.10  # right moves up this far after letting go
 RIGHT_YAW_HANDOVER = np.pi / 2  # right wrist yaw at the handover; -pi/2 is past its joint limits there
 
-MODEL_SEED = 0  # robosuite draws the hammer's size, density and friction once, when the model is built: a
-# fixed seed makes that model the same in every process (BimanualEnv.reset(seed) then decides the scene)
-
-
-def _robosuite_kwargs(seed, kwargs) -> dict:
-    defaults = dict(
-        robots=["Panda", "Panda"],
-        env_configuration="parallel",
-        controller_configs=controller_config(),
-        use_camera_obs=False,
-        has_renderer=False,
-        has_offscreen_renderer=False,
-        control_freq=20,
-        ignore_done=True,
-        hard_reset=False,
-        seed=MODEL_SEED if seed is None else seed,
-    )
-    defaults.update(kwargs)
-    return defaults
-
 
 class RobosuiteTwoArmLift(CameraRigMixin, TwoArmLift):
     info = TaskInfo(
@@ -66,17 +46,6 @@ class RobosuiteTwoArmLift(CameraRigMixin, TwoArmLift):
             "success is robosuite's: pot bottom > table + 0.10 m (its 30 deg tilt limit is reward shaping only)",
         ],
     )
-
-    def __init__(self, seed=None, fast_render=True, **kwargs):
-        self.fast_render = fast_render
-        self.variation = 0
-        super().__init__(**_robosuite_kwargs(seed, kwargs))
-
-    def set_variation(self, variation: int) -> None:
-        self.variation = 0
-
-    def instruction(self) -> str:
-        return self.info.instruction_templates[0]
 
     def task_objects(self) -> dict[str, list[str]]:
         return {"pot": [self.pot.root_body]}
@@ -116,17 +85,6 @@ class RobosuiteTwoArmHandover(CameraRigMixin, TwoArmHandover):
             "of the hammer, and the hammer 0.10 m above the table",
         ],
     )
-
-    def __init__(self, seed=None, fast_render=True, **kwargs):
-        self.fast_render = fast_render
-        self.variation = 0
-        super().__init__(**_robosuite_kwargs(seed, kwargs))
-
-    def set_variation(self, variation: int) -> None:
-        self.variation = 0
-
-    def instruction(self) -> str:
-        return self.info.instruction_templates[0]
 
     def task_objects(self) -> dict[str, list[str]]:
         return {"hammer": [self.hammer.root_body]}
