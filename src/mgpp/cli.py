@@ -60,6 +60,14 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
     if args.action == "inspect":
         print(format_summary(summarize(Path(args.dir))))
+        if args.picture:
+            from mgpp.data.dataset import episode_path
+            from mgpp.data.preview import write_frame_grid
+
+            path = write_frame_grid(
+                episode_path(Path(args.dir), args.episode), Path(args.picture), args.frame
+            )
+            print(f"picture of episode {args.episode}, stored frame {args.frame} -> {path}")
         return 0
     problems = validate_dataset(Path(args.dir))
     for line in incomplete_writes(Path(args.dir)):
@@ -142,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
         "action", choices=["inspect", "validate"], help="inspect: summary; validate: check every file"
     )
     s.add_argument("dir", help="dataset folder")
+    s.add_argument("--picture", metavar="PNG", help="inspect: also write cameras x (RGB | instances | depth)")
+    s.add_argument("--episode", type=int, default=0, help="episode index for --picture (default 0)")
+    s.add_argument("--frame", type=int, default=0, help="stored-frame position for --picture (default 0)")
     s.set_defaults(func=_cmd_dataset)
 
     s = sub.add_parser("quickstart", help="the main job at a small scale (what `make demo` runs)")

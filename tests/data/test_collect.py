@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 
@@ -83,10 +84,16 @@ def test_killed_collection_resumes_to_exactly_n(tmp_path):
 def test_cli_inspect_and_validate_reports_truncation(tmp_path):
     out = tmp_path / "ds"
     subprocess.run(_collect_cmd(out, 1), check=True, capture_output=True)
+    png = tmp_path / "frame.png"
     shown = subprocess.run(
-        [*MGPP, "dataset", "inspect", str(out)], capture_output=True, text=True, check=True
+        [*MGPP, "dataset", "inspect", str(out), "--picture", str(png)],
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert "episodes 1" in shown.stdout and "bimanual_handover_item_easy" in shown.stdout
+    picture = imageio.imread(png)
+    assert picture.shape == (RES * len(CAMS), 3 * RES, 3) and picture.std() > 0
     ok = subprocess.run([*MGPP, "dataset", "validate", str(out)], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     path = out / "episodes" / "episode_000000.h5"
