@@ -111,3 +111,22 @@ def test_collect_refuses_an_incompatible_folder(tmp_path):
     cmd[cmd.index("--resolution") + 1] = "48"
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 2 and "resolution" in res.stderr and "another --out" in res.stderr
+
+
+def test_unlisted_episode_is_adopted_and_strays_set_aside(tmp_path):
+    cfg = CollectConfig("bimanual_push_box", 1, tmp_path, resolution=RES, cameras=CAMS, progress=False)
+    collect(cfg)
+    manifest = load_manifest(tmp_path)
+    first = tmp_path / manifest["episodes"][0]["file"]
+    stamp = first.stat().st_mtime_ns
+    # killed after the rename but before the manifest write: the file exists, the manifest lacks it
+    manifest["episodes"], manifest["attempts"] = [], []
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    stray = tmp_path / "episodes" / "episode_000007.h5"
+    stray.write_bytes(first.read_bytes())
+    collect(cfg)
+    again = load_manifest(tmp_path)
+    assert [e["file"] for e in again["episodes"]] == ["episodes/episode_000000.h5"]
+    assert first.stat().st_mtime_ns == stamp  # adopted, not collected again
+    assert not stray.exists() and (tmp_path / "rejected" / stray.name).exists()
+    assert validate_dataset(tmp_path) == []

@@ -11,6 +11,7 @@ episodes. A file that was renamed into place but not yet entered in the manifest
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from mgpp.data.dataset import (
     EPISODES,
     episode_entry,
     episode_path,
-    incomplete_writes,
+    leftover_tmp_files,
     load_manifest,
     write_manifest,
 )
@@ -40,6 +41,7 @@ from mgpp.sim.types import ARMS, CAMERAS
 
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
 FAILED = "failed"  # folder for failed attempts kept with --keep-failed
+REJECTED = "rejected"  # episode files found outside the manifest that could not be adopted
 
 
 @dataclass
@@ -158,11 +160,15 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
         try:
             validate_episode(path)
             rec = read_episode(path, load_images=False)
-        except EpisodeError:
-            path.unlink()
-            continue
-        if path != episode_path(out, index):
-            path.unlink()  # out of order: only the next index can be an orphan of an interrupted run
+            problem = (
+                None if path == episode_path(out, index) else f"expected {episode_path(out, index).name}"
+            )
+        except EpisodeError as e:
+            rec, problem = None, str(e)
+        if problem is not None:  # only the next index can be an interrupted run's orphan: set others aside
+            (out / REJECTED).mkdir(exist_ok=True)
+            path.rename(out / REJECTED / path.name)
+            print(f"collect: moved {path} to {REJECTED}/ ({problem})", file=sys.stderr)
             continue
         manifest["episodes"].append(episode_entry(index, rec))
         if all(a["seed"] != rec.seed for a in manifest["attempts"]):
@@ -175,8 +181,8 @@ def collect(cfg: CollectConfig) -> dict:
 
     out = Path(cfg.out)
     (out / EPISODES).mkdir(parents=True, exist_ok=True)
-    for line in incomplete_writes(out):  # leftovers of a killed write: the episode is simply redone
-        Path(line.split(": incomplete")[0]).unlink(missing_ok=True)
+    for tmp in leftover_tmp_files(out):  # leftovers of a killed write: the episode is simply redone
+        tmp.unlink(missing_ok=True)
     env = BimanualEnv(cfg.task, resolution=cfg.resolution, cameras=cfg.cameras, fast_render=cfg.fast_render)
     try:
         if (out / "manifest.json").exists():

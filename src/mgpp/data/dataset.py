@@ -126,11 +126,15 @@ def format_summary(summary: dict, max_rows: int = 20) -> str:
     return "\n".join(lines)
 
 
+def leftover_tmp_files(dataset_dir: Path) -> list[Path]:
+    """``.tmp`` files of writes that were interrupted (manifest or episodes)."""
+    d = Path(dataset_dir)
+    return sorted(d.glob("*.tmp")) + sorted((d / EPISODES).glob("*.tmp"))
+
+
 def incomplete_writes(dataset_dir: Path) -> list[str]:
     """One line per leftover ``.tmp`` file: a write that was interrupted (not an error; redo that episode)."""
-    d = Path(dataset_dir)
-    tmps = sorted(d.glob("*.tmp")) + sorted((d / EPISODES).glob("*.tmp"))
-    return [f"{p}: incomplete (interrupted write), will be redone" for p in tmps]
+    return [f"{p}: incomplete (interrupted write), will be redone" for p in leftover_tmp_files(dataset_dir)]
 
 
 def validate_dataset(dataset_dir: Path) -> list[str]:
