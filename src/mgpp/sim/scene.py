@@ -94,12 +94,13 @@ class CameraRigMixin:
     def instruction(self) -> str:
         return self.info.instruction_templates[0]
 
-    def _load_model(self):
-        super()._load_model()
-        add_fixed_cameras(self.model.worldbody)
-
     def edit_model_xml(self, xml_str: str) -> str:
+        """robosuite's hook on the full MJCF before every compile: the one place where the rig cameras
+        go in, whichever env built the model."""
         xml_str = super().edit_model_xml(xml_str)
+        root = ET.fromstring(xml_str)
+        add_fixed_cameras(root.find("worldbody"))
+        xml_str = ET.tostring(root, encoding="unicode")
         if self.fast_render:
             from mgpp.sim.meshes import fast_render_xml
 
@@ -144,7 +145,7 @@ class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):
 
     # --- robosuite plumbing ---------------------------------------------------------------------
     def _load_model(self):
-        TwoArmEnv._load_model(self)  # robots; the mixin's _load_model adds cameras at the end
+        super()._load_model()  # robots
         for robot, offset in zip(self.robots, (-self.robot_y_offset, self.robot_y_offset), strict=True):
             xpos = robot.robot_model.base_xpos_offset["table"](self.table_full_size[0])
             robot.robot_model.set_base_xpos(np.array(xpos) + np.array((0, offset, 0)))
@@ -157,7 +158,6 @@ class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):
             mujoco_robots=[robot.robot_model for robot in self.robots],
             mujoco_objects=self.objects,
         )
-        add_fixed_cameras(self.model.worldbody)
 
     def _reset_internal(self):
         super()._reset_internal()
