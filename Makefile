@@ -14,6 +14,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e ".[dev]"
 	$(PY) -m mgpp.sim.gl
+	$(PY) -m mgpp.render.build
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -35,6 +36,7 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/sim_obs.py
 	$(PY) bench/experts.py
+	$(PY) bench/render.py
 
 clean-venv:
 	rm -rf $(VENV)

@@ -20,6 +20,8 @@ import fast_simplification
 import numpy as np
 import trimesh
 
+from mgpp.cache import cache_root
+
 log = logging.getLogger(__name__)
 
 _VERSION = "1"  # bump when the decimation/output format changes, so stale cache files are not reused
@@ -29,8 +31,7 @@ _MEMO: dict[tuple, str | None] = {}
 
 
 def default_cache_dir() -> Path:
-    root = os.environ.get("MGPP_CACHE_DIR")
-    return Path(root) / "meshes" if root else Path.home() / ".cache" / "mgpp" / "meshes"
+    return cache_root() / "meshes"
 
 
 def _compiler(root: ET.Element) -> ET.Element:

@@ -1,0 +1,1 @@
+"""Camera geometry and point clouds (back-projection of RGB-D views)."""

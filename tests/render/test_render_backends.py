@@ -1,0 +1,74 @@
+"""The C++ backend against the pure-PyTorch reference: images and every gradient, plus gradcheck."""
+
+import pytest
+import torch
+
+from mgpp.render import rasterize
+
+INPUTS = ("means", "quats", "scales", "opacities", "colors")
+
+
+def render_with_grads(g, viewmats, Ks, width, height, backend, dtype=torch.float32, seed=1):
+    params = {k: g[k].to(dtype).clone().requires_grad_() for k in INPUTS}
+    bg = torch.rand(len(viewmats), g["colors"].shape[1], generator=torch.Generator().manual_seed(seed)).to(
+        dtype
+    )
+    out, depth, alpha = rasterize(**params, viewmats=viewmats.to(dtype), Ks=Ks.to(dtype), width=width,
+                                  height=height, backgrounds=bg, backend=backend)  # fmt: skip
+    # Arbitrary but fixed weights so every output pixel and channel matters to the loss.
+    gen = torch.Generator().manual_seed(seed + 1)
+    w_out, w_depth, w_alpha = (torch.randn(t.shape, generator=gen).to(dtype) for t in (out, depth, alpha))
+    ((out * w_out).sum() + (depth * w_depth).sum() + (alpha * w_alpha).sum()).backward()
+    return {"colors_out": out, "depth": depth, "alpha": alpha} | {
+        f"grad_{k}": p.grad for k, p in params.items()
+    }
+
+
+def rel_err(a, b):
+    return ((a - b).norm() / b.norm().clamp(min=1e-12)).item()
+
+
+@pytest.mark.parametrize("n, width, height", [(4096, 80, 64), (16384, 128, 128)])
+def test_cpu_matches_torch_reference(tabletop, n, width, height):
+    g, viewmats, Ks = tabletop(n, width, height)
+    ref = render_with_grads(g, viewmats, Ks, width, height, "torch")
+    cpu = render_with_grads(g, viewmats, Ks, width, height, "cpu")
+    assert ref["alpha"].mean() > 0.3  # the scene really covers the image
+    for key, value in ref.items():
+        assert value.norm() > 0, key
+        assert rel_err(cpu[key], value) < 1e-4, (key, rel_err(cpu[key], value))
+
+
+def test_cpu_backward_is_deterministic(tabletop):
+    g, viewmats, Ks = tabletop(3000, 64, 48)
+    a = render_with_grads(g, viewmats, Ks, 64, 48, "cpu")
+    b = render_with_grads(g, viewmats, Ks, 64, 48, "cpu")
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_gradcheck_float64(backend):
+    torch.manual_seed(0)
+    n = 5
+    # The last one sits outside the frustum (x/z = 0.81 > 0.6, the clamped-Jacobian branch) but is wide
+    # enough to reach into the image.
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.15, -0.1, 2.4], [-0.2, 0.1, 1.8], [0.05, 0.2, 2.2], [1.7, 0.1, 2.1]],
+                         dtype=torch.float64)  # fmt: skip
+    quats = torch.randn(n, 4, dtype=torch.float64)
+    scales = torch.rand(n, 3, dtype=torch.float64) * 0.08 + 0.06
+    scales[4] = torch.tensor([0.5, 0.3, 0.4], dtype=torch.float64)
+    opacities = torch.tensor([0.5, 0.7, 0.4, 0.6, 0.8], dtype=torch.float64)
+    colors = torch.rand(n, 2, dtype=torch.float64)
+    viewmats = torch.eye(4, dtype=torch.float64)[None]
+    Ks = torch.tensor([[[14.0, 0, 6.5], [0, 14.0, 5.0], [0, 0, 1]]], dtype=torch.float64)
+    bg = torch.tensor([[0.2, 0.7]], dtype=torch.float64)
+
+    def fn(m, q, s, o, c):
+        out, depth, alpha = rasterize(m, q, s, o, c, viewmats, Ks, 13, 10, backgrounds=bg, backend=backend)
+        return out, depth, alpha
+
+    inputs = tuple(t.requires_grad_() for t in (means, quats, scales, opacities, colors))
+    with torch.no_grad():  # the out-of-frustum one really shows up
+        assert fn(*inputs)[2][0, :, -1].max() > 0.05
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
