@@ -17,6 +17,7 @@ fraction of this CPU's measured fp32 matmul rate.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import statistics
 import sys
 import time
@@ -66,6 +67,7 @@ def table_scene(n_max: int, channels: int) -> tuple[torch.Tensor, torch.Tensor, 
 def rss_peak_mib(fn: Callable[[], None]) -> float:
     """Peak resident memory added while fn runs (Linux: VmHWM after resetting it via clear_refs)."""
     try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)  # hand freed heap back first, or reuse would hide the peak
         Path("/proc/self/clear_refs").write_text("5")
 
         def status() -> dict[str, int]:
@@ -75,7 +77,7 @@ def rss_peak_mib(fn: Callable[[], None]) -> float:
         before = status()["VmRSS"]
         fn()
         return (status()["VmHWM"] - before) / 1024
-    except OSError:
+    except (OSError, AttributeError):
         fn()
         return float("nan")
 

@@ -10,7 +10,7 @@ import numpy as np
 from mgpp.data.episode import read_episode
 
 # distinct colours for instance ids 0.. (background black)
-_PALETTE = np.array(
+INSTANCE_PALETTE = np.array(
     [[0, 0, 0], [230, 159, 0], [86, 180, 233], [0, 158, 115], [240, 228, 66], [0, 114, 178]]
     + [[213, 94, 0], [204, 121, 167], [150, 150, 150], [120, 60, 20], [255, 255, 255]],
     np.uint8,
@@ -23,7 +23,7 @@ def frame_grid(episode: Path, frame: int = 0) -> np.ndarray:
     rows = []
     for cam in rec.cameras:
         f = {k: v[0] for k, v in rec.frames[cam].items()}
-        seg = _PALETTE[np.asarray(f["seg"], int) % len(_PALETTE)]
+        seg = INSTANCE_PALETTE[np.asarray(f["seg"], int) % len(INSTANCE_PALETTE)]
         d = f["depth"]
         near, far = np.percentile(d, 1), np.percentile(d, 99)
         grey = (255 * (1 - np.clip((d - near) / max(far - near, 1e-6), 0, 1))).astype(np.uint8)

@@ -123,16 +123,16 @@ class _RasterizeToPixels(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, features, radii, depths, width, height, tile_size):  # noqa: ANN001
         ext = load()
         args = [t.contiguous() for t in (means2d, conics, opacities, features, radii, depths)]
-        acc, t_final, last, _ = ext.rasterize_forward(
+        acc, t_final, *lists = ext.rasterize_forward(
             *args, width, height, tile_size, ALPHA_MIN, ALPHA_MAX, T_MIN, torch.get_num_threads()
-        )
-        ctx.save_for_backward(*args, t_final, last)
+        )  # lists: tile lists and the log of contributing pairs, reused by backward
+        ctx.save_for_backward(*args, t_final, *lists)
         ctx.dims = (width, height, tile_size)
         return acc, t_final
 
     @staticmethod
     def backward(ctx, grad_acc, grad_t):  # noqa: ANN001
-        *args, t_final, last = ctx.saved_tensors
+        *args, t_final, tile_offsets, tile_ids, tile_base, pairs, entry_off = ctx.saved_tensors
         width, height, tile_size = ctx.dims
         grad_acc = (
             torch.zeros_like(t_final[..., None].expand(*t_final.shape, args[3].shape[-1]))
@@ -141,8 +141,8 @@ class _RasterizeToPixels(torch.autograd.Function):
         )
         grad_t = torch.zeros_like(t_final) if grad_t is None else grad_t
         g_means2d, g_conics, g_opac, g_feats = load().rasterize_backward(
-            *args, t_final, last, grad_acc.contiguous(), grad_t.contiguous(),
-            width, height, tile_size, ALPHA_MIN, ALPHA_MAX, T_MIN, torch.get_num_threads(),
+            *args, t_final, grad_acc.contiguous(), grad_t.contiguous(), tile_offsets, tile_ids, tile_base,
+            pairs, entry_off, width, height, tile_size, ALPHA_MIN, ALPHA_MAX, T_MIN, torch.get_num_threads(),
         )  # fmt: skip
         return g_means2d, g_conics, g_opac, g_feats, None, None, None, None, None
 

@@ -54,15 +54,29 @@ struct TileLists {
   std::vector<int32_t> ids;      // [n_pairs] Gaussian index, depth order within each tile
 };
 
+// Read-only view of one camera's lists: from a fresh TileLists, or from the tensors forward returned
+// (backward reuses them instead of sorting again).
+struct TileView {
+  const int32_t* offsets;
+  const int32_t* ids;
+  int n_tiles;
+  int64_t n_ids;
+  TileView(const TileLists& l)
+      : offsets(l.offsets.data()), ids(l.ids.data()), n_tiles(int(l.offsets.size()) - 1), n_ids(int64_t(l.ids.size())) {}
+  TileView(const int32_t* o, const int32_t* i, int n) : offsets(o), ids(i), n_tiles(n), n_ids(o[n]) {}
+};
+
 template <typename scalar_t>
 TileLists bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scalar_t* depths, int64_t n,
                         int tiles_x, int tiles_y, int tile_size) {
-  std::vector<int32_t> order;
-  order.reserve(n);
+  std::vector<std::pair<scalar_t, int32_t>> keyed;
+  keyed.reserve(n);
   for (int64_t g = 0; g < n; ++g)
-    if (radii[2 * g] > 0 && radii[2 * g + 1] > 0) order.push_back(static_cast<int32_t>(g));
-  // Stable: equal depths keep index order, the same tie rule as torch.sort(stable=True).
-  std::stable_sort(order.begin(), order.end(), [&](int32_t i, int32_t j) { return depths[i] < depths[j]; });
+    if (radii[2 * g] > 0 && radii[2 * g + 1] > 0) keyed.emplace_back(depths[g], static_cast<int32_t>(g));
+  // (depth, index) pairs: equal depths keep index order, the same tie rule as torch.sort(stable=True).
+  std::sort(keyed.begin(), keyed.end());
+  std::vector<int32_t> order(keyed.size());
+  for (size_t k = 0; k < keyed.size(); ++k) order[k] = keyed[k].second;
 
   const int n_tiles = tiles_x * tiles_y;
   TileLists lists;
@@ -114,38 +128,71 @@ inline scalar_t sigma_limit(scalar_t op, scalar_t alpha_min) {
   return static_cast<scalar_t>(s * (1 + 1e-3) + 1e-3);
 }
 
-// Pixel columns [x0, x1) of row `y` whose centres satisfy sigma <= s_max: the chord of the footprint
-// ellipse, so the inner loop skips the bounding-box corners. Returns x0 >= x1 for an empty row.
-template <typename scalar_t>
-inline void row_chord(scalar_t mx, scalar_t dy, scalar_t a, scalar_t b, scalar_t c, scalar_t s_max, int lo, int hi,
-                      int& x0, int& x1) {
-  // 0.5 a dx^2 + b dy dx + (0.5 c dy^2 - s_max) <= 0 with dx = mx - (x + 0.5)
-  const double disc = static_cast<double>(b) * b * dy * dy - static_cast<double>(a) * (c * dy * dy - 2 * s_max);
-  if (disc < 0 || a <= 0) {
-    x0 = x1 = lo;
-    return;
+// Per-row pixel columns [x0, x1) whose centres satisfy sigma <= s_max: the chord of the footprint
+// ellipse, so the inner loop skips the bounding-box corners. Per-Gaussian terms are precomputed in
+// double (the products of float inputs are exact there, so thin ellipses keep their full chord).
+struct Chord {
+  double mx, b_over_a, inv_a, k1, k2;  // disc(dy) = k1 dy^2 + k2; centre = mx + b/a dy; half = sqrt(disc)/a
+  double s_max;                        // sigma_limit of the Gaussian's opacity
+
+  Chord() = default;
+  template <typename scalar_t>
+  Chord(scalar_t mean_x, scalar_t a, scalar_t b, scalar_t c, scalar_t smax)
+      : mx(mean_x), b_over_a(a > 0 ? double(b) / a : 0.0), inv_a(a > 0 ? 1.0 / a : 0.0),
+        k1(double(b) * b - double(a) * c), k2(a > 0 ? 2.0 * a * smax : -1.0), s_max(smax) {}
+
+  // 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= s_max with dx = mx - (x + 0.5), solved for x.
+  inline void row(double dy, int lo, int hi, int& x0, int& x1) const {
+    const double disc = k1 * dy * dy + k2;
+    if (disc < 0) {
+      x0 = x1 = lo;
+      return;
+    }
+    const double half = std::sqrt(disc) * inv_a, centre = mx + b_over_a * dy - 0.5;
+    x0 = std::max(lo, static_cast<int>(std::ceil(centre - half)));
+    x1 = std::min(hi, static_cast<int>(std::floor(centre + half)) + 1);
   }
-  const double root = std::sqrt(disc);
-  const double dx_lo = (-b * dy - root) / a, dx_hi = (-b * dy + root) / a;
-  x0 = std::max(lo, static_cast<int>(std::ceil(mx - dx_hi - 0.5)));
-  x1 = std::min(hi, static_cast<int>(std::floor(mx - dx_lo - 0.5)) + 1);
+};
+
+// One Chord per live Gaussian of a camera, computed once (a Gaussian appears in several tiles).
+template <typename scalar_t>
+std::vector<Chord> make_chords(const scalar_t* means2d, const scalar_t* conics, const scalar_t* opac,
+                               const int32_t* radii, int64_t n, scalar_t alpha_min, int n_threads) {
+  std::vector<Chord> chords(n);
+#pragma omp parallel for schedule(static) num_threads(n_threads)
+  for (int64_t g = 0; g < n; ++g)
+    if (radii[2 * g] > 0)
+      chords[g] = Chord(means2d[2 * g], conics[3 * g], conics[3 * g + 1], conics[3 * g + 2], sigma_limit(opac[g], alpha_min));
+  return chords;
 }
+
+// What forward remembers for backward, per camera: every contributing (Gaussian, pixel) pair as
+// (pixel index within its tile, unclamped alpha, transmittance before the Gaussian), grouped by tile
+// list entry (pairs of entry e are [entry_off[e], entry_off[e + 1])). Backward then needs no exp, no
+// footprint walk and no division to undo the compositing.
+template <typename scalar_t>
+struct PairLog {
+  std::vector<scalar_t> pairs;     // [P * 3]
+  std::vector<int64_t> entry_off;  // [n_ids + 1]
+};
 
 // KC > 0 fixes the channel count at compile time (unrolled, vectorized channel loops); 0 = any count.
 template <typename scalar_t, int KC>
 void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scalar_t* opac, const scalar_t* feats,
-                    const int32_t* radii, const TileLists& lists, int64_t k_dyn, int width, int height,
+                    const int32_t* radii, const TileView& lists, int64_t k_dyn, int width, int height,
                     int tile_size, int tiles_x, const Constants& cst, scalar_t* out, scalar_t* t_out,
-                    int32_t* last_out, int n_threads) {
+                    PairLog<scalar_t>& log, int64_t n_gauss, int n_threads) {
   const int64_t k_ch = KC > 0 ? KC : k_dyn;
-  const int n_tiles = static_cast<int>(lists.offsets.size()) - 1;
+  const int n_tiles = lists.n_tiles;
   const scalar_t alpha_min = cst.alpha_min, alpha_max = cst.alpha_max, t_min = cst.t_min;
+  const std::vector<Chord> chords = make_chords(means2d, conics, opac, radii, n_gauss, alpha_min, n_threads);
+  std::vector<std::vector<scalar_t>> tile_pairs(n_tiles);  // per tile, concatenated after the loop
+  log.entry_off.assign(lists.n_ids + 1, 0);               // per-entry counts first, offsets at the end
 #pragma omp parallel num_threads(n_threads)
   {
     flush_denormals();
     const int npix = tile_size * tile_size;
     std::vector<scalar_t> T(npix), acc(npix * k_ch);
-    std::vector<int32_t> last(npix);
     std::vector<uint8_t> done(npix);
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < n_tiles; ++tile) {
@@ -154,29 +201,32 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
       const int n_live = (tx1 - tx0) * (ty1 - ty0);
       std::fill(T.begin(), T.end(), scalar_t(1));
       std::fill(acc.begin(), acc.end(), scalar_t(0));
-      std::fill(last.begin(), last.end(), 0);
       std::fill(done.begin(), done.end(), 0);
+      std::vector<scalar_t>& rec = tile_pairs[tile];
       int n_done = 0;
       const int start = lists.offsets[tile], end = lists.offsets[tile + 1];
       for (int e = start; e < end && n_done < n_live; ++e) {
         const int32_t g = lists.ids[e];
+        const size_t before = rec.size();
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2];
         const scalar_t op = opac[g];
-        const scalar_t s_max = sigma_limit(op, alpha_min);
+        const Chord& chord = chords[g];
+        const scalar_t s_max = static_cast<scalar_t>(chord.s_max);
         const scalar_t* f = feats + g * k_ch;
         const Span s = pixel_span(mx, my, radii[2 * g], radii[2 * g + 1], tx0, ty0, tx1, ty1);
         for (int y = s.y0; y < s.y1; ++y) {
           const scalar_t dy = my - (y + scalar_t(0.5));
           int x0, x1;
-          row_chord(mx, dy, a, b, c, s_max, s.x0, s.x1, x0, x1);
+          chord.row(dy, s.x0, s.x1, x0, x1);
           for (int x = x0; x < x1; ++x) {
             const int i = (y - ty0) * tile_size + (x - tx0);
             if (done[i]) continue;
             const scalar_t dx = mx - (x + scalar_t(0.5));
             const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy;
             if (sigma < 0 || sigma > s_max) continue;  // s_max: alpha would be < alpha_min, skip the exp
-            const scalar_t alpha = std::min(alpha_max, op * std::exp(-sigma));
+            const scalar_t raw = op * std::exp(-sigma);
+            const scalar_t alpha = std::min(alpha_max, raw);
             if (alpha < alpha_min) continue;
             const scalar_t next_t = T[i] * (1 - alpha);
             if (next_t <= t_min) {
@@ -186,108 +236,100 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
             }
             const scalar_t w = alpha * T[i];
             scalar_t* ai = acc.data() + i * k_ch;
+#pragma omp simd
             for (int64_t k = 0; k < k_ch; ++k) ai[k] += w * f[k];
+            rec.push_back(scalar_t(i)), rec.push_back(raw), rec.push_back(T[i]);
             T[i] = next_t;
-            last[i] = e - start + 1;
           }
         }
+        log.entry_off[e + 1] = static_cast<int64_t>((rec.size() - before) / 3);
       }
       for (int y = ty0; y < ty1; ++y)
         for (int x = tx0; x < tx1; ++x) {
           const int i = (y - ty0) * tile_size + (x - tx0);
           const int64_t p = static_cast<int64_t>(y) * width + x;
           t_out[p] = T[i];
-          last_out[p] = last[i];
           std::copy(acc.data() + i * k_ch, acc.data() + (i + 1) * k_ch, out + p * k_ch);
         }
     }
   }
+  std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
+  log.pairs.resize(3 * log.entry_off.back());
+  for (int tile = 0; tile < n_tiles; ++tile)  // tiles' entries are consecutive, so their pairs are too
+    std::copy(tile_pairs[tile].begin(), tile_pairs[tile].end(),
+              log.pairs.begin() + 3 * log.entry_off[lists.offsets[tile]]);
 }
 
 // Gradient record per (tile, Gaussian) pair: d mean2d (2), d conic (3), d opacity (1), d features (K).
 template <typename scalar_t, int KC>
 void backward_camera(const scalar_t* means2d, const scalar_t* conics, const scalar_t* opac, const scalar_t* feats,
-                     const int32_t* radii, const TileLists& lists, int64_t k_dyn, int width, int height,
-                     int tile_size, int tiles_x, const Constants& cst, const scalar_t* t_final,
-                     const int32_t* last_in, const scalar_t* g_out, const scalar_t* g_t, scalar_t* g_means2d,
-                     scalar_t* g_conics, scalar_t* g_opac, scalar_t* g_feats, int n_threads) {
+                     const TileView& lists, const scalar_t* pairs, const int64_t* entry_off, int64_t k_dyn, int width,
+                     int height, int tile_size, int tiles_x, const Constants& cst, const scalar_t* t_final,
+                     const scalar_t* g_out, const scalar_t* g_t, scalar_t* g_means2d, scalar_t* g_conics,
+                     scalar_t* g_opac, scalar_t* g_feats, int n_threads) {
   const int64_t k_ch = KC > 0 ? KC : k_dyn;
-  const int n_tiles = static_cast<int>(lists.offsets.size()) - 1;
+  const int n_tiles = lists.n_tiles;
   const int64_t rec = 6 + k_ch;
-  std::vector<scalar_t> records(static_cast<size_t>(lists.ids.size()) * rec, scalar_t(0));
-  const scalar_t alpha_min = cst.alpha_min, alpha_max = cst.alpha_max;
+  std::vector<scalar_t> records(static_cast<size_t>(lists.n_ids) * rec, scalar_t(0));
+  const scalar_t alpha_max = cst.alpha_max;
 #pragma omp parallel num_threads(n_threads)
   {
     flush_denormals();
     const int npix = tile_size * tile_size;
-    std::vector<scalar_t> T(npix), S(npix * k_ch), G(npix * k_ch), gTT(npix);
-    std::vector<int32_t> last(npix);
-    std::vector<scalar_t> gf(k_ch);
+    std::vector<scalar_t> S(npix * k_ch), G(npix * k_ch), gTT(npix);
+    std::vector<scalar_t> gf_store(k_ch);
+    scalar_t* __restrict__ gf = gf_store.data();
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < n_tiles; ++tile) {
       const int tx0 = (tile % tiles_x) * tile_size, ty0 = (tile / tiles_x) * tile_size;
       const int tx1 = std::min(tx0 + tile_size, width), ty1 = std::min(ty0 + tile_size, height);
-      std::fill(last.begin(), last.end(), 0);
-      int max_last = 0;
       for (int y = ty0; y < ty1; ++y)
         for (int x = tx0; x < tx1; ++x) {
           const int i = (y - ty0) * tile_size + (x - tx0);
           const int64_t p = static_cast<int64_t>(y) * width + x;
-          T[i] = t_final[p];
-          last[i] = last_in[p];
-          max_last = std::max(max_last, last[i]);
           gTT[i] = g_t[p] * t_final[p];  // dL/dT_final * T_final, reused for every Gaussian of the pixel
           std::copy(g_out + p * k_ch, g_out + (p + 1) * k_ch, G.data() + i * k_ch);
           std::fill(S.data() + i * k_ch, S.data() + (i + 1) * k_ch, scalar_t(0));
         }
-      const int start = lists.offsets[tile];
-      for (int e = start + max_last - 1; e >= start; --e) {
+      const int start = lists.offsets[tile], end = lists.offsets[tile + 1];
+      for (int e = end - 1; e >= start; --e) {  // back to front
+        if (entry_off[e] == entry_off[e + 1]) continue;
         const int32_t g = lists.ids[e];
-        const int rank = e - start;
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2];
         const scalar_t op = opac[g];
-        const scalar_t s_max = sigma_limit(op, alpha_min);
         const scalar_t* f = feats + g * k_ch;
         scalar_t gmx = 0, gmy = 0, ga = 0, gb = 0, gc = 0, gop = 0;
-        std::fill(gf.begin(), gf.end(), scalar_t(0));
-        const Span s = pixel_span(mx, my, radii[2 * g], radii[2 * g + 1], tx0, ty0, tx1, ty1);
-        for (int y = s.y0; y < s.y1; ++y) {
-          const scalar_t dy = my - (y + scalar_t(0.5));
-          int x0, x1;
-          row_chord(mx, dy, a, b, c, s_max, s.x0, s.x1, x0, x1);
-          for (int x = x0; x < x1; ++x) {
-            const int i = (y - ty0) * tile_size + (x - tx0);
-            if (rank >= last[i]) continue;
-            const scalar_t dx = mx - (x + scalar_t(0.5));
-            const scalar_t sigma = scalar_t(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy;
-            if (sigma < 0 || sigma > s_max) continue;
-            const scalar_t gauss = std::exp(-sigma);
-            const scalar_t raw = op * gauss;
-            const scalar_t alpha = std::min(alpha_max, raw);
-            if (alpha < alpha_min) continue;
-            const scalar_t one_minus = 1 - alpha;
-            const scalar_t t_before = T[i] / one_minus;  // undo this Gaussian's attenuation
-            const scalar_t w = alpha * t_before;
-            const scalar_t* gi = G.data() + i * k_ch;
-            scalar_t* si = S.data() + i * k_ch;
-            scalar_t dot = 0;
-            for (int64_t k = 0; k < k_ch; ++k) {
-              gf[k] += w * gi[k];
-              dot += gi[k] * (f[k] - si[k]);
-              si[k] = alpha * f[k] + one_minus * si[k];
-            }
-            T[i] = t_before;
-            if (raw >= alpha_max) continue;  // clamped: alpha does not depend on opacity or shape
-            const scalar_t g_alpha = t_before * dot - gTT[i] / one_minus;
-            gop += gauss * g_alpha;
-            const scalar_t g_sigma = -raw * g_alpha;
-            ga += g_sigma * scalar_t(0.5) * dx * dx;
-            gb += g_sigma * dx * dy;
-            gc += g_sigma * scalar_t(0.5) * dy * dy;
-            gmx += g_sigma * (a * dx + b * dy);
-            gmy += g_sigma * (b * dx + c * dy);
+        std::fill(gf, gf + k_ch, scalar_t(0));
+        for (int64_t q = entry_off[e]; q < entry_off[e + 1]; ++q) {
+          const int i = static_cast<int>(pairs[3 * q]);
+          const scalar_t raw = pairs[3 * q + 1], t_before = pairs[3 * q + 2];
+          const scalar_t dx = mx - (tx0 + i % tile_size + scalar_t(0.5));
+          const scalar_t dy = my - (ty0 + i / tile_size + scalar_t(0.5));
+          const scalar_t alpha = std::min(alpha_max, raw);
+          const scalar_t one_minus = 1 - alpha;
+          const scalar_t w = alpha * t_before;
+          const scalar_t* gi = G.data() + i * k_ch;
+          scalar_t* si = S.data() + i * k_ch;
+          scalar_t dot = 0;
+          // simd reduction: lets the compiler split the sum (no serial FMA chain); results stay
+          // deterministic (same code path every call) and within rounding of the serial sum.
+#pragma omp simd reduction(+ : dot)
+          for (int64_t k = 0; k < k_ch; ++k) dot += gi[k] * (f[k] - si[k]);
+#pragma omp simd
+          for (int64_t k = 0; k < k_ch; ++k) {
+            gf[k] += w * gi[k];
+            si[k] = alpha * f[k] + one_minus * si[k];
           }
+          if (raw >= alpha_max) continue;  // clamped: alpha does not depend on opacity or shape
+          const scalar_t g_alpha = t_before * dot - gTT[i] / one_minus;
+          gop += raw / op * g_alpha;  // d alpha / d opacity = exp(-sigma) = raw / opacity
+          const scalar_t g_sigma = -raw * g_alpha;
+          ga += g_sigma * scalar_t(0.5) * dx * dx;
+          gb += g_sigma * dx * dy;
+          gc += g_sigma * scalar_t(0.5) * dy * dy;
+          gmx += g_sigma * (a * dx + b * dy);
+          gmy += g_sigma * (b * dx + c * dy);
         }
         scalar_t* r = records.data() + static_cast<int64_t>(e) * rec;
         r[0] = gmx, r[1] = gmy, r[2] = ga, r[3] = gb, r[4] = gc, r[5] = gop;
@@ -296,7 +338,7 @@ void backward_camera(const scalar_t* means2d, const scalar_t* conics, const scal
     }
   }
   // Fixed-order reduction of the pair records into per-Gaussian gradients.
-  for (size_t e = 0; e < lists.ids.size(); ++e) {
+  for (int64_t e = 0; e < lists.n_ids; ++e) {
     const int32_t g = lists.ids[e];
     const scalar_t* r = records.data() + e * rec;
     g_means2d[2 * g] += r[0], g_means2d[2 * g + 1] += r[1];
@@ -341,7 +383,9 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, con
 
 }  // namespace
 
-// Returns (features [B,H,W,K], T_final [B,H,W], last [B,H,W] int32, n_pairs [B] int64 tile pairs).
+// Returns (features [B,H,W,K], T_final [B,H,W], tile_offsets [B, n_tiles + 1] int32, tile_ids [sum of
+// entries] int32, tile_base [B + 1] int64, pairs [P, 3], entry_off [sum of entries + B] int64): everything
+// after T_final goes back in to backward.
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opac,
                                              torch::Tensor feats, torch::Tensor radii, torch::Tensor depths,
                                              int64_t width, int64_t height, int64_t tile_size, double alpha_min,
@@ -351,33 +395,59 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
   auto out = torch::zeros({B, height, width, K}, feats.options());
   auto t_out = torch::ones({B, height, width}, feats.options());
-  auto last = torch::zeros({B, height, width}, radii.options());
-  auto n_pairs = torch::zeros({B}, torch::dtype(torch::kInt64));
+  const int n_tiles = tiles_x * tiles_y;
+  auto tile_offsets = torch::zeros({B, n_tiles + 1}, torch::dtype(torch::kInt32));
+  auto tile_base = torch::zeros({B + 1}, torch::dtype(torch::kInt64));
+  int64_t* base = tile_base.data_ptr<int64_t>();
+  std::vector<std::vector<int32_t>> all_ids(B);
+  torch::Tensor pairs, entry_off;
   const Constants cst{alpha_min, alpha_max, t_min};
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "rasterize_forward", [&] {
+    std::vector<PairLog<scalar_t>> logs(B);
     for (int64_t bi = 0; bi < B; ++bi) {
-      const auto lists = bin_gaussians(means2d.data_ptr<scalar_t>() + bi * N * 2, radii.data_ptr<int32_t>() + bi * N * 2,
-                                       depths.data_ptr<scalar_t>() + bi * N, N, tiles_x, tiles_y, tile_size);
-      n_pairs[bi] = static_cast<int64_t>(lists.ids.size());
+      auto lists = bin_gaussians(means2d.data_ptr<scalar_t>() + bi * N * 2, radii.data_ptr<int32_t>() + bi * N * 2,
+                                 depths.data_ptr<scalar_t>() + bi * N, N, tiles_x, tiles_y, tile_size);
+      std::copy(lists.offsets.begin(), lists.offsets.end(), tile_offsets.data_ptr<int32_t>() + bi * (n_tiles + 1));
+      base[bi + 1] = base[bi] + int64_t(lists.ids.size());
       with_channels(K, [&](auto kc) {
-      forward_camera<scalar_t, decltype(kc)::value>(means2d.data_ptr<scalar_t>() + bi * N * 2, conics.data_ptr<scalar_t>() + bi * N * 3,
-                     opac.data_ptr<scalar_t>() + bi * N, feats.data_ptr<scalar_t>() + bi * N * K,
-                     radii.data_ptr<int32_t>() + bi * N * 2, lists, K, width, height, tile_size, tiles_x, cst,
-                     out.data_ptr<scalar_t>() + bi * height * width * K, t_out.data_ptr<scalar_t>() + bi * height * width,
-                     last.data_ptr<int32_t>() + bi * height * width, n_threads);
+        forward_camera<scalar_t, decltype(kc)::value>(
+            means2d.data_ptr<scalar_t>() + bi * N * 2, conics.data_ptr<scalar_t>() + bi * N * 3,
+            opac.data_ptr<scalar_t>() + bi * N, feats.data_ptr<scalar_t>() + bi * N * K,
+            radii.data_ptr<int32_t>() + bi * N * 2, TileView(lists), K, width, height, tile_size, tiles_x, cst,
+            out.data_ptr<scalar_t>() + bi * height * width * K, t_out.data_ptr<scalar_t>() + bi * height * width,
+            logs[bi], N, n_threads);
       });
+      all_ids[bi] = std::move(lists.ids);
+    }
+    // Camera b's entries occupy entry_off[base[b] + b .. base[b + 1] + b] (n_ids + 1 values each), its
+    // pairs start at pair row pair_base(b) = sum of earlier cameras' pair counts (entry_off is per camera).
+    int64_t n_pairs = 0;
+    for (const auto& l : logs) n_pairs += l.entry_off.back();
+    pairs = torch::empty({n_pairs, 3}, feats.options());
+    entry_off = torch::empty({base[B] + B}, torch::dtype(torch::kInt64));
+    int64_t row = 0;
+    for (int64_t bi = 0; bi < B; ++bi) {
+      std::copy(logs[bi].pairs.begin(), logs[bi].pairs.end(), pairs.data_ptr<scalar_t>() + 3 * row);
+      int64_t* eo = entry_off.data_ptr<int64_t>() + base[bi] + bi;
+      for (size_t k = 0; k < logs[bi].entry_off.size(); ++k) eo[k] = logs[bi].entry_off[k] + row;
+      row += logs[bi].entry_off.back();
     }
   });
-  return {out, t_out, last, n_pairs};
+  auto tile_ids = torch::empty({base[B]}, torch::dtype(torch::kInt32));
+  for (int64_t bi = 0; bi < B; ++bi)
+    std::copy(all_ids[bi].begin(), all_ids[bi].end(), tile_ids.data_ptr<int32_t>() + base[bi]);
+  return {out, t_out, tile_offsets, tile_ids, tile_base, pairs, entry_off};
 }
 
-// Returns gradients (means2d [B,N,2], conics [B,N,3], opacities [B,N], features [B,N,K]). The tile lists
-// are rebuilt here (cheap: O(pairs)) rather than kept alive between forward and backward.
+// Returns gradients (means2d [B,N,2], conics [B,N,3], opacities [B,N], features [B,N,K]) from those of
+// forward's (features, T_final), using the tile lists and pair log forward returned.
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opac,
                                               torch::Tensor feats, torch::Tensor radii, torch::Tensor depths,
-                                              torch::Tensor t_final, torch::Tensor last, torch::Tensor grad_out,
-                                              torch::Tensor grad_t, int64_t width, int64_t height, int64_t tile_size,
-                                              double alpha_min, double alpha_max, double t_min, int64_t n_threads) {
+                                              torch::Tensor t_final, torch::Tensor grad_out, torch::Tensor grad_t,
+                                              torch::Tensor tile_offsets, torch::Tensor tile_ids, torch::Tensor tile_base,
+                                              torch::Tensor pairs, torch::Tensor entry_off, int64_t width,
+                                              int64_t height, int64_t tile_size, double alpha_min, double alpha_max,
+                                              double t_min, int64_t n_threads) {
   check_inputs(means2d, conics, opac, feats, radii, depths);
   const auto B = means2d.size(0), N = means2d.size(1), K = feats.size(2);
   TORCH_CHECK(grad_out.sizes() == torch::IntArrayRef({B, height, width, K}) && grad_out.is_contiguous(),
@@ -385,22 +455,29 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   TORCH_CHECK(grad_t.sizes() == torch::IntArrayRef({B, height, width}) && grad_t.is_contiguous(),
               "rasterize_cpu: grad of transmittance must be contiguous [B, H, W]");
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+  const int n_tiles = tiles_x * tiles_y;
+  TORCH_CHECK(tile_offsets.sizes() == torch::IntArrayRef({B, n_tiles + 1}) && tile_base.size(0) == B + 1,
+              "rasterize_cpu: tile lists do not match the image size");
+  TORCH_CHECK(pairs.scalar_type() == feats.scalar_type() && entry_off.size(0) == tile_base[B].item<int64_t>() + B,
+              "rasterize_cpu: pair log does not match the tile lists");
   auto g_means2d = torch::zeros_like(means2d), g_conics = torch::zeros_like(conics);
   auto g_opac = torch::zeros_like(opac), g_feats = torch::zeros_like(feats);
+  const int64_t* base = tile_base.data_ptr<int64_t>();
   const Constants cst{alpha_min, alpha_max, t_min};
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "rasterize_backward", [&] {
     for (int64_t bi = 0; bi < B; ++bi) {
-      const auto lists = bin_gaussians(means2d.data_ptr<scalar_t>() + bi * N * 2, radii.data_ptr<int32_t>() + bi * N * 2,
-                                       depths.data_ptr<scalar_t>() + bi * N, N, tiles_x, tiles_y, tile_size);
+      const TileView lists(tile_offsets.data_ptr<int32_t>() + bi * (n_tiles + 1), tile_ids.data_ptr<int32_t>() + base[bi],
+                           n_tiles);
       const int64_t hw = height * width;
       with_channels(K, [&](auto kc) {
-      backward_camera<scalar_t, decltype(kc)::value>(means2d.data_ptr<scalar_t>() + bi * N * 2, conics.data_ptr<scalar_t>() + bi * N * 3,
-                      opac.data_ptr<scalar_t>() + bi * N, feats.data_ptr<scalar_t>() + bi * N * K,
-                      radii.data_ptr<int32_t>() + bi * N * 2, lists, K, width, height, tile_size, tiles_x, cst,
-                      t_final.data_ptr<scalar_t>() + bi * hw, last.data_ptr<int32_t>() + bi * hw,
-                      grad_out.data_ptr<scalar_t>() + bi * hw * K, grad_t.data_ptr<scalar_t>() + bi * hw,
-                      g_means2d.data_ptr<scalar_t>() + bi * N * 2, g_conics.data_ptr<scalar_t>() + bi * N * 3,
-                      g_opac.data_ptr<scalar_t>() + bi * N, g_feats.data_ptr<scalar_t>() + bi * N * K, n_threads);
+        backward_camera<scalar_t, decltype(kc)::value>(
+            means2d.data_ptr<scalar_t>() + bi * N * 2, conics.data_ptr<scalar_t>() + bi * N * 3,
+            opac.data_ptr<scalar_t>() + bi * N, feats.data_ptr<scalar_t>() + bi * N * K, lists,
+            pairs.data_ptr<scalar_t>(), entry_off.data_ptr<int64_t>() + base[bi] + bi, K, width, height, tile_size,
+            tiles_x, cst, t_final.data_ptr<scalar_t>() + bi * hw, grad_out.data_ptr<scalar_t>() + bi * hw * K,
+            grad_t.data_ptr<scalar_t>() + bi * hw, g_means2d.data_ptr<scalar_t>() + bi * N * 2,
+            g_conics.data_ptr<scalar_t>() + bi * N * 3, g_opac.data_ptr<scalar_t>() + bi * N,
+            g_feats.data_ptr<scalar_t>() + bi * N * K, n_threads);
       });
     }
   });
