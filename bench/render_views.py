@@ -40,7 +40,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("docs/render.png"))
     ap.add_argument("--resolution", type=int, default=128)
-    ap.add_argument("--pixel-scale", type=float, default=0.1, help="splat std in source pixels")
+    ap.add_argument(
+        "--pixel-scale",
+        type=float,
+        default=0.5,
+        help="splat std in source pixels (larger: fewer holes in novel views)",
+    )
     args = ap.parse_args()
     select_gl_backend()
     res = args.resolution
@@ -70,7 +75,8 @@ def main() -> None:
     viewmats = torch.stack([world_to_camera(front.extrinsics), world_to_camera(novel)])
     Ks = torch.tensor(front.intrinsics, dtype=torch.float32)[None].repeat(2, 1, 1)
     out, depth, alpha = rasterize(**g, viewmats=viewmats, Ks=Ks, width=res, height=res)
-    score = psnr(out[0, ..., :3], torch.from_numpy(front.rgb).float() / 255.0)
+    covered = alpha[0, ..., 0] > 0.5  # the crop keeps the table top; the room behind is not splatted
+    score = psnr(out[0, ..., :3][covered], torch.from_numpy(front.rgb).float()[covered] / 255.0)
 
     rows = []
     for b in range(2):
@@ -94,7 +100,10 @@ def main() -> None:
     imageio.imwrite(args.out, picture)
     print(f"machine: {machine()}")
     print(f"{n:,} Gaussians from {len(CAMERAS)} cameras at {res}x{res}, {g['colors'].shape[1]} channels")
-    print(f"front view re-rendered: PSNR {score:.2f} dB against the simulator image; picture: {args.out}")
+    print(
+        f"front view re-rendered: PSNR {score:.2f} dB against the simulator image over the "
+        f"{covered.float().mean().item():.0%} of pixels the splats cover; picture: {args.out}"
+    )
     env.close()
 
 

@@ -9,6 +9,7 @@ and do not exist in the point clouds the agent consumes.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
@@ -94,6 +95,18 @@ def extrinsics(data: mujoco.MjData, cam_id: int) -> np.ndarray:
     return pose.astype(np.float32)
 
 
+def load_triton_before_gl() -> None:
+    """Import triton (if installed) before the first GL context exists.
+
+    Mesa's llvmpipe (software EGL/OSMesa) loads its own LLVM; importing triton, which bundles another
+    LLVM, after that segfaults the process. torch imports triton lazily (torch.compile, dynamo,
+    torch.utils.checkpoint), so training code running next to a renderer would crash at a random later
+    point. Loaded first, both coexist (~0.1 s, once).
+    """
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 class CameraRenderer:
     """Renders RGB, metric depth and instance segmentation for a set of named cameras.
 
@@ -122,6 +135,7 @@ class CameraRenderer:
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         model.vis.quality.offsamples = 0  # no MSAA
+        load_triton_before_gl()
         self._gl = mujoco.GLContext(width, height)
         self._gl.make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
