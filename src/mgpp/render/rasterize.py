@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -52,6 +53,10 @@ def _check_shape(name: str, t: Tensor, shape: tuple) -> None:
 
 
 def _check_finite(name: str, t: Tensor) -> None:
+    # One reduction first: a finite sum means no NaN/inf anywhere (an overflowing sum just falls through
+    # to the exact elementwise check, which is ~10x slower).
+    if t.numel() == 0 or math.isfinite(float(t.detach().sum())):
+        return
     bad = ~torch.isfinite(t)
     if bad.any():
         first = bad.reshape(len(t), -1).any(-1).nonzero()[0, 0].item() if t.dim() else 0

@@ -172,8 +172,8 @@ std::vector<Chord> make_chords(const scalar_t* means2d, const scalar_t* conics, 
 // footprint walk and no division to undo the compositing.
 template <typename scalar_t>
 struct PairLog {
-  std::vector<scalar_t> pairs;     // [P * 3]
-  std::vector<int64_t> entry_off;  // [n_ids + 1]
+  std::vector<std::vector<scalar_t>> tile_pairs;  // per tile: [pairs * 3], concatenated in tile order
+  std::vector<int64_t> entry_off;                 // [n_ids + 1]
 };
 
 // KC > 0 fixes the channel count at compile time (unrolled, vectorized channel loops); 0 = any count.
@@ -205,6 +205,7 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
       std::vector<scalar_t>& rec = tile_pairs[tile];
       int n_done = 0;
       const int start = lists.offsets[tile], end = lists.offsets[tile + 1];
+      rec.reserve(3 * 16 * static_cast<size_t>(end - start));  // ~16 pairs per entry; grows if needed
       for (int e = start; e < end && n_done < n_live; ++e) {
         const int32_t g = lists.ids[e];
         const size_t before = rec.size();
@@ -254,10 +255,7 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
     }
   }
   std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
-  log.pairs.resize(3 * log.entry_off.back());
-  for (int tile = 0; tile < n_tiles; ++tile)  // tiles' entries are consecutive, so their pairs are too
-    std::copy(tile_pairs[tile].begin(), tile_pairs[tile].end(),
-              log.pairs.begin() + 3 * log.entry_off[lists.offsets[tile]]);
+  log.tile_pairs = std::move(tile_pairs);  // tiles' entries are consecutive, so their pairs are too
 }
 
 // Gradient record per (tile, Gaussian) pair: d mean2d (2), d conic (3), d opacity (1), d features (K).
@@ -427,7 +425,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     entry_off = torch::empty({base[B] + B}, torch::dtype(torch::kInt64));
     int64_t row = 0;
     for (int64_t bi = 0; bi < B; ++bi) {
-      std::copy(logs[bi].pairs.begin(), logs[bi].pairs.end(), pairs.data_ptr<scalar_t>() + 3 * row);
+      scalar_t* dst = pairs.data_ptr<scalar_t>() + 3 * row;
+      for (const auto& tp : logs[bi].tile_pairs) dst = std::copy(tp.begin(), tp.end(), dst);
       int64_t* eo = entry_off.data_ptr<int64_t>() + base[bi] + bi;
       for (size_t k = 0; k < logs[bi].entry_off.size(); ++k) eo[k] = logs[bi].entry_off[k] + row;
       row += logs[bi].entry_off.back();
