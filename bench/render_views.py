@@ -6,6 +6,8 @@ Gaussians come from the four fixed cameras of bimanual_lift_tray (seed 0): one s
 back-projected pixel on the table top, colours = RGB + one logit per instance id. Rows: the front camera
 (ground truth shown) and a novel viewpoint no camera saw from; columns: ground-truth RGB (front only) |
 rendered RGB | rendered depth | alpha | argmax of the rendered instance logits.
+It also prints, for each of the six cameras, the PSNR of re-rendering that camera from its own RGB-D
+point cloud (one Gaussian per pixel, std 0.1 source pixels): the figure tests/render hold to >= 25 dB.
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ from mgpp.data.preview import INSTANCE_PALETTE
 from mgpp.geometry.cameras import look_at
 from mgpp.geometry.pointcloud import backproject
 from mgpp.render import rasterize
-from mgpp.render.scenes import psnr, world_to_camera
+from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.gl import select_gl_backend
+from mgpp.sim.types import CAMERAS as ALL_CAMERAS
 
 CAMERAS = ["front", "overhead", "over_shoulder_left", "over_shoulder_right"]
 LO, HI = np.array([-0.5, -0.7, 0.75]), np.array([0.5, 0.7, 1.5])  # metres: the table top, not the room
@@ -104,6 +107,18 @@ def main() -> None:
         f"front view re-rendered: PSNR {score:.2f} dB against the simulator image over the "
         f"{covered.float().mean().item():.0%} of pixels the splats cover; picture: {args.out}"
     )
+    env.close()
+
+    env = BimanualEnv("bimanual_lift_tray", resolution=res)
+    obs = env.reset(seed=3)  # the scene tests/render/test_render_scene.py uses
+    for name in ALL_CAMERAS:
+        f = obs.cameras[name]
+        g = gaussians_from_rgbd(f.rgb, f.depth, f.intrinsics, f.extrinsics, pixel_scale=0.1)
+        vm, K = world_to_camera(f.extrinsics)[None], torch.from_numpy(f.intrinsics)[None]
+        out, _, _ = rasterize(**g, viewmats=vm, Ks=K, width=res, height=res)
+        print(
+            f"  {name:20s} re-rendered from its own RGB-D: PSNR {psnr(out[0], torch.from_numpy(f.rgb).float() / 255):.2f} dB"
+        )
     env.close()
 
 

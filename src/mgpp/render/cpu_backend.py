@@ -123,8 +123,9 @@ class _RasterizeToPixels(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, features, radii, depths, width, height, tile_size):  # noqa: ANN001
         ext = load()
         args = [t.contiguous() for t in (means2d, conics, opacities, features, radii, depths)]
+        record = any(ctx.needs_input_grad[:4])  # the pair log is only for backward
         acc, t_final, *lists = ext.rasterize_forward(
-            *args, width, height, tile_size, ALPHA_MIN, ALPHA_MAX, T_MIN, torch.get_num_threads()
+            *args, width, height, tile_size, ALPHA_MIN, ALPHA_MAX, T_MIN, record, torch.get_num_threads()
         )  # lists: tile lists and the log of contributing pairs, reused by backward
         ctx.save_for_backward(*args, t_final, *lists)
         ctx.dims = (width, height, tile_size)

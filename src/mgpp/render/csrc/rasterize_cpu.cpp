@@ -172,25 +172,38 @@ std::vector<Chord> make_chords(const scalar_t* means2d, const scalar_t* conics, 
 // footprint walk and no division to undo the compositing.
 template <typename scalar_t>
 struct PairLog {
-  std::vector<std::vector<scalar_t>> tile_pairs;  // per tile: [pairs * 3], concatenated in tile order
-  std::vector<int64_t> entry_off;                 // [n_ids + 1]
+  std::vector<int64_t> entry_off;  // [n_ids + 1]
+  // Where each tile's pairs sit until they are copied out: (worker buffer, first value, value count).
+  // Worker buffers are thread_local and keep their capacity, so steady-state training allocates nothing.
+  std::vector<const std::vector<scalar_t>*> tile_buf;
+  std::vector<size_t> tile_first, tile_count;
 };
+
+template <typename scalar_t>
+std::vector<scalar_t>& worker_pair_buffer() {
+  static thread_local std::vector<scalar_t> buf;
+  return buf;
+}
 
 // KC > 0 fixes the channel count at compile time (unrolled, vectorized channel loops); 0 = any count.
 template <typename scalar_t, int KC>
 void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scalar_t* opac, const scalar_t* feats,
                     const int32_t* radii, const TileView& lists, int64_t k_dyn, int width, int height,
                     int tile_size, int tiles_x, const Constants& cst, scalar_t* out, scalar_t* t_out,
-                    PairLog<scalar_t>& log, int64_t n_gauss, int n_threads) {
+                    PairLog<scalar_t>& log, bool record, int64_t n_gauss, int n_threads) {
   const int64_t k_ch = KC > 0 ? KC : k_dyn;
   const int n_tiles = lists.n_tiles;
   const scalar_t alpha_min = cst.alpha_min, alpha_max = cst.alpha_max, t_min = cst.t_min;
   const std::vector<Chord> chords = make_chords(means2d, conics, opac, radii, n_gauss, alpha_min, n_threads);
-  std::vector<std::vector<scalar_t>> tile_pairs(n_tiles);  // per tile, concatenated after the loop
-  log.entry_off.assign(lists.n_ids + 1, 0);               // per-entry counts first, offsets at the end
+  if (record) {
+    log.entry_off.assign(lists.n_ids + 1, 0);  // per-entry counts first, offsets at the end
+    log.tile_buf.assign(n_tiles, nullptr), log.tile_first.assign(n_tiles, 0), log.tile_count.assign(n_tiles, 0);
+  }
 #pragma omp parallel num_threads(n_threads)
   {
     flush_denormals();
+    std::vector<scalar_t>& rec = worker_pair_buffer<scalar_t>();
+    rec.clear();
     const int npix = tile_size * tile_size;
     std::vector<scalar_t> T(npix), acc(npix * k_ch);
     std::vector<uint8_t> done(npix);
@@ -202,10 +215,9 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
       std::fill(T.begin(), T.end(), scalar_t(1));
       std::fill(acc.begin(), acc.end(), scalar_t(0));
       std::fill(done.begin(), done.end(), 0);
-      std::vector<scalar_t>& rec = tile_pairs[tile];
+      const size_t tile_first = rec.size();
       int n_done = 0;
       const int start = lists.offsets[tile], end = lists.offsets[tile + 1];
-      rec.reserve(3 * 16 * static_cast<size_t>(end - start));  // ~16 pairs per entry; grows if needed
       for (int e = start; e < end && n_done < n_live; ++e) {
         const int32_t g = lists.ids[e];
         const size_t before = rec.size();
@@ -239,12 +251,13 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
             scalar_t* ai = acc.data() + i * k_ch;
 #pragma omp simd
             for (int64_t k = 0; k < k_ch; ++k) ai[k] += w * f[k];
-            rec.push_back(scalar_t(i)), rec.push_back(raw), rec.push_back(T[i]);
+            if (record) rec.push_back(scalar_t(i)), rec.push_back(raw), rec.push_back(T[i]);
             T[i] = next_t;
           }
         }
-        log.entry_off[e + 1] = static_cast<int64_t>((rec.size() - before) / 3);
+        if (record) log.entry_off[e + 1] = static_cast<int64_t>((rec.size() - before) / 3);
       }
+      if (record) log.tile_buf[tile] = &rec, log.tile_first[tile] = tile_first, log.tile_count[tile] = rec.size() - tile_first;
       for (int y = ty0; y < ty1; ++y)
         for (int x = tx0; x < tx1; ++x) {
           const int i = (y - ty0) * tile_size + (x - tx0);
@@ -254,8 +267,7 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
         }
     }
   }
-  std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
-  log.tile_pairs = std::move(tile_pairs);  // tiles' entries are consecutive, so their pairs are too
+  if (record) std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
 }
 
 // Gradient record per (tile, Gaussian) pair: d mean2d (2), d conic (3), d opacity (1), d features (K).
@@ -387,7 +399,7 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics, con
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor opac,
                                              torch::Tensor feats, torch::Tensor radii, torch::Tensor depths,
                                              int64_t width, int64_t height, int64_t tile_size, double alpha_min,
-                                             double alpha_max, double t_min, int64_t n_threads) {
+                                             double alpha_max, double t_min, bool record, int64_t n_threads) {
   check_inputs(means2d, conics, opac, feats, radii, depths);
   const auto B = means2d.size(0), N = means2d.size(1), K = feats.size(2);
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
@@ -402,6 +414,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   const Constants cst{alpha_min, alpha_max, t_min};
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "rasterize_forward", [&] {
     std::vector<PairLog<scalar_t>> logs(B);
+    std::vector<torch::Tensor> camera_pairs(B);
     for (int64_t bi = 0; bi < B; ++bi) {
       auto lists = bin_gaussians(means2d.data_ptr<scalar_t>() + bi * N * 2, radii.data_ptr<int32_t>() + bi * N * 2,
                                  depths.data_ptr<scalar_t>() + bi * N, N, tiles_x, tiles_y, tile_size);
@@ -413,20 +426,30 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
             opac.data_ptr<scalar_t>() + bi * N, feats.data_ptr<scalar_t>() + bi * N * K,
             radii.data_ptr<int32_t>() + bi * N * 2, TileView(lists), K, width, height, tile_size, tiles_x, cst,
             out.data_ptr<scalar_t>() + bi * height * width * K, t_out.data_ptr<scalar_t>() + bi * height * width,
-            logs[bi], N, n_threads);
+            logs[bi], record, N, n_threads);
       });
       all_ids[bi] = std::move(lists.ids);
+      if (record) {  // copy this camera's pairs out before the next camera reuses the worker buffers
+        int64_t n = 0;
+        for (size_t t = 0; t < logs[bi].tile_count.size(); ++t) n += logs[bi].tile_count[t];
+        camera_pairs[bi] = torch::empty({n / 3, 3}, feats.options());
+        scalar_t* dst = camera_pairs[bi].data_ptr<scalar_t>();
+        for (size_t t = 0; t < logs[bi].tile_count.size(); ++t)
+          if (logs[bi].tile_count[t])
+            dst = std::copy_n(logs[bi].tile_buf[t]->data() + logs[bi].tile_first[t], logs[bi].tile_count[t], dst);
+      }
+    }
+    if (!record) {
+      pairs = torch::empty({0, 3}, feats.options());
+      entry_off = torch::empty({0}, torch::dtype(torch::kInt64));
+      return;
     }
     // Camera b's entries occupy entry_off[base[b] + b .. base[b + 1] + b] (n_ids + 1 values each), its
     // pairs start at pair row pair_base(b) = sum of earlier cameras' pair counts (entry_off is per camera).
-    int64_t n_pairs = 0;
-    for (const auto& l : logs) n_pairs += l.entry_off.back();
-    pairs = torch::empty({n_pairs, 3}, feats.options());
+    pairs = B == 1 ? camera_pairs[0] : torch::cat(camera_pairs, 0);
     entry_off = torch::empty({base[B] + B}, torch::dtype(torch::kInt64));
     int64_t row = 0;
     for (int64_t bi = 0; bi < B; ++bi) {
-      scalar_t* dst = pairs.data_ptr<scalar_t>() + 3 * row;
-      for (const auto& tp : logs[bi].tile_pairs) dst = std::copy(tp.begin(), tp.end(), dst);
       int64_t* eo = entry_off.data_ptr<int64_t>() + base[bi] + bi;
       for (size_t k = 0; k < logs[bi].entry_off.size(); ++k) eo[k] = logs[bi].entry_off[k] + row;
       row += logs[bi].entry_off.back();
