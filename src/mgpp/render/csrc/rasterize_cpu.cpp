@@ -21,6 +21,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <numeric>
 #include <type_traits>
 #include <vector>
@@ -38,6 +39,8 @@ static inline void flush_denormals() {}
 
 #ifdef _OPENMP
 #include <omp.h>
+#else
+static inline int omp_get_thread_num() { return 0; }
 #endif
 
 namespace {
@@ -66,17 +69,43 @@ struct TileView {
   TileView(const int32_t* o, const int32_t* i, int n) : offsets(o), ids(i), n_tiles(n), n_ids(o[n]) {}
 };
 
+// Live Gaussians (radii > 0) in increasing depth. Live depths are > near_plane > 0, and the bits of
+// positive IEEE floats sort like unsigned integers, so a stable LSD radix sort (16-bit digits) on the
+// bits does it in O(n); stability keeps equal depths in index order, torch.sort(stable=True)'s rule.
+template <typename scalar_t>
+std::vector<int32_t> depth_order(const scalar_t* depths, const int32_t* radii, int64_t n) {
+  using Key = std::conditional_t<sizeof(scalar_t) == 4, uint32_t, uint64_t>;
+  std::vector<Key> keys, keys2;
+  std::vector<int32_t> ids, ids2;
+  keys.reserve(n), ids.reserve(n);
+  for (int64_t g = 0; g < n; ++g)
+    if (radii[2 * g] > 0 && radii[2 * g + 1] > 0) {
+      Key k;
+      std::memcpy(&k, depths + g, sizeof(Key));
+      keys.push_back(k), ids.push_back(static_cast<int32_t>(g));
+    }
+  const size_t m = keys.size();
+  keys2.resize(m), ids2.resize(m);
+  std::vector<uint32_t> count(1 << 16);
+  for (int shift = 0; shift < int(8 * sizeof(Key)); shift += 16) {
+    std::fill(count.begin(), count.end(), 0u);
+    for (size_t k = 0; k < m; ++k) ++count[(keys[k] >> shift) & 0xFFFF];
+    if (m && count[(keys[0] >> shift) & 0xFFFF] == m) continue;  // all share this digit: nothing moves
+    uint32_t sum = 0;
+    for (auto& c : count) sum += c, c = sum - c;  // exclusive prefix sum: first slot per digit
+    for (size_t k = 0; k < m; ++k) {
+      const uint32_t slot = count[(keys[k] >> shift) & 0xFFFF]++;
+      keys2[slot] = keys[k], ids2[slot] = ids[k];
+    }
+    keys.swap(keys2), ids.swap(ids2);
+  }
+  return ids;
+}
+
 template <typename scalar_t>
 TileLists bin_gaussians(const scalar_t* means2d, const int32_t* radii, const scalar_t* depths, int64_t n,
                         int tiles_x, int tiles_y, int tile_size) {
-  std::vector<std::pair<scalar_t, int32_t>> keyed;
-  keyed.reserve(n);
-  for (int64_t g = 0; g < n; ++g)
-    if (radii[2 * g] > 0 && radii[2 * g + 1] > 0) keyed.emplace_back(depths[g], static_cast<int32_t>(g));
-  // (depth, index) pairs: equal depths keep index order, the same tie rule as torch.sort(stable=True).
-  std::sort(keyed.begin(), keyed.end());
-  std::vector<int32_t> order(keyed.size());
-  for (size_t k = 0; k < keyed.size(); ++k) order[k] = keyed[k].second;
+  const std::vector<int32_t> order = depth_order(depths, radii, n);
 
   const int n_tiles = tiles_x * tiles_y;
   TileLists lists;
@@ -175,13 +204,25 @@ struct PairLog {
   std::vector<int64_t> entry_off;  // [n_ids + 1]
   // Where each tile's pairs sit until they are copied out: (worker buffer, first value, value count).
   // Worker buffers are thread_local and keep their capacity, so steady-state training allocates nothing.
-  std::vector<const std::vector<scalar_t>*> tile_buf;
+  std::vector<const scalar_t*> tile_buf;  // filled after the tile loop (buffers may move while growing)
+  std::vector<int> tile_worker;
   std::vector<size_t> tile_first, tile_count;
 };
 
+// Append-only buffer whose capacity is checked once per row, not once per value.
 template <typename scalar_t>
-std::vector<scalar_t>& worker_pair_buffer() {
-  static thread_local std::vector<scalar_t> buf;
+struct PairBuffer {
+  std::vector<scalar_t> data;
+  size_t n = 0;
+  inline scalar_t* room(size_t values) {  // pointer to `values` free slots
+    if (n + values > data.size()) data.resize(std::max(2 * data.size(), n + values + 4096));
+    return data.data() + n;
+  }
+};
+
+template <typename scalar_t>
+PairBuffer<scalar_t>& worker_pair_buffer() {
+  static thread_local PairBuffer<scalar_t> buf;
   return buf;
 }
 
@@ -197,13 +238,18 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
   const std::vector<Chord> chords = make_chords(means2d, conics, opac, radii, n_gauss, alpha_min, n_threads);
   if (record) {
     log.entry_off.assign(lists.n_ids + 1, 0);  // per-entry counts first, offsets at the end
-    log.tile_buf.assign(n_tiles, nullptr), log.tile_first.assign(n_tiles, 0), log.tile_count.assign(n_tiles, 0);
+    log.tile_buf.assign(n_tiles, nullptr), log.tile_worker.assign(n_tiles, 0);
+    log.tile_first.assign(n_tiles, 0), log.tile_count.assign(n_tiles, 0);
   }
+  std::vector<PairBuffer<scalar_t>*> workers(std::max(n_threads, 1), nullptr);
 #pragma omp parallel num_threads(n_threads)
   {
     flush_denormals();
-    std::vector<scalar_t>& rec = worker_pair_buffer<scalar_t>();
-    rec.clear();
+    PairBuffer<scalar_t>& rec = worker_pair_buffer<scalar_t>();
+    rec.n = 0;
+    const int worker = omp_get_thread_num();
+#pragma omp critical
+    workers[worker] = &rec;
     const int npix = tile_size * tile_size;
     std::vector<scalar_t> T(npix), acc(npix * k_ch);
     std::vector<uint8_t> done(npix);
@@ -215,12 +261,12 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
       std::fill(T.begin(), T.end(), scalar_t(1));
       std::fill(acc.begin(), acc.end(), scalar_t(0));
       std::fill(done.begin(), done.end(), 0);
-      const size_t tile_first = rec.size();
+      const size_t tile_first = rec.n;
       int n_done = 0;
       const int start = lists.offsets[tile], end = lists.offsets[tile + 1];
       for (int e = start; e < end && n_done < n_live; ++e) {
         const int32_t g = lists.ids[e];
-        const size_t before = rec.size();
+        const size_t before = rec.n;
         const scalar_t mx = means2d[2 * g], my = means2d[2 * g + 1];
         const scalar_t a = conics[3 * g], b = conics[3 * g + 1], c = conics[3 * g + 2];
         const scalar_t op = opac[g];
@@ -232,6 +278,7 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
           const scalar_t dy = my - (y + scalar_t(0.5));
           int x0, x1;
           chord.row(dy, s.x0, s.x1, x0, x1);
+          scalar_t* w_rec = record && x1 > x0 ? rec.room(3 * size_t(x1 - x0)) : nullptr;
           for (int x = x0; x < x1; ++x) {
             const int i = (y - ty0) * tile_size + (x - tx0);
             if (done[i]) continue;
@@ -251,13 +298,13 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
             scalar_t* ai = acc.data() + i * k_ch;
 #pragma omp simd
             for (int64_t k = 0; k < k_ch; ++k) ai[k] += w * f[k];
-            if (record) rec.push_back(scalar_t(i)), rec.push_back(raw), rec.push_back(T[i]);
+            if (record) w_rec[0] = scalar_t(i), w_rec[1] = raw, w_rec[2] = T[i], w_rec += 3, rec.n += 3;
             T[i] = next_t;
           }
         }
-        if (record) log.entry_off[e + 1] = static_cast<int64_t>((rec.size() - before) / 3);
+        if (record) log.entry_off[e + 1] = static_cast<int64_t>((rec.n - before) / 3);
       }
-      if (record) log.tile_buf[tile] = &rec, log.tile_first[tile] = tile_first, log.tile_count[tile] = rec.size() - tile_first;
+      if (record) log.tile_worker[tile] = worker, log.tile_first[tile] = tile_first, log.tile_count[tile] = rec.n - tile_first;
       for (int y = ty0; y < ty1; ++y)
         for (int x = tx0; x < tx1; ++x) {
           const int i = (y - ty0) * tile_size + (x - tx0);
@@ -267,7 +314,10 @@ void forward_camera(const scalar_t* means2d, const scalar_t* conics, const scala
         }
     }
   }
-  if (record) std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
+  if (!record) return;
+  std::partial_sum(log.entry_off.begin(), log.entry_off.end(), log.entry_off.begin());
+  for (int tile = 0; tile < n_tiles; ++tile)
+    if (log.tile_count[tile]) log.tile_buf[tile] = workers[log.tile_worker[tile]]->data.data();
 }
 
 // Gradient record per (tile, Gaussian) pair: d mean2d (2), d conic (3), d opacity (1), d features (K).
@@ -403,8 +453,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   check_inputs(means2d, conics, opac, feats, radii, depths);
   const auto B = means2d.size(0), N = means2d.size(1), K = feats.size(2);
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
-  auto out = torch::zeros({B, height, width, K}, feats.options());
-  auto t_out = torch::ones({B, height, width}, feats.options());
+  auto out = torch::empty({B, height, width, K}, feats.options());  // every pixel is written by its tile
+  auto t_out = torch::empty({B, height, width}, feats.options());
   const int n_tiles = tiles_x * tiles_y;
   auto tile_offsets = torch::zeros({B, n_tiles + 1}, torch::dtype(torch::kInt32));
   auto tile_base = torch::zeros({B + 1}, torch::dtype(torch::kInt64));
@@ -436,7 +486,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
         scalar_t* dst = camera_pairs[bi].data_ptr<scalar_t>();
         for (size_t t = 0; t < logs[bi].tile_count.size(); ++t)
           if (logs[bi].tile_count[t])
-            dst = std::copy_n(logs[bi].tile_buf[t]->data() + logs[bi].tile_first[t], logs[bi].tile_count[t], dst);
+            dst = std::copy_n(logs[bi].tile_buf[t] + logs[bi].tile_first[t], logs[bi].tile_count[t], dst);
       }
     }
     if (!record) {
