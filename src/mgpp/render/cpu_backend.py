@@ -135,11 +135,7 @@ class _RasterizeToPixels(torch.autograd.Function):
     def backward(ctx, grad_acc, grad_t):  # noqa: ANN001
         *args, t_final, tile_offsets, tile_ids, tile_base, pairs, entry_off = ctx.saved_tensors
         width, height, tile_size = ctx.dims
-        grad_acc = (
-            torch.zeros_like(t_final[..., None].expand(*t_final.shape, args[3].shape[-1]))
-            if grad_acc is None
-            else grad_acc
-        )
+        grad_acc = t_final.new_zeros(*t_final.shape, args[3].shape[-1]) if grad_acc is None else grad_acc
         grad_t = torch.zeros_like(t_final) if grad_t is None else grad_t
         g_means2d, g_conics, g_opac, g_feats = load().rasterize_backward(
             *args, t_final, grad_acc.contiguous(), grad_t.contiguous(), tile_offsets, tile_ids, tile_base,
