@@ -3,8 +3,9 @@
 Runs on any device. Work is split into chunks of tiles whose padded (tile, pixel, Gaussian) block stays
 under a fixed element budget; with gradients on, each chunk is checkpointed (recomputed in backward),
 so peak memory is bounded by the budget rather than by the number of pixel-Gaussian pairs.
-(A small autograd Function does the checkpointing: torch.utils.checkpoint imports torch._dynamo and
-with it triton, whose bundled LLVM crashes processes where Mesa's llvmpipe EGL is already loaded.)
+(A small autograd Function does the checkpointing: torch.utils.checkpoint imports torch._dynamo, which
+takes seconds and pulls in triton, whose LLVM crashes a process where Mesa's llvmpipe is already loaded
+unless triton came first; see mgpp.sim.cameras.load_triton_before_gl.)
 """
 
 from __future__ import annotations

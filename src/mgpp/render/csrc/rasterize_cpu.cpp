@@ -1,8 +1,6 @@
-// CPU rasterization of projected 2D Gaussians (the "rasterize to pixels" half of 3DGS).
-//
-// Projection (3D -> 2D means, conics, radii) happens in PyTorch (mgpp/render/projection.py) and
-// its gradients come from autograd; this file does the per-pixel work, forward and a hand-written
-// backward. The rule per pixel matches mgpp/render/torch_backend.py exactly:
+// CPU 3D Gaussian splatting: EWA projection (the same math as mgpp/render/projection.py, at the end of
+// this file) and rasterization of the projected 2D Gaussians, each with a hand-written backward.
+// The rule per pixel matches mgpp/render/torch_backend.py exactly:
 //   sigma = 0.5 * (a dx^2 + c dy^2) + b dx dy,  d = mean2d - pixel_centre (pixel centre = index + 0.5)
 //   alpha = min(ALPHA_MAX, opacity * exp(-sigma)); skipped if sigma < 0 or alpha < ALPHA_MIN
 //   front to back by view depth; a pixel stops (exclusive) when T * (1 - alpha) <= T_MIN.
@@ -14,6 +12,10 @@
 //     (everything outside has alpha < ALPHA_MIN and would be skipped anyway), without calling exp
 //     where sigma already rules that out.
 //   * A tile stops as soon as all its pixels are done (the T_MIN early stop).
+//   * Depth order by an O(n) radix sort; tile lists built once in forward and handed to backward.
+//   * Forward logs each contributing (pixel, Gaussian) pair's alpha and transmittance when a gradient
+//     is needed, so backward walks only those pairs: no exp, no footprint walk, no division.
+//   * Channel counts up to 9 are compile-time constants (about 2x faster backward than a runtime K).
 //   * Backward writes one gradient record per (tile, Gaussian) pair with no sharing between
 //     threads, then sums the records per Gaussian in a fixed order: results are deterministic.
 #include <torch/extension.h>
