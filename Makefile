@@ -37,6 +37,8 @@ bench: $(STAMP)
 	$(PY) bench/sim_obs.py
 	$(PY) bench/experts.py
 	$(PY) bench/render.py
+	$(PY) bench/voxelize.py
+	$(PY) bench/language.py
 
 clean-venv:
 	rm -rf $(VENV)

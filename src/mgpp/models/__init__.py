@@ -1,0 +1,1 @@
+"""Model components: the frozen language encoder and the learned networks."""
