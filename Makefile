@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(PY) bench/render.py
 	$(PY) bench/voxelize.py
 	$(PY) bench/language.py
+	$(PY) bench/samples.py
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,0 +1,258 @@
+"""Training samples: (episode, start frame, next keyframe) triples, a torch Dataset and a task-uniform loader.
+
+PerAct2's demo augmentation: a sample starts at every stored frame (keyframes and every 10th control step)
+and targets the first keyframe strictly after it. "Next" always means the next keyframe, never the next
+simulation step (upstream mixes the two).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler, get_worker_info
+
+from mgpp.data.dataset import load_manifest
+from mgpp.data.episode import IMAGE_FIELDS, EpisodeError, EpisodeRecord, read_episode
+from mgpp.data.labels import DEFAULT_CLASSES, instance_labels
+from mgpp.geometry.discretize import ROTATION_RESOLUTION, discretize_arm
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds
+from mgpp.sim.types import ARMS, ArmAction
+
+MAX_OPEN_FILES = 64  # per worker; episodes beyond that are reopened (LRU)
+
+
+@dataclass(frozen=True)
+class Sample:
+    file: str  # episode file (absolute)
+    task: str
+    start_pos: int  # position of the start frame along the stored-frame axis
+    start_step: int  # its control step
+    next_pos: int  # stored-frame position of the next keyframe
+    next_step: int  # control step of the next keyframe
+
+
+@dataclass
+class SampleIndex:
+    samples: list[Sample]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    @property
+    def tasks(self) -> list[str]:
+        return sorted({s.task for s in self.samples})
+
+
+def episode_samples(path: Path, rec: EpisodeRecord) -> list[Sample]:
+    """Samples of one episode: every stored frame that has a later keyframe, with that next keyframe."""
+    keyframes = np.asarray(rec.keyframes)
+    where = {int(step): i for i, step in enumerate(rec.frame_index)}
+    out = []
+    for pos, step in enumerate(rec.frame_index.tolist()):
+        later = keyframes[keyframes > step]
+        if not later.size:
+            continue
+        nxt = int(later[0])
+        if nxt not in where:
+            raise EpisodeError(path, f"keyframe {nxt} has no stored frame")
+        out.append(Sample(str(path), rec.task, pos, int(step), where[nxt], nxt))
+    return out
+
+
+def build_samples(
+    dataset_dirs: Path | str | Sequence[Path | str], cameras: Sequence[str] | None = None
+) -> SampleIndex:
+    """Index the samples of one or more dataset folders (one task each, as ``collect`` writes them).
+
+    ``cameras``: raise now (one line naming the file and camera) if an episode lacks one of them.
+    """
+    dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
+    samples: list[Sample] = []
+    for d in map(Path, dirs):
+        for entry in load_manifest(d)["episodes"]:
+            path = (d / entry["file"]).resolve()
+            rec = read_episode(path, load_images=False)
+            for cam in cameras or ():
+                if cam not in rec.cameras:
+                    raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
+            samples.extend(episode_samples(path, rec))
+    return SampleIndex(samples)
+
+
+def _ignore_collisions(rec: EpisodeRecord, step: int) -> np.ndarray:
+    """Per-arm ignore_collisions [2] of the expert move in progress at ``step - 1`` (PerAct2 reads the frame
+    before the keyframe): the first waypoint that finished at or after that step."""
+    reached = rec.waypoints["reached_step"]
+    later = np.flatnonzero(reached >= step - 1)
+    w = int(later[0]) if later.size else len(reached) - 1
+    return rec.waypoints["ignore_collisions"][w].astype(np.float32)
+
+
+class SampleDataset(Dataset):
+    """One dict per sample (arm axis in ``ARMS`` order, images per camera); numpy arrays, collated by
+    ``collate``. ``transform`` (e.g. SE(3) augmentation) gets and returns that dict."""
+
+    def __init__(
+        self,
+        index: SampleIndex,
+        cameras: Sequence[str],
+        voxel_size: int = CPU_VOXEL_SIZE,
+        bounds: Bounds = SCENE_BOUNDS,
+        rotation_resolution: float = ROTATION_RESOLUTION,
+        classes: dict[str, int] | None = None,
+        transform: Callable[[dict], dict] | None = None,
+    ):
+        self.index, self.cameras = index, list(cameras)
+        self.voxel_size, self.bounds, self.rotation_resolution = voxel_size, bounds, rotation_resolution
+        self.classes = DEFAULT_CLASSES if classes is None else classes
+        self.transform = transform
+        self._meta: dict[str, EpisodeRecord] = {}  # file -> everything but images (small), per process
+        self._files: OrderedDict[str, h5py.File] = OrderedDict()  # open files, in worker processes only
+
+    def __getstate__(self) -> dict:  # spawned workers start with no handles
+        return {**self.__dict__, "_files": OrderedDict()}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _frame(self, rec: EpisodeRecord, i: int) -> dict[str, dict[str, np.ndarray]]:
+        out = {}
+        for cam in self.cameras:
+            f = rec.frames[cam]
+            out[cam] = {
+                "rgb": f["rgb"][i],  # [H, W, 3] uint8
+                "depth": f["depth"][i],  # [H, W] float32 metres
+                "labels": instance_labels(f["seg"][i], rec.instance_names, rec.roles, self.classes),  # [H, W]
+                "intrinsics": f["intrinsics"][i],  # [3, 3]
+                "extrinsics": f["extrinsics"][i],  # [4, 4] camera-to-world
+            }
+        return out
+
+    def _images(self, h5: h5py.File, pos: list[int]) -> dict[str, dict[str, np.ndarray]]:
+        # one row at a time: h5py's list (fancy) indexing is several times slower on per-row chunks
+        return {
+            cam: {k: np.stack([h5[f"frames/{cam}/{k}"][i] for i in pos]) for k in IMAGE_FIELDS}
+            for cam in self.cameras
+        }
+
+    def _read(self, s: Sample) -> EpisodeRecord:
+        """The episode with only the sample's two stored frames (``frame_index`` = [start, next])."""
+        meta = self._meta.get(s.file)
+        if meta is None:  # also checks the cameras, with read_episode's one-line error
+            meta = self._meta[s.file] = read_episode(Path(s.file), cameras=self.cameras, load_images=False)
+        pos = [s.start_pos, s.next_pos]
+        try:
+            if get_worker_info() is None:  # main process: keep nothing open that a fork would inherit
+                with h5py.File(s.file, "r") as h5:
+                    images = self._images(h5, pos)
+            else:
+                if s.file not in self._files:
+                    if len(self._files) >= MAX_OPEN_FILES:
+                        self._files.popitem(last=False)[1].close()
+                    self._files[s.file] = h5py.File(s.file, "r")
+                self._files.move_to_end(s.file)
+                images = self._images(self._files[s.file], pos)
+        except (OSError, KeyError) as e:
+            raise EpisodeError(s.file, f"read failed ({e})") from e
+        frames = {
+            cam: {**images[cam], **{k: meta.frames[cam][k][pos] for k in ("intrinsics", "extrinsics")}}
+            for cam in self.cameras
+        }
+        return replace(meta, frames=frames, frame_index=meta.frame_index[pos])
+
+    def __getitem__(self, k: int) -> dict:
+        s = self.index.samples[k]
+        rec = self._read(s)
+        d, t, nxt = rec.dense, s.start_step, s.next_step
+        ignore = _ignore_collisions(rec, nxt)
+        action = {
+            "pos": d["eef_pos"][nxt].astype(np.float32),  # [2, 3]
+            "quat": d["eef_quat"][nxt].astype(np.float32),  # [2, 4] xyzw
+            "gripper_open": d["gripper_open"][nxt].astype(np.float32),  # [2]
+            "ignore_collisions": ignore,  # [2]
+        }
+        try:
+            disc = [
+                discretize_arm(
+                    ArmAction(action["pos"][j], action["quat"][j], action["gripper_open"][j], ignore[j]),
+                    self.bounds,
+                    self.voxel_size,
+                    self.rotation_resolution,
+                )
+                for j in range(len(ARMS))
+            ]
+        except ValueError as e:
+            raise EpisodeError(s.file, f"keyframe {nxt}: {e}") from e
+        target = {
+            "trans_index": np.stack([x.trans_index for x in disc]),  # [2, 3] int64
+            "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
+            "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]
+            "ignore_collisions": np.array([x.ignore_collisions for x in disc], np.int64),  # [2]
+        }
+        time = np.full((2, 1), t / rec.num_control_steps, np.float32)
+        proprio = np.concatenate([d["gripper_open"][t][:, None], d["finger_joints"][t], time], axis=1)
+        sample = {
+            "task": rec.task,
+            "instruction": rec.instruction,
+            "stabilizing_arm": rec.roles["stabilizing"],
+            "start_step": t,
+            "next_step": nxt,
+            "obs": self._frame(rec, 0),
+            "next_obs": self._frame(rec, 1),
+            "action": action,
+            "target": target,
+            "proprio": proprio.astype(np.float32),  # [2, 4] gripper open, 2 finger joints, step / T
+        }
+        return self.transform(sample) if self.transform is not None else sample
+
+
+def collate(items: list):
+    """Stack arrays and numbers into tensors (recursing into dicts); strings stay lists."""
+    first = items[0]
+    if isinstance(first, dict):
+        return {k: collate([it[k] for it in items]) for k in first}
+    if isinstance(first, str):
+        return list(items)
+    if isinstance(first, torch.Tensor):
+        return torch.stack(items)
+    return torch.from_numpy(np.stack([np.asarray(it) for it in items]))
+
+
+def task_uniform_weights(index: SampleIndex) -> torch.Tensor:
+    """Per-sample weights [N] so every task is drawn equally often whatever its number of samples."""
+    tasks = [s.task for s in index.samples]
+    counts = {t: tasks.count(t) for t in set(tasks)}
+    return torch.tensor([1.0 / (len(counts) * counts[t]) for t in tasks], dtype=torch.float64)
+
+
+def make_loader(
+    dataset: SampleDataset,
+    batch_size: int = 8,
+    num_workers: int = 2,
+    num_samples: int | None = None,
+    seed: int = 0,
+    **loader_kwargs,
+) -> DataLoader:
+    """Shuffled loader drawing tasks uniformly (with replacement), ``num_samples`` per epoch (default N)."""
+    generator = torch.Generator().manual_seed(seed)
+    sampler = WeightedRandomSampler(
+        task_uniform_weights(dataset.index),
+        num_samples or len(dataset),
+        replacement=True,
+        generator=generator,
+    )
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=collate,
+        persistent_workers=num_workers > 0,
+        **loader_kwargs,
+    )

@@ -1,0 +1,159 @@
+"""Training samples on real collected episodes: next keyframes, discrete targets, labels, the loader."""
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mgpp.data.collect import CollectConfig, collect
+from mgpp.data.episode import EpisodeError, read_episode
+from mgpp.data.samples import Sample, SampleDataset, SampleIndex, build_samples, make_loader
+from mgpp.geometry.discretize import DiscreteArmAction, continuous_arm, euler_bins_to_degrees
+from mgpp.geometry.voxel import SCENE_BOUNDS
+from mgpp.sim.types import ARMS
+
+RES = 32
+CAMS = ("front", "wrist_left")
+TASKS = ("bimanual_handover_item_easy", "bimanual_push_box")
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory) -> list[Path]:
+    """One tiny episode per task, one dataset folder each (as collect writes them)."""
+    root = tmp_path_factory.mktemp("samples")
+    dirs = []
+    for task in TASKS:
+        out = root / task
+        collect(CollectConfig(task, 1, out, resolution=RES, cameras=CAMS, progress=False))
+        dirs.append(out)
+    return dirs
+
+
+@pytest.fixture(scope="module")
+def index(datasets) -> SampleIndex:
+    return build_samples(datasets, CAMS)
+
+
+def test_every_sample_targets_the_next_keyframe(datasets, index):
+    assert index.tasks == sorted(TASKS)
+    by_file: dict[str, list[Sample]] = {}
+    for s in index.samples:
+        by_file.setdefault(s.file, []).append(s)
+    assert len(by_file) == len(TASKS)
+    for file, samples in by_file.items():
+        rec = read_episode(Path(file), load_images=False)
+        keys = rec.keyframes.tolist()
+        for s in samples:
+            assert s.next_step in keys and s.next_step > s.start_step
+            assert not [k for k in keys if s.start_step < k < s.next_step]  # the first one after it
+            assert rec.frame_index[s.start_pos] == s.start_step and rec.frame_index[s.next_pos] == s.next_step
+        # every stored frame before the last keyframe starts exactly one sample; the last keyframe none
+        expected = [int(f) for f in rec.frame_index if f < keys[-1]]
+        assert [s.start_step for s in samples] == expected
+        assert set(range(0, keys[-1], 10)) <= set(expected)
+
+
+def test_targets_round_trip_within_half_a_bin(index):
+    size = 50
+    ds = SampleDataset(index, CAMS, voxel_size=size)
+    half = (np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])) / size / 2
+    for k in range(len(ds)):
+        x = ds[k]
+        a, t = x["action"], x["target"]
+        for j in range(len(ARMS)):
+            d = DiscreteArmAction(
+                t["trans_index"][j], t["rot_bins"][j], t["gripper_open"][j], t["ignore_collisions"][j]
+            )
+            back = continuous_arm(d, size=size)
+            assert np.all(np.abs(back.pos - a["pos"][j]) <= half + 1e-6)
+            euler = Rotation.from_quat(a["quat"][j]).as_euler("xyz", degrees=True)
+            diff = (euler - euler_bins_to_degrees(t["rot_bins"][j]) + 180) % 360 - 180
+            assert np.all(np.abs(diff) <= 2.5 + 1e-4), (k, j, diff)
+            assert back.gripper_open == round(float(a["gripper_open"][j]))
+            assert back.ignore_collisions == round(float(a["ignore_collisions"][j]))
+        # proprio: gripper open, fingers and time of the start frame
+        assert np.allclose(x["proprio"][:, 3], x["start_step"] / read_episode_len(index, k))
+
+
+def read_episode_len(index: SampleIndex, k: int) -> int:
+    return read_episode(Path(index.samples[k].file), load_images=False).num_control_steps
+
+
+def test_sample_frames_match_the_episode_file(index):
+    ds = SampleDataset(index, CAMS)
+    for k in (0, len(ds) - 1):
+        s, x = index.samples[k], ds[k]
+        rec = read_episode(Path(s.file), frames=[s.start_pos, s.next_pos])
+        for key, i in (("obs", 0), ("next_obs", 1)):
+            for cam in CAMS:
+                for field in ("rgb", "depth", "intrinsics", "extrinsics"):
+                    assert np.array_equal(x[key][cam][field], rec.frames[cam][field][i])
+        assert np.array_equal(x["action"]["pos"], rec.dense["eef_pos"][s.next_step])
+        assert np.array_equal(x["proprio"][:, 1:3], rec.dense["finger_joints"][s.start_step])
+        assert x["task"] == rec.task and x["instruction"] == rec.instruction
+
+
+def test_missing_camera_is_one_line_naming_file_and_camera(datasets):
+    with pytest.raises(EpisodeError) as err:
+        build_samples(datasets[0], ["front", "overhead"])
+    msg = str(err.value)
+    assert "\n" not in msg and "episode_000000.h5" in msg and "'overhead'" in msg
+
+
+def test_labels_on_a_real_frame_follow_roles(index):
+    s = next(s for s in index.samples if s.task == "bimanual_handover_item_easy")
+    rec = read_episode(Path(s.file), cameras=["front"], frames=[s.start_pos])
+    seg = rec.frames["front"]["seg"][0]
+    x = SampleDataset(SampleIndex([s]), ["front"])[0]
+    labels = x["obs"]["front"]["labels"]
+    ids = {name: i for i, name in rec.instance_names.items()}
+    stab, act = ids[f"{rec.roles['stabilizing']}_arm"], ids[f"{rec.roles['acting']}_arm"]
+    assert (labels == 1).any() and (labels == 2).any() and (labels == 3).any()
+    assert np.array_equal(labels == 1, seg == stab) and np.array_equal(labels == 2, seg == act)
+    assert np.array_equal(labels == 3, seg >= 3)
+    assert x["stabilizing_arm"] == rec.roles["stabilizing"]
+
+
+def test_loader_with_workers_yields_batches(index):
+    ds = SampleDataset(index, CAMS)
+    loader = make_loader(ds, batch_size=4, num_workers=2, num_samples=8)
+    batches = list(loader)
+    assert len(batches) == 2
+    b = batches[0]
+    assert b["obs"]["front"]["rgb"].shape == (4, RES, RES, 3)
+    assert b["next_obs"]["wrist_left"]["labels"].shape == (4, RES, RES)
+    assert b["obs"]["front"]["extrinsics"].shape == (4, 4, 4)
+    assert b["action"]["quat"].shape == (4, 2, 4) and b["target"]["trans_index"].shape == (4, 2, 3)
+    assert b["proprio"].shape == (4, 2, 4)
+    assert isinstance(b["task"], list) and len(b["task"]) == 4 and set(b["task"]) <= set(TASKS)
+    assert isinstance(b["instruction"][0], str)
+    assert (b["next_step"] > b["start_step"]).all()
+
+
+def test_sampler_is_uniform_over_tasks():
+    counts = {"a": 5, "b": 50, "c": 500}
+    fake = SampleIndex(
+        [Sample(f"{t}.h5", t, i, i, i + 1, i + 1) for t, n in counts.items() for i in range(n)]
+    )
+    sampler = make_loader(SampleDataset(fake, []), num_workers=0, num_samples=30000).sampler
+    drawn = Counter(fake.samples[i].task for i in sampler)
+    for t in counts:
+        assert abs(drawn[t] / 30000 - 1 / 3) < 0.02, drawn
+    # within a task, samples are drawn uniformly too: task "a" has 5 samples, each ~1/15
+    within = Counter(i for i in sampler if fake.samples[i].task == "a")
+    assert len(within) == 5 and min(within.values()) > 0.5 * max(within.values())
+
+
+def test_ignore_collisions_comes_from_the_move_before_the_keyframe():
+    from types import SimpleNamespace
+
+    from mgpp.data.samples import _ignore_collisions
+
+    wp = {"reached_step": np.array([10, 20, 30]), "ignore_collisions": np.array([[1, 1], [0, 1], [1, 0]])}
+    rec = SimpleNamespace(waypoints=wp)
+    assert _ignore_collisions(rec, 11).tolist() == [1, 1]  # step 10 is the last of move 0
+    assert _ignore_collisions(rec, 12).tolist() == [0, 1]
+    assert _ignore_collisions(rec, 31).tolist() == [1, 0]
+    assert _ignore_collisions(rec, 40).tolist() == [1, 0]  # after the last move: its value
