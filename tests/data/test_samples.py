@@ -77,6 +77,22 @@ def test_targets_round_trip_within_half_a_bin(index):
         assert np.allclose(x["proprio"][:, 3], x["start_step"] / read_episode_len(index, k))
 
 
+def test_targets_are_discretized_after_the_transform(index):
+    """A transform (augmentation) that moves the actions moves the targets with them."""
+    size = 50
+    step = (np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])) / size
+
+    def shift_one_voxel_in_x(sample):
+        sample["action"]["pos"] = sample["action"]["pos"] + np.array([step[0], 0, 0], np.float32)
+        return sample
+
+    plain = SampleDataset(index, CAMS, voxel_size=size)
+    moved = SampleDataset(index, CAMS, voxel_size=size, transform=shift_one_voxel_in_x)
+    k = len(plain) // 2
+    a, b = plain[k]["target"]["trans_index"], moved[k]["target"]["trans_index"]
+    assert np.array_equal(b[:, 0] - a[:, 0], [1, 1]) and np.array_equal(b[:, 1:], a[:, 1:])
+
+
 def read_episode_len(index: SampleIndex, k: int) -> int:
     return read_episode(Path(index.samples[k].file), load_images=False).num_control_steps
 

@@ -96,7 +96,8 @@ def _ignore_collisions(rec: EpisodeRecord, step: int) -> np.ndarray:
 
 class SampleDataset(Dataset):
     """One dict per sample (arm axis in ``ARMS`` order, images per camera); numpy arrays, collated by
-    ``collate``. ``transform`` (e.g. SE(3) augmentation) gets and returns that dict."""
+    ``collate``. ``transform`` (e.g. SE(3) augmentation) gets and returns that dict before the
+    next-keyframe actions are discretized into ``target``, so targets follow a transformed action."""
 
     def __init__(
         self,
@@ -177,24 +178,6 @@ class SampleDataset(Dataset):
             "gripper_open": d["gripper_open"][nxt].astype(np.float32),  # [2]
             "ignore_collisions": ignore,  # [2]
         }
-        try:
-            disc = [
-                discretize_arm(
-                    ArmAction(action["pos"][j], action["quat"][j], action["gripper_open"][j], ignore[j]),
-                    self.bounds,
-                    self.voxel_size,
-                    self.rotation_resolution,
-                )
-                for j in range(len(ARMS))
-            ]
-        except ValueError as e:
-            raise EpisodeError(s.file, f"keyframe {nxt}: {e}") from e
-        target = {
-            "trans_index": np.stack([x.trans_index for x in disc]),  # [2, 3] int64
-            "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
-            "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]
-            "ignore_collisions": np.array([x.ignore_collisions for x in disc], np.int64),  # [2]
-        }
         time = np.full((2, 1), t / rec.num_control_steps, np.float32)
         proprio = np.concatenate([d["gripper_open"][t][:, None], d["finger_joints"][t], time], axis=1)
         sample = {
@@ -206,10 +189,38 @@ class SampleDataset(Dataset):
             "obs": self._frame(rec, 0),
             "next_obs": self._frame(rec, 1),
             "action": action,
-            "target": target,
             "proprio": proprio.astype(np.float32),  # [2, 4] gripper open, 2 finger joints, step / T
         }
-        return self.transform(sample) if self.transform is not None else sample
+        if self.transform is not None:  # before discretizing: an augmentation moves the actions too
+            sample = self.transform(sample)
+        sample["target"] = self._target(sample["action"], s.file, nxt)
+        return sample
+
+    def _target(self, action: dict, file: str, step: int) -> dict[str, np.ndarray]:
+        """Per-arm discretized targets of the (possibly transformed) next-keyframe actions."""
+        try:
+            disc = [
+                discretize_arm(
+                    ArmAction(
+                        action["pos"][j],
+                        action["quat"][j],
+                        action["gripper_open"][j],
+                        action["ignore_collisions"][j],
+                    ),
+                    self.bounds,
+                    self.voxel_size,
+                    self.rotation_resolution,
+                )
+                for j in range(len(ARMS))
+            ]
+        except ValueError as e:
+            raise EpisodeError(file, f"keyframe {step}: {e}") from e
+        return {
+            "trans_index": np.stack([x.trans_index for x in disc]),  # [2, 3] int64
+            "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
+            "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]
+            "ignore_collisions": np.array([x.ignore_collisions for x in disc], np.int64),  # [2]
+        }
 
 
 def collate(items: list):
