@@ -173,3 +173,44 @@ def test_ignore_collisions_comes_from_the_move_before_the_keyframe():
     assert _ignore_collisions(rec, 12).tolist() == [0, 1]
     assert _ignore_collisions(rec, 31).tolist() == [1, 0]
     assert _ignore_collisions(rec, 40).tolist() == [1, 0]  # after the last move: its value
+
+
+def test_sample_augmentation_moves_actions_and_cameras_together(index):
+    from mgpp.data.augment import SampleAugmentation
+
+    plain = SampleDataset(index, CAMS)
+    aug = SampleDataset(index, CAMS, transform=SampleAugmentation(seed=1))
+    k = len(plain) // 3
+    a, b = plain[k], aug[k]
+    T = b["augmentation"].astype(np.float64)
+    assert not np.allclose(T, np.eye(4))
+    for key in ("obs", "next_obs"):
+        for cam in CAMS:
+            e0, e1 = a[key][cam]["extrinsics"], b[key][cam]["extrinsics"]
+            assert np.allclose(e1, T @ e0, atol=1e-5)
+            assert np.array_equal(a[key][cam]["rgb"], b[key][cam]["rgb"])
+            # each action is where it was relative to every camera: the scene moved as one body
+            for j in range(len(ARMS)):
+                rel0 = np.linalg.inv(e0) @ np.r_[a["action"]["pos"][j], 1.0]
+                rel1 = np.linalg.inv(e1) @ np.r_[b["action"]["pos"][j], 1.0]
+                assert np.allclose(rel0, rel1, atol=1e-4)
+    # targets are those of the moved actions (discretized after the transform)
+    size = plain.voxel_size
+    half = (np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])) / size / 2
+    for j in range(len(ARMS)):
+        t = b["target"]
+        d = DiscreteArmAction(
+            t["trans_index"][j], t["rot_bins"][j], t["gripper_open"][j], t["ignore_collisions"][j]
+        )
+        assert np.all(np.abs(continuous_arm(d, size=size).pos - b["action"]["pos"][j]) <= half + 1e-6)
+    off = SampleDataset(index, CAMS, transform=SampleAugmentation(enabled=False))[k]
+    assert np.allclose(off["augmentation"], np.eye(4))
+    assert np.array_equal(off["target"]["trans_index"], a["target"]["trans_index"])
+    again = SampleDataset(index, CAMS, transform=SampleAugmentation(seed=1))[k]
+    assert np.array_equal(again["augmentation"], b["augmentation"])  # seeded
+    # through worker processes: batches carry their transforms, and draws differ between samples
+    loader = make_loader(aug, batch_size=4, num_workers=2, num_samples=8)
+    batches = list(loader)
+    transforms = np.concatenate([x["augmentation"].numpy() for x in batches])
+    assert transforms.shape == (8, 4, 4)
+    assert len({t.tobytes() for t in transforms}) > 1

@@ -264,8 +264,59 @@ def augment_within_bounds(
     return res
 
 
+class SampleAugmentation:
+    """`SampleDataset` transform: one SE(3) draw per sample, applied to both arms' next-keyframe actions
+    and to every camera's extrinsics in the current and next-keyframe observations.
+
+    Images, depth and intrinsics stay as they are: a point cloud back-projected with the augmented
+    extrinsics *is* the augmented cloud, and rendering it from the augmented cameras gives the original
+    images. (Proprioception holds no poses: gripper, fingers and time are frame-independent.) Targets
+    are discretized by the Dataset after this runs. Redraws until both actions stay inside `bounds`.
+    Deterministic per (seed, sample, DataLoader worker seed): workers do not repeat each other's draws.
+    """
+
+    def __init__(
+        self, bounds: Bounds = SCENE_BOUNDS, seed: int = 0, enabled: bool = True, max_tries: int = 10
+    ):
+        self.bounds, self.seed, self.enabled, self.max_tries = bounds, int(seed), enabled, max_tries
+        self._calls = 0
+
+    def __call__(self, sample: dict) -> dict:
+        import torch.utils.data  # local: keeps this module numpy-only for callers outside training
+
+        info = torch.utils.data.get_worker_info()
+        worker = 0 if info is None else int(info.seed % 2**32)
+        rng = np.random.default_rng([self.seed, worker, self._calls])
+        self._calls += 1
+        action = sample["action"]
+        poses = {f"action{j}": (action["pos"][j], action["quat"][j]) for j in range(len(action["pos"]))}
+        cameras = {
+            f"{key}/{cam}": frame["extrinsics"]
+            for key in ("obs", "next_obs")
+            for cam, frame in sample[key].items()
+        }
+        res = augment_within_bounds(
+            rng,
+            poses=poses,
+            cameras=cameras,
+            bounds=self.bounds,
+            enabled=self.enabled,
+            max_tries=self.max_tries,
+        )
+        out = {**sample, "action": dict(action), "augmentation": res.transform.astype(np.float32)}
+        out["action"]["pos"] = np.stack([res.poses[f"action{j}"].pos for j in range(len(poses))])
+        out["action"]["quat"] = np.stack([res.poses[f"action{j}"].quat for j in range(len(poses))])
+        for key in ("obs", "next_obs"):
+            out[key] = {
+                cam: {**frame, "extrinsics": res.cameras[f"{key}/{cam}"]}
+                for cam, frame in sample[key].items()
+            }
+        return out
+
+
 __all__ = [
     "Augmented",
+    "SampleAugmentation",
     "Pose",
     "augment",
     "augment_within_bounds",
