@@ -609,10 +609,6 @@ std::vector<int64_t> count_pairs(torch::Tensor means2d, torch::Tensor conics, to
 // EWA projection, fused (same math as mgpp/render/projection.py, which the tests hold it to), with its
 // hand-written backward. One Gaussian per loop iteration, all cameras inside: no shared writes.
 
-struct ProjConsts {
-  double near_plane, eps2d, alpha_min, extent_max, frustum_slack, radius_max;
-};
-
 template <typename T>
 struct Mat3 {
   T m[3][3];
