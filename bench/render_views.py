@@ -28,9 +28,9 @@ from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.gl import select_gl_backend
 from mgpp.sim.types import CAMERAS as ALL_CAMERAS
+from render import SCENE_HI, SCENE_LO  # the same table-top crop as the speed benchmark
 
 CAMERAS = ["front", "overhead", "over_shoulder_left", "over_shoulder_right"]
-LO, HI = np.array([-0.5, -0.7, 0.75]), np.array([0.5, 0.7, 1.5])  # metres: the table top, not the room
 
 
 def depth_grey(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -59,7 +59,7 @@ def main() -> None:
     for name in CAMERAS:
         f = obs.cameras[name]
         world, valid = backproject(f.depth, f.intrinsics, f.extrinsics)
-        valid &= np.all((world >= LO) & (world <= HI), axis=-1)
+        valid &= np.all((world >= SCENE_LO) & (world <= SCENE_HI), axis=-1)
         logits = np.eye(n_ids)[f.seg[valid].astype(int)] * 8.0 - 4.0
         means.append(world[valid])
         colors.append(np.concatenate([f.rgb[valid] / 255.0, logits], -1))
