@@ -1,10 +1,13 @@
 """Training-sample loader speed: samples per second of make_loader at num_workers 0 and 2, on a small
-dataset collected into a temporary folder (one per task).
+dataset collected into a temporary folder (one per task); then the time `build_inputs` takes to turn one
+collated batch into model inputs (six-camera voxel grid at the CPU preset and at 100^3, anchors, cached
+language tokens).
 
 .venv/bin/python bench/samples.py [--resolution 128] [--episodes 2] [--batches 20] [--batch-size 8]
 """
 
 import argparse
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -12,6 +15,9 @@ from pathlib import Path
 from _machine import machine
 from mgpp.data.collect import CollectConfig, collect
 from mgpp.data.samples import SampleDataset, build_samples, make_loader
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE
+from mgpp.models.inputs import InputConfig, build_inputs
+from mgpp.models.language import LanguageEncoder
 from mgpp.sim.types import CAMERAS
 
 
@@ -55,6 +61,20 @@ def main() -> None:
                 f"({count} samples in {dt:.2f} s)"
             )
             del it, loader
+        batch = next(iter(make_loader(ds, batch_size=args.batch_size, num_workers=0)))
+        language = LanguageEncoder()
+        for size in (CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE):
+            cfg = InputConfig(cameras=tuple(args.cameras), voxel_size=size)
+            build_inputs(batch, cfg, language)  # warm-up, fills the language cache
+            times = []
+            for _ in range(5):
+                t = time.perf_counter()
+                build_inputs(batch, cfg, language)
+                times.append(time.perf_counter() - t)
+            print(
+                f"build_inputs, batch {args.batch_size}, {size}^3: {statistics.median(times) * 1e3:.1f} ms "
+                f"per batch (median of 5)"
+            )
 
 
 if __name__ == "__main__":

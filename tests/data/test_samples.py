@@ -191,9 +191,15 @@ def test_sample_augmentation_moves_actions_and_cameras_together(index):
             assert np.array_equal(a[key][cam]["rgb"], b[key][cam]["rgb"])
             # each action is where it was relative to every camera: the scene moved as one body
             for j in range(len(ARMS)):
-                rel0 = np.linalg.inv(e0) @ np.r_[a["action"]["pos"][j], 1.0]
-                rel1 = np.linalg.inv(e1) @ np.r_[b["action"]["pos"][j], 1.0]
-                assert np.allclose(rel0, rel1, atol=1e-4)
+                for field in ("action", "pose"):  # next-keyframe actions and current (proprio) poses
+                    rel0 = np.linalg.inv(e0) @ np.r_[a[field]["pos"][j], 1.0]
+                    rel1 = np.linalg.inv(e1) @ np.r_[b[field]["pos"][j], 1.0]
+                    assert np.allclose(rel0, rel1, atol=1e-4)
+                # orientations turn by the transform's rotation
+                for field in ("action", "pose"):
+                    r0 = Rotation.from_quat(a[field]["quat"][j]).as_matrix()
+                    r1 = Rotation.from_quat(b[field]["quat"][j]).as_matrix()
+                    assert np.allclose(r1, T[:3, :3] @ r0, atol=1e-4)
     # targets are those of the moved actions (discretized after the transform)
     size = plain.voxel_size
     half = (np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])) / size / 2
@@ -214,3 +220,26 @@ def test_sample_augmentation_moves_actions_and_cameras_together(index):
     transforms = np.concatenate([x["augmentation"].numpy() for x in batches])
     assert transforms.shape == (8, 4, 4)
     assert len({t.tobytes() for t in transforms}) > 1
+
+
+def test_draw_keys_seed_augmentation_by_stream_position(index):
+    """(index, draw) keys: the same draw gives the same transform in any process; draws differ."""
+    from mgpp.data.augment import SampleAugmentation
+
+    ds = SampleDataset(index, CAMS, transform=SampleAugmentation(seed=2))
+    k = len(ds) // 2
+    a, b = ds[(k, 7)], ds[(k, 7)]  # the second call would differ under the call-count scheme
+    assert a["draw"] == 7
+    assert np.array_equal(a["augmentation"], b["augmentation"])
+    assert not np.array_equal(a["augmentation"], ds[(k, 8)]["augmentation"])
+    fresh = SampleDataset(index, CAMS, transform=SampleAugmentation(seed=2))
+    assert np.array_equal(fresh[(k, 7)]["augmentation"], a["augmentation"])
+    assert np.array_equal(ds[k]["obs"]["front"]["rgb"], a["obs"]["front"]["rgb"])  # same sample
+
+
+def test_current_pose_is_the_start_frame_pose(datasets, index):
+    s = index.samples[len(index) // 2]
+    rec = read_episode(Path(s.file), load_images=False)
+    item = SampleDataset(index, CAMS)[len(index) // 2]
+    assert np.array_equal(item["pose"]["pos"], rec.dense["eef_pos"][s.start_step])
+    assert np.array_equal(item["pose"]["quat"], rec.dense["eef_quat"][s.start_step])

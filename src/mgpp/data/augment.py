@@ -265,14 +265,16 @@ def augment_within_bounds(
 
 
 class SampleAugmentation:
-    """`SampleDataset` transform: one SE(3) draw per sample, applied to both arms' next-keyframe actions
-    and to every camera's extrinsics in the current and next-keyframe observations.
+    """`SampleDataset` transform: one SE(3) draw per sample, applied to both arms' next-keyframe actions,
+    both arms' current poses (the proprioceptive poses) and every camera's extrinsics in the current and
+    next-keyframe observations.
 
     Images, depth and intrinsics stay as they are: a point cloud back-projected with the augmented
     extrinsics *is* the augmented cloud, and rendering it from the augmented cameras gives the original
-    images. (Proprioception holds no poses: gripper, fingers and time are frame-independent.) Targets
-    are discretized by the Dataset after this runs. Redraws until both actions stay inside `bounds`.
-    Deterministic per (seed, sample, DataLoader worker seed): workers do not repeat each other's draws.
+    images. (The rest of proprioception, gripper, fingers and time, is frame-independent.) Targets are
+    discretized by the Dataset after this runs. Redraws until both actions stay inside `bounds`.
+    Deterministic per (seed, draw) when the sample carries a ``draw`` key (a step-indexed sampler: the
+    same for any number of workers, and after a resume); else per (seed, worker seed, call count).
     """
 
     def __init__(
@@ -284,12 +286,19 @@ class SampleAugmentation:
     def __call__(self, sample: dict) -> dict:
         import torch.utils.data  # local: keeps this module numpy-only for callers outside training
 
-        info = torch.utils.data.get_worker_info()
-        worker = 0 if info is None else int(info.seed % 2**32)
-        rng = np.random.default_rng([self.seed, worker, self._calls])
+        if "draw" in sample:  # from a step-indexed sampler: a pure function of the stream position
+            rng = np.random.default_rng([self.seed, 1, int(sample["draw"])])
+        else:
+            info = torch.utils.data.get_worker_info()
+            worker = 0 if info is None else int(info.seed % 2**32)
+            rng = np.random.default_rng([self.seed, 0, worker, self._calls])
         self._calls += 1
         action = sample["action"]
-        poses = {f"action{j}": (action["pos"][j], action["quat"][j]) for j in range(len(action["pos"]))}
+        n_arms = len(action["pos"])
+        poses = {f"action{j}": (action["pos"][j], action["quat"][j]) for j in range(n_arms)}
+        current = sample.get("pose")
+        if current is not None:
+            poses.update({f"pose{j}": (current["pos"][j], current["quat"][j]) for j in range(n_arms)})
         cameras = {
             f"{key}/{cam}": frame["extrinsics"]
             for key in ("obs", "next_obs")
@@ -302,10 +311,16 @@ class SampleAugmentation:
             bounds=self.bounds,
             enabled=self.enabled,
             max_tries=self.max_tries,
+            check=[f"action{j}" for j in range(n_arms)],  # targets must stay in the grid; poses may not
         )
         out = {**sample, "action": dict(action), "augmentation": res.transform.astype(np.float32)}
-        out["action"]["pos"] = np.stack([res.poses[f"action{j}"].pos for j in range(len(poses))])
-        out["action"]["quat"] = np.stack([res.poses[f"action{j}"].quat for j in range(len(poses))])
+        out["action"]["pos"] = np.stack([res.poses[f"action{j}"].pos for j in range(n_arms)])
+        out["action"]["quat"] = np.stack([res.poses[f"action{j}"].quat for j in range(n_arms)])
+        if current is not None:
+            out["pose"] = {
+                "pos": np.stack([res.poses[f"pose{j}"].pos for j in range(n_arms)]),
+                "quat": np.stack([res.poses[f"pose{j}"].quat for j in range(n_arms)]),
+            }
         for key in ("obs", "next_obs"):
             out[key] = {
                 cam: {**frame, "extrinsics": res.cameras[f"{key}/{cam}"]}

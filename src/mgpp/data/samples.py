@@ -167,7 +167,10 @@ class SampleDataset(Dataset):
         }
         return replace(meta, frames=frames, frame_index=meta.frame_index[pos])
 
-    def __getitem__(self, k: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """``key``: a sample index, or (index, draw) from a step-indexed sampler; ``draw`` is stored in the
+        sample so a transform can seed its randomness from the stream position, not from the worker."""
+        k, draw = (key, None) if isinstance(key, (int, np.integer)) else (int(key[0]), int(key[1]))
         s = self.index.samples[k]
         rec = self._read(s)
         d, t, nxt = rec.dense, s.start_step, s.next_step
@@ -190,7 +193,13 @@ class SampleDataset(Dataset):
             "next_obs": self._frame(rec, 1),
             "action": action,
             "proprio": proprio.astype(np.float32),  # [2, 4] gripper open, 2 finger joints, step / T
+            "pose": {  # current end-effector poses: the proprioceptive poses (augmented with the scene)
+                "pos": d["eef_pos"][t].astype(np.float32),  # [2, 3]
+                "quat": d["eef_quat"][t].astype(np.float32),  # [2, 4] xyzw
+            },
         }
+        if draw is not None:
+            sample["draw"] = draw
         if self.transform is not None:  # before discretizing: an augmentation moves the actions too
             sample = self.transform(sample)
         sample["target"] = self._target(sample["action"], s.file, nxt)
