@@ -73,8 +73,12 @@ def test_targets_round_trip_within_half_a_bin(index):
             assert np.all(np.abs(diff) <= 2.5 + 1e-4), (k, j, diff)
             assert back.gripper_open == round(float(a["gripper_open"][j]))
             assert back.ignore_collisions == round(float(a["ignore_collisions"][j]))
-        # proprio: gripper open, fingers and time of the start frame
-        assert np.allclose(x["proprio"][:, 3], x["start_step"] / read_episode_len(index, k))
+        # proprio time: PerAct2's (1 - k/25) * 2 - 1 with k = keyframes reached by the start frame
+        kf = read_episode(Path(index.samples[k].file), load_images=False).keyframes
+        taken = int((np.asarray(kf) <= x["start_step"]).sum())
+        assert np.allclose(x["proprio"][:, 3], (1 - taken / 25) * 2 - 1)
+        if x["start_step"] == 0:
+            assert np.allclose(x["proprio"][:, 3], 1.0)
 
 
 def test_targets_are_discretized_after_the_transform(index):
@@ -91,10 +95,6 @@ def test_targets_are_discretized_after_the_transform(index):
     k = len(plain) // 2
     a, b = plain[k]["target"]["trans_index"], moved[k]["target"]["trans_index"]
     assert np.array_equal(b[:, 0] - a[:, 0], [1, 1]) and np.array_equal(b[:, 1:], a[:, 1:])
-
-
-def read_episode_len(index: SampleIndex, k: int) -> int:
-    return read_episode(Path(index.samples[k].file), load_images=False).num_control_steps
 
 
 def test_sample_frames_match_the_episode_file(index):

@@ -25,6 +25,12 @@ from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds
 from mgpp.sim.types import ARMS, ArmAction
 
 MAX_OPEN_FILES = 64  # per worker; episodes beyond that are reopened (LRU)
+TIME_HORIZON = 25  # keyframe steps per episode in PerAct2's time feature (its evaluation step budget)
+
+
+def keyframe_time(actions_taken: int, horizon: int = TIME_HORIZON) -> float:
+    """PerAct2's proprioceptive time: (1 - k / horizon) * 2 - 1 after k keyframe actions (1 at the start)."""
+    return (1.0 - actions_taken / horizon) * 2.0 - 1.0
 
 
 @dataclass(frozen=True)
@@ -181,7 +187,8 @@ class SampleDataset(Dataset):
             "gripper_open": d["gripper_open"][nxt].astype(np.float32),  # [2]
             "ignore_collisions": ignore,  # [2]
         }
-        time = np.full((2, 1), t / rec.num_control_steps, np.float32)
+        # actions already taken = keyframes reached by the start frame: what an evaluation rollout knows
+        time = np.full((2, 1), keyframe_time(int((np.asarray(rec.keyframes) <= t).sum())), np.float32)
         proprio = np.concatenate([d["gripper_open"][t][:, None], d["finger_joints"][t], time], axis=1)
         sample = {
             "task": rec.task,
@@ -192,7 +199,7 @@ class SampleDataset(Dataset):
             "obs": self._frame(rec, 0),
             "next_obs": self._frame(rec, 1),
             "action": action,
-            "proprio": proprio.astype(np.float32),  # [2, 4] gripper open, 2 finger joints, step / T
+            "proprio": proprio.astype(np.float32),  # [2, 4] gripper open, 2 finger joints, keyframe_time
             "pose": {  # current end-effector poses: the proprioceptive poses (augmented with the scene)
                 "pos": d["eef_pos"][t].astype(np.float32),  # [2, 3]
                 "quat": d["eef_quat"][t].astype(np.float32),  # [2, 4] xyzw
