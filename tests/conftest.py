@@ -1,3 +1,45 @@
 from mgpp.sim.gl import select_gl_backend
 
 select_gl_backend()  # EGL, else OSMesa, before any test module imports mujoco
+
+import pytest  # noqa: E402
+
+
+def _tiny_config(method: str = "mgpp", seed: int = 0):
+    """The smallest agent that exercises every branch: 20^3 voxels, 64 patch tokens, 512 Gaussians."""
+    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.models.encoder import EncoderConfig
+    from mgpp.models.gaussians import GaussianConfig
+    from mgpp.models.policy import PolicyConfig
+    from mgpp.models.world_model import DeformationConfig
+
+    cfg = make_config(method, "cpu", seed=seed)
+    cfg.inputs.voxel_size = 20
+    cfg.encoder = EncoderConfig(stage_channels=(4, 8, 16, 16), out_channels=16)
+    cfg.policy = PolicyConfig(
+        num_latents=32, latent_dim=64, arm_self_attn_layers=1, joint_self_attn_layers=1, latent_heads=2,
+        latent_dim_head=16, cross_dim_head=16, im_channels=16, final_dim=16, final_kernel=1, mlp_dim=64,
+    )  # fmt: skip
+    cfg.gaussians = GaussianConfig(hidden=64, blocks=2, num_points=512, init_opacity=0.2, init_scale=0.02)
+    cfg.deformation = DeformationConfig(leader_hidden=32, follower_hidden=64, single_hidden=64, blocks=2)
+    cfg.loss.pred_warmup_steps, cfg.loss.task_warmup_steps = 2, 4
+    return cfg
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    """Factory: tiny_config(method="mgpp", seed=0) -> AgentConfig."""
+    return _tiny_config
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """Two real demos of bimanual_lift_tray, all six cameras at 32x32 (one dataset folder)."""
+    from mgpp.data.collect import CollectConfig, collect
+    from mgpp.sim.types import CAMERAS
+
+    out = tmp_path_factory.mktemp("tiny") / "bimanual_lift_tray"
+    collect(
+        CollectConfig("bimanual_lift_tray", 2, out, resolution=32, cameras=tuple(CAMERAS), progress=False)
+    )
+    return out

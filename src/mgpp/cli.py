@@ -81,6 +81,56 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
+
+    tc = TrainConfig(
+        data=list(args.data),
+        out=args.out,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        num_workers=args.workers,
+        augment=not args.no_augment,
+        seed=args.seed,
+        log_every=args.log_every,
+        image_every=args.image_every,
+        save_every=args.save_every,
+        device=args.device,
+        progress=not args.no_progress,
+    )
+    if args.config:
+        import json
+
+        from mgpp.models.configuration_mgpp import AgentConfig
+
+        try:
+            raw = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--config {args.config}: cannot read JSON ({e})") from None
+        cfg = AgentConfig.from_dict(raw.get("agent", raw))  # a run's config.json or a bare agent config
+    else:
+        cfg = make_config(args.method, args.preset, seed=args.seed)
+    try:
+        summary = Trainer(cfg, tc, resume=args.resume).fit()
+    except KeyboardInterrupt:
+        print("\ninterrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
+        return 130
+    except TrainingError as e:
+        print(f"mgpp train: stopped: {e}", file=sys.stderr)
+        return 1
+    m = summary["metrics"]
+    shown = ", ".join(f"{k} {m[k]:.4g}" for k in ("loss", "loss_bc", "trans_acc", "loss_recon") if k in m)
+    if summary["checkpoint"] is not None:  # rank 0 (other ranks return without writing)
+        print(f"trained {summary['steps']} steps in {summary['seconds']:.0f} s ({shown})")
+        print(f"checkpoint: {summary['checkpoint']}")
+        print(
+            f"logs: {Path(args.out) / 'metrics.jsonl'}, tensorboard --logdir {Path(args.out) / 'tensorboard'}"
+        )
+    return 0
+
+
 def _cmd_quickstart(args: argparse.Namespace) -> int:
     """The main job at this stage: collect a few demos and summarise them."""
     out = Path(args.out)
@@ -103,6 +153,11 @@ def _cameras() -> tuple[str, ...]:
     from mgpp.sim.types import CAMERAS
 
     return CAMERAS
+
+
+def _methods() -> tuple[str, ...]:
+    # the names only, without importing torch for `mgpp --help`
+    return ("peract2", "gs", "manigaussian", "task_gs", "mgpp")
 
 
 def _task_arg(name: str) -> str:
@@ -144,6 +199,56 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--keep-failed", action="store_true", help="also store failed attempts under failed/")
     s.add_argument("--no-fast-render", action="store_true", help="render full-detail meshes (slower)")
     s.set_defaults(func=_cmd_collect)
+
+    s = sub.add_parser(
+        "train",
+        help="train an agent (any ablation method) on collected demos",
+        description=textwrap.dedent(
+            """\
+            Train the agent on one or more dataset folders (multi-task: tasks are drawn uniformly).
+            Writes RUN/checkpoints/<step>/{config.json, model.safetensors, training_state/} (RUN/checkpoints/last
+            -> newest), RUN/metrics.jsonl and RUN/tensorboard. Interrupt any time; --resume continues exactly
+            (same data, draws, optimizer state). Several processes: torchrun --nproc_per_node N -m mgpp.cli train
+            ... (gloo on CPU, nccl on GPU; gradients averaged; only rank 0 writes).
+
+            methods:
+              peract2       PerAct2: policy on the voxel features, L_BC only
+              gs            + Gaussian regressor, L_Recon
+              manigaussian  + one deformation field on both arms' actions, L_Pred
+              task_gs       + instance logits and L_Task, single deformation field
+              mgpp          full: task-oriented Gaussians + hierarchical leader/follower world model
+            presets: cpu (50^3 voxels, small networks: learns on a laptop), paper (upstream sizes, GPU)"""
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument(
+        "--data", nargs="+", required=True, metavar="DIR", help="dataset folders from `mgpp collect`"
+    )
+    s.add_argument("--out", required=True, metavar="RUN", help="run folder (created; reused by --resume)")
+    s.add_argument("--method", default="mgpp", choices=_methods(), help="ablation method (default mgpp)")
+    s.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="network sizes (default cpu)")
+    s.add_argument(
+        "--config",
+        metavar="JSON",
+        help="agent config file (a run's config.json works); replaces --method/--preset",
+    )
+    s.add_argument("--steps", type=int, default=1000, help="total optimizer steps (default 1000)")
+    s.add_argument("--batch-size", type=int, default=1, help="samples per process and step (default 1)")
+    s.add_argument("--lr", type=float, default=5e-4, help="LAMB learning rate (default 5e-4, upstream)")
+    s.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default 2)")
+    s.add_argument(
+        "--seed", type=int, default=0, help="seed of data order, augmentation and init (default 0)"
+    )
+    s.add_argument("--no-augment", action="store_true", help="switch SE(3) augmentation off")
+    s.add_argument("--log-every", type=int, default=10, help="steps between metric lines (default 10)")
+    s.add_argument(
+        "--image-every", type=int, default=200, help="steps between TensorBoard image grids (0: off)"
+    )
+    s.add_argument("--save-every", type=int, default=500, help="steps between checkpoints (default 500)")
+    s.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
+    s.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_train)
 
     s = sub.add_parser("dataset", help="inspect or validate a dataset folder")
     s.add_argument(

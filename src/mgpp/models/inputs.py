@@ -13,13 +13,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from mgpp.data.samples import keyframe_time
 from mgpp.geometry.pointcloud import backproject_batch
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, in_bounds, voxelize
 from mgpp.models.language import LanguageEncoder
-from mgpp.sim.types import CAMERAS
+from mgpp.sim.types import ARMS, CAMERAS, Observation
 
 log = logging.getLogger(__name__)
 
@@ -101,3 +103,42 @@ def build_inputs(
             pooled.to(device),
         )
     return out
+
+
+def observation_batch(
+    obs: Observation,
+    instruction: str,
+    actions_taken: int,  # keyframe actions executed so far in this episode (PerAct2's time feature)
+    cameras: tuple[str, ...] | list[str],
+) -> dict[str, Any]:
+    """A live simulator observation as a collated batch of one, in `SampleDataset`'s layout (for
+    `build_inputs` and the agent's `select_action`)."""
+    missing = [c for c in cameras if c not in obs.cameras]
+    if missing:
+        raise KeyError(f"inputs: observation has no camera(s) {missing}; has {sorted(obs.cameras)}")
+    frames = {
+        c: {
+            "rgb": torch.from_numpy(np.ascontiguousarray(obs.cameras[c].rgb))[None],
+            "depth": torch.from_numpy(np.asarray(obs.cameras[c].depth, np.float32))[None],
+            "intrinsics": torch.from_numpy(np.asarray(obs.cameras[c].intrinsics, np.float32))[None],
+            "extrinsics": torch.from_numpy(np.asarray(obs.cameras[c].extrinsics, np.float32))[None],
+        }
+        for c in cameras
+    }
+    time = keyframe_time(actions_taken)
+    proprio = np.stack(
+        [
+            np.r_[obs.arms[a].gripper_open, np.asarray(obs.arms[a].finger_joints, np.float32), time]
+            for a in ARMS
+        ]
+    ).astype(np.float32)
+    pose = {
+        "pos": np.stack([obs.arms[a].eef_pos for a in ARMS]).astype(np.float32),
+        "quat": np.stack([obs.arms[a].eef_quat for a in ARMS]).astype(np.float32),
+    }
+    return {
+        "instruction": [instruction],
+        "obs": frames,
+        "proprio": torch.from_numpy(proprio)[None],  # [1, 2, 4]
+        "pose": {k: torch.from_numpy(v)[None] for k, v in pose.items()},
+    }

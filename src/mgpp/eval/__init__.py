@@ -1,0 +1,1 @@
+"""Evaluation and visual reports: pictures of what the agent sees and predicts."""

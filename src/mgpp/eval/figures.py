@@ -1,0 +1,93 @@
+"""Picture grids of the Gaussian branch: per camera, truth | render | instance map | predicted futures | truth.
+
+Used for TensorBoard image logging during training and for `mgpp render` reports. Every panel is rendered
+from the dataset's real camera pose of that camera (current frame for the current scene, next keyframe
+for the predictions), so a camera not used for supervision is a novel view.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from mgpp.data.preview import INSTANCE_PALETTE
+from mgpp.models.modeling_mgpp import MGPPAgent
+
+COLUMNS = ("truth", "render", "instances", "leader", "follower", "next truth")
+
+
+def _labels_rgb(labels: np.ndarray) -> np.ndarray:  # [H, W] int -> [H, W, 3] uint8
+    return INSTANCE_PALETTE[labels % len(INSTANCE_PALETTE)]
+
+
+def _to_u8(img: torch.Tensor) -> np.ndarray:  # [H, W, 3] float in [0, 1]
+    return (img.detach().clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
+
+
+@torch.no_grad()
+def scene_grid(
+    agent: MGPPAgent,
+    inputs: dict,  # build_inputs output (batch with next_obs and action for the prediction columns)
+    cameras: Sequence[str] | None = None,  # rows; None = every camera in the batch
+    sample: int = 0,  # which batch row
+) -> np.ndarray | None:  # [rows * H, cols * W, 3] uint8, or None for a method without Gaussians
+    """One row per camera: truth | current render | rendered instance map | leader | follower | next truth.
+
+    Columns a method does not have (no instance logits, no leader) are left black.
+    """
+    if agent.regressor is None:
+        return None
+    one = _select(inputs, sample)
+    out = agent.scene(one)
+    cams = list(cameras or one["obs"].keys())
+    rows = []
+    for cam in cams:
+        cur = _camera(one["obs"][cam])
+        r = agent._render(out["gaussians"], cur)
+        h, w = cur["rgb"].shape[2:4]
+        black = np.zeros((h, w, 3), np.uint8)
+        panels = {"truth": _to_u8(cur["rgb"][0, 0]), "render": _to_u8(r["rgb"][0, 0])}
+        panels["instances"] = (
+            _labels_rgb(r["logits"][0, 0].argmax(-1).cpu().numpy()) if "logits" in r else black
+        )
+        if "next" in out and "next_obs" in one:
+            nxt = _camera(one["next_obs"][cam])
+            panels["follower"] = _to_u8(agent._render(out["next"], nxt)["rgb"][0, 0])
+            if out.get("leader") is not None:
+                panels["leader"] = _to_u8(agent._render(out["leader"], nxt)["rgb"][0, 0])
+            panels["next truth"] = _to_u8(nxt["rgb"][0, 0])
+        rows.append(np.concatenate([panels.get(c, black) for c in COLUMNS], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def _select(inputs: dict, b: int) -> dict:
+    """Batch row ``b`` of a (nested) batch, keeping a batch dimension of one."""
+    if isinstance(inputs, dict):
+        return {k: _select(v, b) for k, v in inputs.items()}
+    if isinstance(inputs, torch.Tensor):
+        return inputs[b : b + 1]
+    if isinstance(inputs, list):
+        return inputs[b : b + 1]
+    return inputs
+
+
+def _camera(frame: dict) -> dict[str, torch.Tensor]:
+    """One camera of a batch-of-one frame in the agent's view layout (V = 1), at full resolution."""
+    from mgpp.models.modeling_mgpp import invert_rigid
+
+    c2w = frame["extrinsics"].float()[:, None]
+    return {
+        "rgb": frame["rgb"].float()[:, None] / 255.0,
+        "labels": frame["labels"].long()[:, None] if "labels" in frame else None,
+        "viewmats": invert_rigid(c2w),
+        "Ks": frame["intrinsics"].float()[:, None],
+        "c2w": c2w,
+    }
+
+
+def write_png(grid: np.ndarray, path) -> None:  # noqa: ANN001
+    import imageio.v3 as iio
+
+    iio.imwrite(path, grid)

@@ -1,0 +1,161 @@
+"""Agent configuration: the method flag (ablation rows), the two size presets, loss weights.
+
+Every ablation of the paper is one `method` away (`METHOD_SPECS`); every network size is one `preset`
+away (`make_config`). The config round-trips through JSON (`to_dict` / `from_dict`), which is what a
+checkpoint's config.json holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from mgpp.data.labels import DEFAULT_CLASSES
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE
+from mgpp.models.encoder import EncoderConfig
+from mgpp.models.gaussians import GaussianConfig
+from mgpp.models.inputs import InputConfig
+from mgpp.models.language import LanguageConfig
+from mgpp.models.policy import PolicyConfig
+from mgpp.models.world_model import DeformationConfig
+from mgpp.sim.types import CAMERAS
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    gaussians: bool  # Gaussian regressor on the shared feature volume, L_Recon
+    instance_logits: bool  # task-oriented Gaussians: per-Gaussian class logits, L_Task
+    world_model: str  # "none" | "single" (one field, both arms' actions) | "hierarchical" (leader/follower)
+    summary: str  # one line for --help and reports
+
+
+# The encoder is the same for every method (PerAct2 included), so a row differs from the next only by
+# the branch it adds: the comparison measures the world model, not a different backbone.
+METHOD_SPECS: dict[str, MethodSpec] = {
+    "peract2": MethodSpec(False, False, "none", "PerAct2: policy on the voxel features, L_BC only"),
+    "gs": MethodSpec(True, False, "none", "+ Gaussian regressor, L_Recon"),
+    "manigaussian": MethodSpec(
+        True, False, "single", "+ one deformation field on both arms' actions, L_Pred"
+    ),
+    "task_gs": MethodSpec(True, True, "single", "+ instance logits and L_Task, single deformation field"),
+    "mgpp": MethodSpec(True, True, "hierarchical", "full: task-oriented Gaussians + leader/follower model"),
+}
+METHODS = tuple(METHOD_SPECS)
+PRESETS = ("cpu", "paper")
+
+
+@dataclass
+class RenderConfig:
+    cameras: tuple[str, ...] = tuple(CAMERAS)  # supervision cameras, drawn from per step (any stored one)
+    views_per_step: int = 1  # cameras rendered per sample and step (paper: one randomly selected view)
+    resolution: int | None = None  # render size; None = the dataset's, smaller = area-downsampled images
+    background: float = 0.0  # RGB behind all Gaussians (the sim's far background is dark)
+    backend: str = "auto"  # mgpp.render backend: gsplat on CUDA, the C++ kernel on CPU
+
+
+@dataclass
+class LossConfig:
+    # L = L_BC + recon * L_Recon + task * L_Task + pred * L_Pred. Defaults are upstream's (AY scripts):
+    # L_BC + 0.01 * (L_rgb + 0.1 * (0.99 * (0.6 L_leader + 0.4 L_follower) + 0.01 L_mask)).
+    recon: float = 0.01  # lambda_Recon: current-scene photometric MSE
+    task: float = 1e-5  # lambda_Task: instance-map cross-entropy (0.01 * 0.1 * 0.01 upstream)
+    pred: float = 9.9e-4  # lambda_Pred: future-scene prediction (0.01 * 0.1 * 0.99 upstream)
+    leader_share: float = 0.6  # L_Pred = leader_share * L_leader + follower_share * L_follower
+    follower_share: float = 0.4  # (a single world model uses its one prediction at weight 1)
+    pred_labels: float = 1.0  # weight of the predicted next instance map's CE inside L_follower
+    pred_warmup_steps: int = 2000  # L_Pred is off before this step (upstream dynamics warm-up)
+    task_warmup_steps: int = 5000  # L_Task is off before this step (upstream: 3000 after the dynamics)
+
+
+@dataclass
+class AgentConfig:
+    method: str = "mgpp"  # one of METHODS: which branches and losses are on
+    preset: str = "cpu"  # the size preset this config was made from (informational)
+    seed: int = 0  # seeds supervision-view and anchor draws (with the step), and the init
+    lang_dim: int = 384  # token width of the text encoder (all-MiniLM-L6-v2: 384; CLIP text: 512)
+    classes: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_CLASSES))  # instance label set
+    inputs: InputConfig = field(default_factory=InputConfig)
+    language: LanguageConfig = field(default_factory=LanguageConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    gaussians: GaussianConfig = field(default_factory=GaussianConfig)
+    deformation: DeformationConfig = field(default_factory=DeformationConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHOD_SPECS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.render.views_per_step < 1:
+            raise ValueError(f"render.views_per_step must be >= 1, got {self.render.views_per_step}")
+
+    @property
+    def spec(self) -> MethodSpec:
+        return METHOD_SPECS[self.method]
+
+    @property
+    def num_classes(self) -> int:
+        return max(self.classes.values()) + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AgentConfig:
+        return _from_dict(cls, d)
+
+
+def _from_dict(cls: type, d: dict[str, Any]) -> Any:
+    """Nested dataclass from a JSON dict; tuples come back as tuples; unknown keys are an error."""
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    kwargs = {}
+    defaults = cls()
+    for name, value in d.items():
+        current = getattr(defaults, name)
+        if dataclasses.is_dataclass(current):
+            kwargs[name] = _from_dict(type(current), value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> AgentConfig:
+    """The config of `method` at `preset` size.
+
+    paper: upstream's sizes (100^3 voxels, 2048 x 512 latents, 6 + 1 attention blocks, 16,384 Gaussians of
+    width 512, leader 256 / follower 512); builds and runs on CPU, slowly (GPU training sizes).
+    cpu: small enough to learn on a 2-core laptop in minutes: 50^3 voxels (1.8-2.7 cm), 1,000 patch tokens,
+    256 x 128 latents, 4,096 Gaussians, narrow ResNet-FCs, 1x1 translation head (the 3x3x3 head at 64
+    channels costs ~27 GMAC at 50^3, more than all the rest), warm-ups at 1/10 of upstream's steps.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    cfg = AgentConfig(method=method, preset=preset, seed=seed)
+    if preset == "paper":
+        cfg.inputs.voxel_size = PAPER_VOXEL_SIZE
+        return cfg
+    cfg.inputs.voxel_size = CPU_VOXEL_SIZE
+    cfg.encoder = EncoderConfig(stage_channels=(8, 16, 32, 64), out_channels=32)
+    cfg.policy = PolicyConfig(
+        num_latents=256,
+        latent_dim=128,
+        arm_self_attn_layers=2,
+        joint_self_attn_layers=1,
+        latent_heads=4,
+        latent_dim_head=32,
+        cross_dim_head=32,
+        im_channels=32,
+        final_dim=32,
+        final_kernel=1,
+        mlp_dim=128,
+    )
+    cfg.gaussians = GaussianConfig(hidden=128, blocks=3, num_points=4096)
+    cfg.deformation = DeformationConfig(leader_hidden=64, follower_hidden=128, single_hidden=128, blocks=3)
+    cfg.loss = LossConfig(pred_warmup_steps=200, task_warmup_steps=500)
+    return cfg

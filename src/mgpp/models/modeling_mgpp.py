@@ -1,0 +1,240 @@
+"""The agent: shared 3D encoder -> (PerceiverIO bimanual policy, Gaussian regressor -> world model -> renders).
+
+LeRobot-style interface: `forward(batch, step) -> (loss, info)`, `select_action(batch) -> actions`,
+`reset()`. `batch` is what `mgpp.models.inputs.build_inputs` returns. What is on depends on the method
+flag (`AgentConfig.method`, see `METHOD_SPECS`):
+
+    voxels -> encoder f -> v ----------------------------------> policy -> L_BC
+                           v -> regressor g -> theta_t -> render -> L_Recon (+ L_Task with logits)
+                                                theta_t -> leader(a_s) -> follower(a_s, a_a) -> render -> L_Pred
+
+The Gaussian branch reads the same v the policy reads, so the rendering losses shape the policy's
+representation (upstream's only reached a 1x1 conv). World-model actions are the next keyframe's
+(augmented, like every camera), split by the task's roles: leader = stabilizing arm.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mgpp.geometry.discretize import euler_bins_to_quat
+from mgpp.geometry.voxel import voxel_to_world
+from mgpp.models.configuration_mgpp import AgentConfig
+from mgpp.models.encoder import VoxelEncoder3D
+from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchors
+from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
+from mgpp.models.policy import BimanualPerceiver, PolicyOutput, policy_losses, translation_argmax
+from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
+from mgpp.seeding import step_seed
+from mgpp.sim.types import ARMS, ArmAction, BimanualAction
+
+EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
+
+
+def invert_rigid(extrinsics: Tensor) -> Tensor:  # [..., 4, 4] camera-to-world -> world-to-camera
+    r, t = extrinsics[..., :3, :3], extrinsics[..., :3, 3:]
+    out = torch.zeros_like(extrinsics)
+    out[..., :3, :3] = r.transpose(-1, -2)
+    out[..., :3, 3:] = -r.transpose(-1, -2) @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+class MGPPAgent(nn.Module):
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.rank = 0  # data-parallel rank (set by the trainer): one draw stream per rank
+        spec = cfg.spec
+        torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
+        feat = cfg.encoder.out_channels
+        self.encoder = VoxelEncoder3D(cfg.encoder)
+        self.policy = BimanualPerceiver(cfg.policy, feat, cfg.inputs.voxel_size, cfg.lang_dim)
+        self.regressor = (
+            GaussianRegressor(cfg.gaussians, feat, cfg.num_classes if spec.instance_logits else 0)
+            if spec.gaussians
+            else None
+        )
+        bounds = cfg.inputs.bounds
+        self.world_model: nn.Module | None = {
+            "none": lambda: None,
+            "single": lambda: SingleWorldModel(feat, cfg.deformation, bounds),
+            "hierarchical": lambda: HierarchicalWorldModel(feat, cfg.deformation, bounds),
+        }[spec.world_model]()
+
+    def reset(self) -> None:
+        """Nothing is carried between steps (the policy is Markovian); kept for the policy interface."""
+
+    # ---------------------------------------------------------------- helpers
+    def _generator(self, step: int | None) -> torch.Generator:
+        """Draws (anchors, supervision views) are a pure function of (seed, step, rank): resume is exact
+        and data-parallel ranks do not all pick the same camera."""
+        s = EVAL_SEED_OFFSET if step is None else int(step)
+        return torch.Generator().manual_seed(step_seed(self.cfg.seed, s) ^ self.rank)
+
+    def _views(self, batch: dict, generator: torch.Generator) -> Tensor:  # [B, V] camera indices
+        cams = self.cfg.render.cameras
+        missing = [c for c in cams if c not in batch["obs"]]
+        if missing:
+            raise KeyError(
+                f"agent: supervision camera(s) {missing} not in the batch (has {sorted(batch['obs'])})"
+            )
+        b, v = len(batch["instruction"]), min(self.cfg.render.views_per_step, len(cams))
+        return torch.stack([torch.randperm(len(cams), generator=generator)[:v] for _ in range(b)])
+
+    def _targets(self, frames: dict, views: Tensor) -> dict[str, Tensor]:
+        """Images, labels and cameras of the chosen views: rgb [B,V,H,W,3], labels [B,V,H,W], viewmats
+        [B,V,4,4], Ks [B,V,3,3], c2w [B,V,4,4]; downsampled to render.resolution if it is smaller."""
+        cams = self.cfg.render.cameras
+        rows = torch.arange(views.shape[0])[:, None]
+
+        def pick(key: str) -> Tensor:
+            return torch.stack([frames[c][key] for c in cams], 1)[rows, views.to(frames[cams[0]][key].device)]
+
+        rgb = pick("rgb").float() / 255.0
+        labels, K, c2w = pick("labels").long(), pick("intrinsics").float(), pick("extrinsics").float()
+        h = rgb.shape[2]
+        res = self.cfg.render.resolution
+        if res is not None and res < h:
+            if h % res:
+                raise ValueError(f"agent: render.resolution {res} must divide the image size {h}")
+            f = h // res
+            b, v = rgb.shape[:2]
+            rgb = (
+                F.avg_pool2d(rgb.flatten(0, 1).permute(0, 3, 1, 2), f)
+                .permute(0, 2, 3, 1)
+                .view(b, v, res, res, 3)
+            )
+            labels = labels[:, :, f // 2 :: f, f // 2 :: f]  # nearest: labels do not average
+            K = K.clone()
+            K[..., :2, :] /= f  # pixel-corner origin: scaling keeps centres at (u + 0.5) / f
+        return {"rgb": rgb, "labels": labels, "viewmats": invert_rigid(c2w), "Ks": K, "c2w": c2w}
+
+    def _render(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
+        h, w = t["rgb"].shape[2:4]
+        r = self.cfg.render
+        return render_gaussians(g, t["viewmats"], t["Ks"], w, h, background=r.background, backend=r.backend)
+
+    def encode(self, batch: dict) -> Tensor:  # [B, C, S, S, S]
+        return self.encoder(batch["voxels"])
+
+    def act(self, v: Tensor, batch: dict) -> PolicyOutput:
+        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"])
+
+    def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator) -> Gaussians:
+        anchors = select_anchors(
+            batch["anchor_points"], batch["anchor_valid"], self.cfg.gaussians.num_points, generator
+        )
+        return self.regressor(v, anchors, self.cfg.inputs.bounds)
+
+    def predict_next(self, g: Gaussians, batch: dict) -> tuple[Gaussians | None, Gaussians]:
+        """(leader or None, predicted next-keyframe Gaussians) under the batch's next-keyframe actions."""
+        stab = torch.tensor([ARMS.index(a) for a in batch["stabilizing_arm"]], device=g.means.device)
+        act = batch["action"]
+        a_s, a_a = arm_actions_by_role(
+            act["pos"], act["quat"], act["gripper_open"], stab, self.cfg.inputs.bounds
+        )
+        return self.world_model(g, a_s, a_a)
+
+    # ---------------------------------------------------------------- training
+    def forward(self, batch: dict, step: int = 0) -> tuple[Tensor, dict[str, float]]:
+        """Total loss and scalar logs of one batch at training step ``step`` (warm-ups and draws use it)."""
+        lc = self.cfg.loss
+        v = self.encode(batch)
+        loss, info = policy_losses(self.act(v, batch), batch["target"])
+        if self.regressor is None:
+            info["loss"] = float(loss.detach())
+            return loss, info
+        gen = self._generator(step)
+        g = self.gaussians(v, batch, gen)
+        views = self._views(batch, gen)
+        cur = self._targets(batch["obs"], views)
+        rend = self._render(g, cur)
+        l_recon = photometric_loss(rend["rgb"], cur["rgb"])
+        loss = loss + lc.recon * l_recon
+        info["loss_recon"] = float(l_recon.detach())
+        if g.logits is not None:
+            l_task = instance_loss(rend["logits"], cur["labels"])
+            loss = loss + (lc.task if step >= lc.task_warmup_steps else 0.0) * l_task
+            info["loss_task"] = float(l_task.detach())
+            info["label_acc"] = label_accuracy(rend["logits"], cur["labels"])
+        if self.world_model is not None and step >= lc.pred_warmup_steps:
+            l_pred, pred_info = self._prediction_loss(g, batch, views, cur)
+            loss = loss + lc.pred * l_pred
+            info.update(pred_info)
+        info["loss"] = float(loss.detach())
+        return loss, info
+
+    def _prediction_loss(
+        self, g: Gaussians, batch: dict, views: Tensor, cur: dict[str, Tensor]
+    ) -> tuple[Tensor, dict[str, float]]:
+        lc = self.cfg.loss
+        leader, nxt = self.predict_next(g, batch)
+        t = self._targets(batch["next_obs"], views)
+        r = self._render(nxt, t)
+        l_next = photometric_loss(r["rgb"], t["rgb"])
+        info = {"loss_pred_next": float(l_next.detach())}
+        if nxt.logits is not None:
+            l_lab = instance_loss(r["logits"], t["labels"])
+            l_next = l_next + lc.pred_labels * l_lab
+            info["loss_pred_labels"] = float(l_lab.detach())
+        if leader is None:
+            return l_next, {**info, "loss_pred": float(l_next.detach())}
+        # The leader moves only what the stabilizing arm moves: score it where the acting arm is not,
+        # in the next image and, for cameras that did not move (fixed ones), where it was before.
+        acting = self.cfg.classes.get("acting_arm")
+        mask = None
+        if acting is not None:
+            mask = t["labels"] != acting
+            static = torch.isclose(cur["c2w"], t["c2w"], atol=1e-5).flatten(-2).all(-1)  # [B, V]
+            mask &= ~((cur["labels"] == acting) & static[..., None, None])
+        rl = self._render(leader, t)
+        l_leader = photometric_loss(rl["rgb"], t["rgb"], mask)
+        l_pred = lc.leader_share * l_leader + lc.follower_share * l_next
+        info.update(loss_pred_leader=float(l_leader.detach()), loss_pred=float(l_pred.detach()))
+        return l_pred, info
+
+    # ---------------------------------------------------------------- inference
+    @torch.no_grad()
+    def scene(self, batch: dict) -> dict[str, Any]:
+        """Current Gaussians, the world model's predictions and the policy output (for renders/reports)."""
+        v = self.encode(batch)
+        out: dict[str, Any] = {"policy": self.act(v, batch)}
+        if self.regressor is not None:
+            g = self.gaussians(v, batch, self._generator(None))
+            out["gaussians"] = g
+            if self.world_model is not None and "action" in batch:
+                out["leader"], out["next"] = self.predict_next(g, batch)
+        return out
+
+    @torch.no_grad()
+    def select_action(self, batch: dict) -> list[BimanualAction]:
+        """Decode the policy's argmax bins into executor actions, one per batch row (arms in ARMS order)."""
+        return decode_actions(self.act(self.encode(batch), batch), self.cfg)
+
+
+def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:
+    """Argmax of every head -> continuous per-arm actions at the bin centres."""
+    idx = translation_argmax(out.trans).cpu().numpy()  # [B, 2, 3]
+    rot = out.rot.argmax(-1).cpu().numpy()  # [B, 2, 3]
+    grip = out.gripper.argmax(-1).cpu().numpy()  # [B, 2]
+    coll = out.collision.argmax(-1).cpu().numpy()
+    size, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
+    actions = []
+    for b in range(idx.shape[0]):
+        arms = {
+            arm: ArmAction(
+                pos=np.asarray(voxel_to_world(idx[b, j], bounds, size), np.float64),
+                quat=euler_bins_to_quat(rot[b, j]),
+                gripper_open=float(grip[b, j]),
+                ignore_collisions=float(coll[b, j]),
+            )
+            for j, arm in enumerate(ARMS)
+        }
+        actions.append(BimanualAction(arms))
+    return actions

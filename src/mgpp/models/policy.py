@@ -1,0 +1,330 @@
+"""PerAct2-style PerceiverIO bimanual policy on the encoder's feature volume.
+
+Structure (PerAct2, `peract_bimanual/agents/bimanual_peract/perceiver_lang_io.py`, re-written here):
+- Conv3D k = s = patch_size patchifies the feature volume d0 [B, C, S^3] to (S/p)^3 tokens of im_channels;
+  both arms' proprioception [B, 2, 4] is flattened, projected to im_channels and tiled onto every token;
+  the concatenation (2 * im_channels = input_dim) gets a learned 3D positional embedding.
+- Language tokens are projected to input_dim (+ their own learned positional embedding) and prepended.
+  Padded tokens are masked out of the encoder cross-attention keys (upstream passes no mask).
+- Latents [num_latents, latent_dim] cross-attend the input sequence once; the latents are split in two
+  halves, index 0 / 1 = arm 0 / 1 (mgpp.sim.types.ARMS order); each half gets its own feed-forward and
+  self-attention stack; then joint self-attention over all latents.
+- Decoder, per arm (separate weights, as upstream): the voxel-patch tokens cross-attend *that arm's*
+  half of the latents. Upsampling (ConvTranspose3d k = s = p) and the 3x3x3 `final` conv on
+  cat(d0, upsampled) are shared by the arms (as upstream); the translation head (3x3x3 -> 1) is per arm.
+- Rotation / gripper / collision logits per arm from global max pools (d0, that arm's decoded tokens,
+  that arm's final volume, that arm's latent half) through a per-arm MLP -> 3 * R + 2 + 2.
+  Upstream also concatenates spatial-softmax keypoints; they are left out here.
+
+Grid layout is [b, c, x, y, z] (mgpp.geometry.voxel), so trans[b, arm].flatten() index = x*S*S + y*S + z.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+NUM_ARMS = 2
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    patch_size: int = 5  # Conv3D patchify kernel = stride (upstream 5: 100^3 -> 20^3 tokens)
+    im_channels: int = 64  # patch-token and proprio width; input tokens are 2 * im_channels (upstream 64)
+    num_latents: int = 2048  # Perceiver latents, half per arm (upstream 2048)
+    latent_dim: int = 512  # latent width (upstream 512)
+    arm_self_attn_layers: int = 6  # self-attention + FF blocks per arm half (upstream depth 6)
+    joint_self_attn_layers: int = 1  # blocks over all latents after the per-arm stacks (upstream: one)
+    latent_heads: int = 8  # heads of the latent self-attention (upstream 8)
+    latent_dim_head: int = 64  # width per latent head (upstream 64)
+    cross_heads: int = 1  # heads of the encoder / decoder cross-attention (upstream 1)
+    cross_dim_head: int = 64  # width per cross-attention head (upstream 64)
+    ff_mult: int = 4  # GEGLU feed-forward hidden = ff_mult * width (perceiver-pytorch default 4)
+    input_dropout: float = 0.1  # attention dropout of the encoder cross-attention (upstream 0.1)
+    attn_dropout: float = 0.1  # attention dropout of the latent self-attention (upstream 0.1)
+    decoder_dropout: float = 0.0  # attention dropout of the decoder cross-attention (upstream 0.0)
+    final_dim: int = 64  # channels of the upsampled volume and of the `final` conv (upstream 64)
+    final_kernel: int = 3  # kernel of the full-resolution `final` conv and translation heads (upstream 3)
+    mlp_dim: int = 256  # hidden width of the rotation / gripper / collision MLP (upstream dense0: 256)
+    rotation_bins: int = 72  # R: Euler bins per axis, 5 degrees (upstream 72)
+    proprio_dim: int = 4  # per arm: gripper open, two finger joints, time (upstream 4)
+    max_lang_tokens: int = 77  # L_max: length of the language positional embedding (CLIP / PerAct: 77)
+    latent_init_std: float = 1.0  # std of the learned latents' init (upstream torch.randn: 1.0)
+    pos_init_std: float = 0.02  # std of the learned positional embeddings' init
+
+
+@dataclass
+class PolicyOutput:
+    trans: Tensor  # [B, 2, S, S, S] translation logits per arm over the voxel grid
+    rot: Tensor  # [B, 2, 3, R] Euler-bin logits per arm and axis
+    gripper: Tensor  # [B, 2, 2] gripper (closed, open) logits per arm
+    collision: Tensor  # [B, 2, 2] ignore_collisions (no, yes) logits per arm
+
+
+class _Attention(nn.Module):
+    """Pre-norm multi-head attention of x [B, N, Dq] over context [B, M, Dc] (context = x if None)."""
+
+    def __init__(self, dim: int, context_dim: int | None, heads: int, dim_head: int, dropout: float):
+        super().__init__()
+        inner = heads * dim_head
+        self.heads, self.dropout = heads, dropout
+        self.norm = nn.LayerNorm(dim)
+        self.norm_context = nn.LayerNorm(context_dim) if context_dim is not None else None
+        self.to_q = nn.Linear(dim, inner, bias=False)
+        self.to_kv = nn.Linear(context_dim or dim, 2 * inner, bias=False)
+        self.to_out = nn.Linear(inner, dim)
+
+    def forward(self, x: Tensor, context: Tensor | None = None, key_mask: Tensor | None = None) -> Tensor:
+        # x: [B, N, Dq], context: [B, M, Dc], key_mask: [B, M] bool, True = attend -> [B, N, Dq]
+        x = self.norm(x)
+        context = x if self.norm_context is None else self.norm_context(context)
+        b, n, m, h = x.shape[0], x.shape[1], context.shape[1], self.heads
+        q = self.to_q(x).view(b, n, h, -1).transpose(1, 2)
+        k, v = self.to_kv(context).view(b, m, 2, h, -1).permute(2, 0, 3, 1, 4)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        p = self.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        return self.to_out(out.transpose(1, 2).reshape(b, n, -1))
+
+
+class _FeedForward(nn.Module):
+    """Pre-norm GEGLU feed-forward, as perceiver-pytorch's FeedForward: [B, N, D] -> [B, N, D]."""
+
+    def __init__(self, dim: int, mult: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.w_in = nn.Linear(dim, 2 * mult * dim)
+        self.w_out = nn.Linear(mult * dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        a, gate = self.w_in(self.norm(x)).chunk(2, dim=-1)
+        return self.w_out(a * F.gelu(gate))
+
+
+class _SelfBlock(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        d = cfg.latent_dim
+        self.attn = _Attention(d, None, cfg.latent_heads, cfg.latent_dim_head, cfg.attn_dropout)
+        self.ff = _FeedForward(d, cfg.ff_mult)
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, N, D] -> [B, N, D]
+        x = x + self.attn(x)
+        return x + self.ff(x)
+
+
+def _shape_error(name: str, expected: str, t: Tensor) -> ValueError:
+    return ValueError(f"{name}: expected {expected}, got {list(t.shape)}")
+
+
+class BimanualPerceiver(nn.Module):
+    """PerceiverIO bimanual policy: (features, language, proprio) -> PolicyOutput of per-arm logits."""
+
+    def __init__(self, cfg: PolicyConfig, feature_channels: int, voxel_size: int, lang_dim: int) -> None:
+        super().__init__()
+        p = cfg.patch_size
+        if voxel_size < p or voxel_size % p != 0:
+            raise ValueError(f"voxel_size: must be a positive multiple of patch_size={p}, got {voxel_size}")
+        if cfg.num_latents < 2 or cfg.num_latents % NUM_ARMS != 0:
+            raise ValueError(f"num_latents: must be even (one half per arm), got {cfg.num_latents}")
+        self.cfg, self.feature_channels, self.voxel_size, self.lang_dim = (
+            cfg,
+            feature_channels,
+            voxel_size,
+            lang_dim,
+        )
+        self.grid = voxel_size // p  # tokens per axis
+        ic, d_in, d_lat, fd, R = (
+            cfg.im_channels,
+            2 * cfg.im_channels,
+            cfg.latent_dim,
+            cfg.final_dim,
+            cfg.rotation_bins,
+        )
+        self.input_dim = d_in
+
+        # Inputs: patch tokens + tiled proprio, language tokens prepended.
+        self.patchify = nn.Conv3d(feature_channels, ic, p, stride=p)
+        self.proprio = nn.Linear(NUM_ARMS * cfg.proprio_dim, ic)
+        self.lang = nn.Linear(lang_dim, d_in)
+        self.pos = nn.Parameter(torch.randn(self.grid**3, d_in) * cfg.pos_init_std)
+        self.lang_pos = nn.Parameter(torch.randn(cfg.max_lang_tokens, d_in) * cfg.pos_init_std)
+
+        # Perceiver core.
+        self.latents = nn.Parameter(torch.randn(cfg.num_latents, d_lat) * cfg.latent_init_std)
+        self.cross_attn = _Attention(d_lat, d_in, cfg.cross_heads, cfg.cross_dim_head, cfg.input_dropout)
+        self.cross_ff = nn.ModuleList(_FeedForward(d_lat, cfg.ff_mult) for _ in range(NUM_ARMS))
+        self.arm_layers = nn.ModuleList(
+            nn.ModuleList(_SelfBlock(cfg) for _ in range(cfg.arm_self_attn_layers)) for _ in range(NUM_ARMS)
+        )
+        self.joint_layers = nn.ModuleList(_SelfBlock(cfg) for _ in range(cfg.joint_self_attn_layers))
+        self.decoder = nn.ModuleList(
+            _Attention(d_in, d_lat, cfg.cross_heads, cfg.cross_dim_head, cfg.decoder_dropout)
+            for _ in range(NUM_ARMS)
+        )
+
+        # Full-resolution heads. `final` acts on cat(d0, up): split into its d0 part (computed once, shared by
+        # the arms) and its up part (run on both arms stacked in the batch) -- the same conv, less work.
+        k = cfg.final_kernel
+        self.up = nn.ConvTranspose3d(d_in, fd, p, stride=p)
+        self.final_feat = nn.Conv3d(feature_channels, fd, k, padding=k // 2)
+        self.final_up = nn.Conv3d(fd, fd, k, padding=k // 2, bias=False)
+        self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
+        flat = feature_channels + d_in + fd + d_lat
+        self.mlp = nn.ModuleList(
+            nn.Sequential(
+                nn.Linear(flat, cfg.mlp_dim),
+                nn.ReLU(inplace=True),
+                nn.Linear(cfg.mlp_dim, fd),
+                nn.ReLU(inplace=True),
+                nn.Linear(fd, 3 * R + 2 + 2),
+            )
+            for _ in range(NUM_ARMS)
+        )
+
+    def _check(self, features: Tensor, lang_tokens: Tensor, lang_mask: Tensor, proprio: Tensor) -> None:
+        S, C = self.voxel_size, self.feature_channels
+        if features.dim() != 5 or features.shape[1] != C or tuple(features.shape[2:]) != (S, S, S):
+            raise _shape_error("features", f"[B, {C}, {S}, {S}, {S}]", features)
+        B = features.shape[0]
+        L = lang_tokens.shape[1] if lang_tokens.dim() == 3 else -1
+        if lang_tokens.dim() != 3 or lang_tokens.shape[0] != B or lang_tokens.shape[2] != self.lang_dim:
+            raise _shape_error("lang_tokens", f"[{B}, L, {self.lang_dim}]", lang_tokens)
+        if not 1 <= L <= self.cfg.max_lang_tokens:
+            raise _shape_error(
+                "lang_tokens", f"1 <= L <= max_lang_tokens={self.cfg.max_lang_tokens}", lang_tokens
+            )
+        if tuple(lang_mask.shape) != (B, L) or lang_mask.dtype != torch.bool:
+            raise ValueError(
+                f"lang_mask: expected bool [{B}, {L}], got {lang_mask.dtype} {list(lang_mask.shape)}"
+            )
+        if tuple(proprio.shape) != (B, NUM_ARMS, self.cfg.proprio_dim):
+            raise _shape_error("proprio", f"[{B}, {NUM_ARMS}, {self.cfg.proprio_dim}]", proprio)
+
+    def forward(
+        self,
+        features: Tensor,  # [B, C, S, S, S] encoder output d0
+        lang_tokens: Tensor,  # [B, L, lang_dim]
+        lang_mask: Tensor,  # [B, L] bool, True = real token
+        proprio: Tensor,  # [B, 2, proprio_dim]
+    ) -> PolicyOutput:
+        self._check(features, lang_tokens, lang_mask, proprio)
+        cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
+        L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
+
+        # Input sequence [B, L + g^3, d_in].
+        patches = F.relu(self.patchify(features)).flatten(2).transpose(1, 2)  # [B, g^3, ic]
+        prop = F.relu(self.proprio(proprio.flatten(1)))[:, None].expand(-1, patches.shape[1], -1)
+        tokens = torch.cat([patches, prop], dim=-1) + self.pos  # [B, g^3, d_in]
+        lang = self.lang(lang_tokens.to(tokens.dtype)) + self.lang_pos[:L]  # [B, L, d_in]
+        inputs = torch.cat([lang, tokens], dim=1)
+        key_mask = torch.cat([lang_mask, lang_mask.new_ones(B, tokens.shape[1])], dim=1)
+
+        # Perceiver: cross-attend, per-arm halves, joint.
+        x = self.latents.expand(B, -1, -1)
+        x = x + self.cross_attn(x, inputs, key_mask)
+        halves = []
+        for a, h in enumerate(x.split(half, dim=1)):
+            h = h + self.cross_ff[a](h)
+            for block in self.arm_layers[a]:
+                h = block(h)
+            halves.append(h)
+        x = torch.cat(halves, dim=1)
+        for block in self.joint_layers:
+            x = block(x)
+        arm_latents = x.split(half, dim=1)  # 2 x [B, half, d_lat]
+
+        # Decoder per arm: patch tokens query that arm's latents (no residual, as upstream).
+        dec = torch.stack([self.decoder[a](tokens, arm_latents[a]) for a in range(NUM_ARMS)], 1)
+        dec_vol = dec.transpose(2, 3).reshape(B * NUM_ARMS, self.input_dim, g, g, g)  # [2B, d_in, g, g, g]
+        up = F.relu(self.up(dec_vol))  # [2B, fd, S, S, S], arms stacked in the batch (index b * 2 + arm)
+        fd = up.shape[1]
+        up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
+        hid = F.relu(up_part + self.final_feat(features)[:, None])  # [B, 2, fd, S, S, S], d0 part broadcast
+        trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
+
+        pooled = torch.cat(
+            [
+                features.amax(dim=(2, 3, 4))[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
+                dec.amax(dim=2),  # [B, 2, d_in]
+                hid.amax(dim=(3, 4, 5)),  # [B, 2, fd]
+                torch.stack([h.amax(dim=1) for h in arm_latents], 1),  # [B, 2, d_lat]
+            ],
+            dim=-1,
+        )
+        heads = torch.stack([self.mlp[a](pooled[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 3R + 4]
+        return PolicyOutput(
+            trans=trans,
+            rot=heads[..., : 3 * R].reshape(B, NUM_ARMS, 3, R),
+            gripper=heads[..., 3 * R : 3 * R + 2],
+            collision=heads[..., 3 * R + 2 :],
+        )
+
+
+def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
+    """Voxel index (x, y, z) of each arm's heatmap peak, in the grid layout [b, arm, x, y, z]."""
+    if trans.dim() != 5 or not trans.shape[2] == trans.shape[3] == trans.shape[4]:
+        raise _shape_error("trans", "[B, 2, S, S, S]", trans)
+    S = trans.shape[-1]
+    flat = trans.flatten(2).argmax(dim=-1)  # [B, 2], index = x*S*S + y*S + z
+    return torch.stack([flat // (S * S), (flat // S) % S, flat % S], dim=-1)
+
+
+def _check_target(out: PolicyOutput, target: dict) -> None:
+    B, A, S, R = out.trans.shape[0], out.trans.shape[1], out.trans.shape[-1], out.rot.shape[-1]
+    spec = {
+        "trans_index": ((B, A, 3), S),
+        "rot_bins": ((B, A, 3), R),
+        "gripper_open": ((B, A), 2),
+        "ignore_collisions": ((B, A), 2),
+    }
+    for key, (shape, n) in spec.items():
+        if key not in target:
+            raise ValueError(f"target: missing {key!r} (have {sorted(target)})")
+        t = target[key]
+        if tuple(t.shape) != shape or t.dtype != torch.int64:
+            raise ValueError(f"target[{key!r}]: expected int64 {list(shape)}, got {t.dtype} {list(t.shape)}")
+        if t.numel() and (int(t.min()) < 0 or int(t.max()) >= n):
+            raise ValueError(
+                f"target[{key!r}]: values must lie in 0..{n - 1}, got {int(t.min())}..{int(t.max())}"
+            )
+
+
+def policy_losses(out: PolicyOutput, target: dict) -> tuple[Tensor, dict[str, float]]:
+    """L_BC: per-arm cross-entropies (translation over S^3, 3 rotation axes, gripper, collision).
+
+    target: trans_index [B, 2, 3], rot_bins [B, 2, 3], gripper_open [B, 2], ignore_collisions [B, 2], all
+    int64. Each term is summed over arms (and rotation axes) and averaged over the batch; the loss is their
+    sum. info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
+    rot_acc_all: all three axes right; grip_acc, coll_acc), averaged over batch and arms.
+    """
+    _check_target(out, target)
+    B, S = out.trans.shape[0], out.trans.shape[-1]
+    ti, rb = target["trans_index"], target["rot_bins"]
+    grip, coll = target["gripper_open"], target["ignore_collisions"]
+    flat_t = ti[..., 0] * (S * S) + ti[..., 1] * S + ti[..., 2]  # [B, 2]
+
+    def ce(logits: Tensor, labels: Tensor) -> Tensor:  # logits [..., K], labels [...] -> batch mean of sums
+        nll = F.cross_entropy(logits.flatten(0, -2), labels.flatten(), reduction="none")
+        return nll.view(B, -1).sum(1).mean()
+
+    terms = {
+        "loss_trans": ce(out.trans.flatten(2), flat_t),
+        "loss_rot": ce(out.rot, rb),
+        "loss_grip": ce(out.gripper, grip),
+        "loss_coll": ce(out.collision, coll),
+    }
+    loss = terms["loss_trans"] + terms["loss_rot"] + terms["loss_grip"] + terms["loss_coll"]
+    with torch.no_grad():
+        rot_ok = out.rot.argmax(-1) == rb  # [B, 2, 3]
+        info = {k: float(v.detach()) for k, v in terms.items()}
+        info["loss_bc"] = float(loss.detach())
+        info["trans_acc"] = float((out.trans.flatten(2).argmax(-1) == flat_t).float().mean())
+        info["rot_acc"] = float(rot_ok.float().mean())
+        info["rot_acc_all"] = float(rot_ok.all(-1).float().mean())
+        info["grip_acc"] = float((out.gripper.argmax(-1) == grip).float().mean())
+        info["coll_acc"] = float((out.collision.argmax(-1) == coll).float().mean())
+    return loss, info

@@ -1,0 +1,422 @@
+"""Atomic training checkpoints in a LeRobot-like layout, and exact-resume state.
+
+    RUN/checkpoints/
+      000500/
+        config.json                 the run's configuration (json)
+        model.safetensors           model weights (inner module of a DDP wrapper)
+        training_state/
+          optimizer.pt              optimizer.state_dict()
+          rng_state.pt              python random, numpy, torch CPU (and CUDA) generator states
+          training_step.json        {"step": 500, ...extra}
+      last -> 000500                relative symlink to the most recently saved step folder
+
+A save writes everything into ``checkpoints/.tmp-<step>-<pid>``, fsyncs it, renames it into place and
+then swaps ``last`` with an atomic ``os.replace`` of a fresh symlink, so a kill at any moment leaves the
+previous checkpoint and ``last`` intact. Leftover ``.tmp-*`` entries are ignored when resolving and
+removed by the next save.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+from torch import nn
+from torch.optim import Optimizer
+
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+CONFIG_FILE = "config.json"
+MODEL_FILE = "model.safetensors"
+STATE_DIR = "training_state"
+OPTIMIZER_FILE = "optimizer.pt"
+RNG_FILE = "rng_state.pt"
+STEP_FILE = "training_step.json"
+TMP_PREFIX = ".tmp-"
+MAX_LISTED_KEYS = 5  # keys named in a mismatch error before "(+n more)"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete, corrupt or does not fit the model; the message names the path."""
+
+
+def step_dir_name(step: int) -> str:
+    """Folder name of a step: zero-padded to 6 digits (more digits past 999999)."""
+    return f"{step:06d}"
+
+
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The module whose weights are saved: strips DDP/DataParallel (``.module``) and torch.compile wrappers."""
+    while True:
+        if isinstance(model, nn.parallel.DistributedDataParallel | nn.DataParallel):
+            model = model.module
+        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):
+            model = model._orig_mod
+        else:
+            return model
+
+
+def list_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    """(step, folder) of every step folder under RUN/checkpoints, oldest first (temp folders excluded)."""
+    return _step_folders(Path(run_dir) / CHECKPOINTS)
+
+
+def _step_folders(root: Path) -> list[tuple[int, Path]]:
+    if not root.is_dir():
+        return []
+    found = [
+        (int(p.name), p) for p in root.iterdir() if p.name.isdigit() and p.is_dir() and not p.is_symlink()
+    ]
+    return sorted(found)
+
+
+# ---------------------------------------------------------------------------------------------------- RNG
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """Generator states of python ``random``, numpy's global RNG, torch CPU and (if available) all CUDA devices.
+
+    Stored as plain python values and tensors so that ``torch.load(weights_only=True)`` can read them back.
+    """
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),  # [624] uint32 values, int64 for portability
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`; CUDA states are restored only when CUDA is available here."""
+    random.setstate(_as_tuples(state["python"]))
+    n = state["numpy"]
+    np.random.set_state(
+        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"])
+    )
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        cuda = state["cuda"]
+        for i in range(min(len(cuda), torch.cuda.device_count())):
+            torch.cuda.set_rng_state(cuda[i], i)
+
+
+def _as_tuples(x: Any) -> Any:
+    # random.setstate wants nested tuples; a serializer may hand back lists
+    return tuple(_as_tuples(v) for v in x) if isinstance(x, list | tuple) else x
+
+
+# ---------------------------------------------------------------------------------------------------- save
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    # the rename itself is only durable once the containing directory is flushed
+    with contextlib.suppress(OSError):  # some filesystems refuse fsync on directories
+        _fsync_file(path)
+
+
+def _write_json(path: Path, obj: Any, what: str) -> None:
+    try:
+        text = json.dumps(obj, indent=2)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what}: must be json-serializable ({e})") from None
+    with open(path, "w") as f:
+        f.write(text + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _torch_save(obj: Any, path: Path) -> None:
+    with open(path, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def _remove_stale_tmp(root: Path) -> None:
+    """Remove temp entries left by killed saves; keep those of another live process (a concurrent save)."""
+    for p in root.iterdir():
+        if not p.name.startswith(TMP_PREFIX):
+            continue
+        pid = p.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid)):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+
+
+def _safetensors_dict(state: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """CPU, contiguous tensors with no two sharing storage (tied weights get their own copy)."""
+    out: dict[str, torch.Tensor] = {}
+    seen: set[int] = set()
+    for key, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"model state_dict: entry {key!r} is {type(value).__name__}, expected a tensor")
+        t = value.detach().cpu()
+        ptr = t.untyped_storage().data_ptr()
+        # any second view into a storage (tied weight, slice of a buffer) must be materialized separately
+        if ptr in seen or t.numel() != t.untyped_storage().nbytes() // max(t.element_size(), 1):
+            t = t.clone()
+        seen.add(t.untyped_storage().data_ptr())
+        out[key] = t.contiguous()
+    return out
+
+
+def save_checkpoint(
+    run_dir: Path,
+    step: int,
+    model: nn.Module,
+    optimizer: Optimizer | None,
+    config: dict,
+    extra: dict | None = None,
+) -> Path:
+    """Atomically write the checkpoint of `step` under RUN/checkpoints and point ``last`` at it.
+
+    An existing folder of the same step is replaced. Returns the final step folder. Call it on rank 0 only.
+    """
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise ValueError(f"step: expected an int >= 0, got {step!r}")
+    extra = dict(extra or {})
+    if "step" in extra:
+        raise ValueError("extra: must not contain the key 'step' (it is written from the step argument)")
+    root = Path(run_dir) / CHECKPOINTS
+    root.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(root)
+
+    pid = os.getpid()
+    tmp = root / f"{TMP_PREFIX}{step}-{pid}"
+    final = root / step_dir_name(step)
+    try:
+        (tmp / STATE_DIR).mkdir(parents=True)
+        _write_json(tmp / CONFIG_FILE, config, "config")
+        save_file(
+            _safetensors_dict(unwrap_model(model).state_dict()), tmp / MODEL_FILE, metadata={"format": "pt"}
+        )
+        _fsync_file(tmp / MODEL_FILE)
+        if optimizer is not None:
+            _torch_save(optimizer.state_dict(), tmp / STATE_DIR / OPTIMIZER_FILE)
+        _torch_save(capture_rng_state(), tmp / STATE_DIR / RNG_FILE)
+        _write_json(tmp / STATE_DIR / STEP_FILE, {"step": step, **extra}, "extra")
+        _fsync_dir(tmp / STATE_DIR)
+        _fsync_dir(tmp)
+
+        if final.exists():
+            # directories cannot be os.replace'd over non-empty ones: move the old one aside first; it is a
+            # temp entry, so a kill here leaves it for the next save to clean and resolve falls back
+            old = root / f"{TMP_PREFIX}old-{step}-{pid}"
+            os.replace(final, old)
+            try:
+                os.replace(tmp, final)
+            except BaseException:
+                os.replace(old, final)  # put the previous one back
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        _fsync_dir(root)
+
+        link = root / f"{TMP_PREFIX}last-{pid}"
+        with contextlib.suppress(FileNotFoundError):
+            link.unlink()
+        os.symlink(final.name, link)  # relative: the run folder can be moved or copied
+        os.replace(link, root / LAST)
+        _fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def keep_last(run_dir: Path, n: int) -> list[Path]:
+    """Delete all but the `n` newest step folders, never the one ``last`` points at; returns the removed ones."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n: expected an int >= 1, got {n!r}")
+    link = Path(run_dir) / CHECKPOINTS / LAST
+    protected = link.resolve() if link.is_symlink() else None
+    removed = []
+    for _, folder in list_checkpoints(run_dir)[:-n]:
+        if protected is not None and folder.resolve() == protected:
+            continue
+        shutil.rmtree(folder)
+        removed.append(folder)
+    return removed
+
+
+# ---------------------------------------------------------------------------------------------------- load
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"incomplete checkpoint: {path} is missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"corrupt checkpoint file {path}: {type(e).__name__}: {e}") from None
+
+
+def _validate(folder: Path) -> Path:
+    """The folder if it is a complete checkpoint (model header readable, json files parse), else raise."""
+    model = folder / MODEL_FILE
+    if not model.is_file():
+        raise CheckpointError(f"incomplete checkpoint: {model} is missing")
+    try:
+        with safe_open(str(model), framework="pt") as f:
+            f.keys()
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"corrupt checkpoint file {model}: {e}") from None
+    if not isinstance(_read_json(folder / CONFIG_FILE), dict):
+        raise CheckpointError(f"corrupt checkpoint file {folder / CONFIG_FILE}: expected a json object")
+    info = _read_json(folder / STATE_DIR / STEP_FILE)
+    if not isinstance(info, dict) or not isinstance(info.get("step"), int):
+        raise CheckpointError(f"corrupt checkpoint file {folder / STATE_DIR / STEP_FILE}: no integer 'step'")
+    return folder
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """The step folder meant by RUN, RUN/checkpoints, RUN/checkpoints/last or RUN/checkpoints/<step>.
+
+    For RUN and RUN/checkpoints: the target of ``last``, or (if ``last`` is missing or dangling, e.g. after a
+    kill while an equal-step folder was being replaced) the newest step folder. Raises CheckpointError (one
+    line naming the path) if nothing is found or the chosen folder is incomplete or corrupt.
+    """
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        raise CheckpointError(f"no checkpoint at {path}: path does not exist")
+    if path.is_symlink() and not path.exists():
+        raise CheckpointError(f"no checkpoint at {path}: dangling link to {os.readlink(path)}")
+    if not path.is_dir():
+        raise CheckpointError(f"no checkpoint at {path}: not a folder")
+
+    if (path / CHECKPOINTS).is_dir():
+        root = path / CHECKPOINTS
+    elif (
+        path.name.isdigit()
+        or path.name == LAST
+        or (path / MODEL_FILE).exists()
+        or (path / STATE_DIR).exists()
+    ):
+        return _validate(path.resolve())
+    else:
+        root = path
+    link = root / LAST
+    if link.exists():  # follows the link: false when dangling
+        return _validate(link.resolve())
+    steps = _step_folders(root)
+    if not steps:
+        raise CheckpointError(f"no checkpoint at {path}: no '{LAST}' link and no step folders in {root}")
+    if link.is_symlink():
+        warnings.warn(f"{link} is dangling; using the newest step folder {steps[-1][1]}", stacklevel=2)
+    return _validate(steps[-1][1].resolve())
+
+
+def read_config(path: Path) -> dict:
+    """config.json of the checkpoint that `path` resolves to."""
+    return _read_json(resolve_checkpoint(path) / CONFIG_FILE)
+
+
+def _listing(keys: list[str]) -> str:
+    shown = ", ".join(keys[:MAX_LISTED_KEYS])
+    more = f", ... (+{len(keys) - MAX_LISTED_KEYS} more)" if len(keys) > MAX_LISTED_KEYS else ""
+    return f"[{shown}{more}]"
+
+
+def _check_fit(file: Path, state: dict[str, torch.Tensor], expected: dict[str, Any]) -> None:
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shapes = [
+        f"{k}: checkpoint {list(state[k].shape)} vs model {list(v.shape)}"
+        for k, v in expected.items()
+        if k in state and isinstance(v, torch.Tensor) and state[k].shape != v.shape
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys {_listing(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys {_listing(unexpected)}")
+    if shapes:
+        more = f"; ... (+{len(shapes) - MAX_LISTED_KEYS} more)" if len(shapes) > MAX_LISTED_KEYS else ""
+        problems.append("shape mismatch " + "; ".join(shapes[:MAX_LISTED_KEYS]) + more)
+    if problems:
+        raise CheckpointError(f"{file} does not fit the model: " + "; ".join(problems))
+
+
+def load_checkpoint(
+    path: Path,
+    model: nn.Module,
+    optimizer: Optimizer | None = None,
+    restore_rng: bool = True,
+    map_location: str | torch.device = "cpu",
+) -> dict:
+    """Load weights (strictly), optionally optimizer and RNG state; returns training_step.json (step, extra)."""
+    folder = resolve_checkpoint(path)
+    file = folder / MODEL_FILE
+    try:
+        state = load_file(file, device=str(map_location))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"corrupt checkpoint file {file}: {e}") from None
+    target = unwrap_model(model)
+    _check_fit(file, state, target.state_dict())
+    target.load_state_dict(state, strict=True)
+
+    if optimizer is not None:
+        opt_file = folder / STATE_DIR / OPTIMIZER_FILE
+        if not opt_file.is_file():
+            raise CheckpointError(
+                f"incomplete checkpoint: {opt_file} is missing (saved without an optimizer?)"
+            )
+        try:
+            opt_state = torch.load(opt_file, map_location=map_location, weights_only=True)
+            optimizer.load_state_dict(opt_state)
+        except Exception as e:  # unpickling and param-group mismatches raise many types; one line either way
+            raise CheckpointError(
+                f"cannot load optimizer state {opt_file}: {type(e).__name__}: {e}"
+            ) from None
+
+    if restore_rng:
+        rng_file = folder / STATE_DIR / RNG_FILE
+        if not rng_file.is_file():
+            raise CheckpointError(f"incomplete checkpoint: {rng_file} is missing")
+        try:
+            restore_rng_state(torch.load(rng_file, map_location="cpu", weights_only=True))
+        except Exception as e:
+            raise CheckpointError(f"corrupt checkpoint file {rng_file}: {type(e).__name__}: {e}") from None
+    return _read_json(folder / STATE_DIR / STEP_FILE)

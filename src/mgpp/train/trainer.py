@@ -1,0 +1,291 @@
+"""The training loop: data -> inputs -> agent -> LAMB, with checkpoints, exact resume, logs and DDP.
+
+One process or many (torchrun): each rank draws its slice of every global batch from `StepSampler`, so
+the data stream, the augmentation, the agent's random views and dropout are functions of (seed, step,
+rank) plus the restored RNG state; a resumed run repeats the uninterrupted one. Only rank 0 writes.
+
+RUN/
+  config.json            agent + training config of this run (also inside every checkpoint)
+  metrics.jsonl          one line of scalars per logged step
+  tensorboard/           scalars and image grids
+  checkpoints/<step>/    config.json, model.safetensors, training_state/ ; checkpoints/last -> newest
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader
+
+from mgpp.data.augment import SampleAugmentation
+from mgpp.data.samples import SampleDataset, build_samples, collate, task_uniform_weights
+from mgpp.models.configuration_mgpp import AgentConfig, make_config
+from mgpp.models.inputs import build_inputs
+from mgpp.models.language import LanguageEncoder
+from mgpp.models.modeling_mgpp import MGPPAgent
+from mgpp.train.checkpoint import (
+    keep_last,
+    list_checkpoints,
+    load_checkpoint,
+    read_config,
+    resolve_checkpoint,
+    save_checkpoint,
+)
+from mgpp.train.distributed import DistInfo, all_reduce_mean, cleanup, init_distributed, is_main, wrap_ddp
+from mgpp.train.sampler import StepSampler
+
+log = logging.getLogger(__name__)
+
+
+class TrainingError(RuntimeError):
+    """Training stopped; the message says why, at which step, and which checkpoint is the last good one."""
+
+
+@dataclass
+class TrainConfig:
+    data: list[str] = field(default_factory=list)  # dataset folders (one task each, as `mgpp collect` writes)
+    out: str = "runs/mgpp"  # run folder: checkpoints, metrics, tensorboard
+    steps: int = 1000  # total optimizer steps (a resumed run continues up to this)
+    batch_size: int = 1  # samples per process and step (upstream: 1 per GPU)
+    lr: float = 5e-4  # LAMB learning rate (upstream 5e-4)
+    weight_decay: float = 1e-6  # LAMB weight decay (upstream 1e-6)
+    grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
+    num_workers: int = 2  # DataLoader worker processes per rank
+    augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
+    seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
+    log_every: int = 10  # steps between metric lines / TensorBoard scalars
+    image_every: int = 200  # steps between TensorBoard image grids; 0 = never
+    save_every: int = 500  # steps between checkpoints (the last step is always saved)
+    keep_checkpoints: int = 3  # step folders kept (older ones pruned); 0 = keep all
+    device: str = "auto"  # auto (cuda if available), cpu, cuda, cuda:N
+    progress: bool = True  # tqdm progress bar on rank 0
+
+
+def _agent_config(path_or_dict: dict) -> AgentConfig:
+    return AgentConfig.from_dict(path_or_dict)
+
+
+def _cameras_needed(cfg: AgentConfig) -> list[str]:
+    return list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera, *cfg.render.cameras)))
+
+
+def _metrics_truncate(path: Path, before_step: int) -> None:
+    """Drop metric lines of steps a resumed run will redo (they happened after the last checkpoint)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] < before_step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+class Trainer:
+    def __init__(self, agent_cfg: AgentConfig, train_cfg: TrainConfig, resume: bool = False) -> None:
+        self.cfg, self.tc = agent_cfg, train_cfg
+        self.run = Path(train_cfg.out)
+        self.start_step = 0
+        self.world_size = 1  # processes of the current launch (set in fit)
+        self._resume_from: Path | None = None
+        if resume:
+            if not list_checkpoints(self.run):
+                raise TrainingError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
+            self._resume_from = resolve_checkpoint(self.run)
+            saved = read_config(self._resume_from)
+            self.cfg = _agent_config(saved["agent"])  # the network is the checkpoint's, whatever was asked
+            saved_train = {**saved["train"], "steps": train_cfg.steps, "progress": train_cfg.progress}
+            saved_train.update(device=train_cfg.device, num_workers=train_cfg.num_workers)
+            self.tc = TrainConfig(**saved_train)
+        elif list_checkpoints(self.run):
+            raise TrainingError(
+                f"{self.run} already holds checkpoints; pass --resume to continue it or choose another --out"
+            )
+        if not self.tc.data:
+            raise TrainingError("no dataset folders given (--data DIR [DIR ...])")
+
+    def config_dict(self) -> dict[str, Any]:
+        return {"agent": self.cfg.to_dict(), "train": asdict(self.tc), "world_size": self.world_size}
+
+    # ------------------------------------------------------------------ set-up
+    def _setup(self, dist: DistInfo) -> None:
+        cfg, tc = self.cfg, self.tc
+        cams = _cameras_needed(cfg)
+        index = build_samples(tc.data, cams)
+        if not len(index):
+            raise TrainingError(f"no training samples in {tc.data}")
+        self.index = index
+        transform = SampleAugmentation(cfg.inputs.bounds, seed=tc.seed, enabled=tc.augment)
+        ds = SampleDataset(
+            index, cams, cfg.inputs.voxel_size, cfg.inputs.bounds, classes=cfg.classes, transform=transform
+        )
+        self.agent = MGPPAgent(cfg)
+        self.agent.rank = dist.rank
+        self.optimizer = _lamb(self.agent, tc)
+        if self._resume_from is not None:
+            state = load_checkpoint(self._resume_from, self.agent, self.optimizer, map_location="cpu")
+            self.start_step = int(state["step"])
+        self.agent.to(dist.device)
+        _optimizer_to(self.optimizer, dist.device)
+        # Unused parameters: the world model before its warm-up ends, the instance head before L_Task's.
+        self.model = wrap_ddp(self.agent, dist, find_unused_parameters=self.agent.world_model is not None)
+        self.sampler = StepSampler(
+            task_uniform_weights(index),
+            tc.batch_size,
+            tc.seed,
+            start_step=self.start_step,
+            rank=dist.rank,
+            world_size=dist.world_size,
+            total_steps=tc.steps,  # absolute: the last step is steps - 1
+        )
+        # own generator: creating the loader iterator must not consume the global RNG (exact resume)
+        self.loader = DataLoader(
+            ds,
+            batch_sampler=self.sampler,
+            num_workers=tc.num_workers,
+            collate_fn=collate,
+            generator=torch.Generator().manual_seed(tc.seed),
+            persistent_workers=False,
+        )
+        self.language = LanguageEncoder.from_config(cfg.language, dist.device)
+        if self.language.dim != cfg.lang_dim:
+            raise TrainingError(
+                f"text encoder {self.language.path} gives {self.language.dim}-d tokens but lang_dim is "
+                f"{cfg.lang_dim}; set lang_dim to match"
+            )
+
+    # ------------------------------------------------------------------ loop
+    def fit(self) -> dict[str, Any]:
+        """Train up to `steps`; returns a summary (last metrics, steps done, seconds, last checkpoint)."""
+        dist = init_distributed(self.tc.device)
+        try:
+            return self._fit(dist)
+        finally:
+            cleanup(dist)
+
+    def _fit(self, dist: DistInfo) -> dict[str, Any]:
+        self.world_size = dist.world_size
+        torch.manual_seed(self.tc.seed)  # before the agent: same init on every rank (DDP also broadcasts)
+        self._setup(dist)
+        tc, main = self.tc, is_main(dist)
+        writer = None
+        if main:
+            self.run.mkdir(parents=True, exist_ok=True)
+            (self.run / "config.json").write_text(json.dumps(self.config_dict(), indent=2) + "\n")
+            _metrics_truncate(self.run / "metrics.jsonl", self.start_step)
+            writer = _tensorboard(self.run / "tensorboard", purge_step=self.start_step)
+        last_ckpt = self._resume_from
+        bar = _progress(self.start_step, tc.steps, main and tc.progress)
+        t0, last_info, step = time.perf_counter(), {}, self.start_step
+        self.model.train()
+        for step, batch in enumerate(self.loader, start=self.start_step):
+            inputs = build_inputs(batch, self.cfg.inputs, self.language, dist.device)
+            loss, info = self.model(inputs, step)
+            if not math.isfinite(float(loss.detach())):
+                bad = {k: v for k, v in info.items() if not math.isfinite(v)}
+                raise TrainingError(
+                    f"step {step}: loss is {float(loss.detach())} (non-finite terms: {bad or 'none logged'}); stopped "
+                    f"without saving; last good checkpoint: {last_ckpt or 'none'}"
+                )
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if tc.grad_clip > 0:
+                info["grad_norm"] = float(
+                    torch.nn.utils.clip_grad_norm_(self.agent.parameters(), tc.grad_clip)
+                )
+            self.optimizer.step()
+            done = step + 1
+            if done % tc.log_every == 0 or done == tc.steps:
+                info = {k: all_reduce_mean(v, dist) for k, v in info.items()}
+                info["it_per_s"] = (done - self.start_step) / (time.perf_counter() - t0)
+                last_info = info
+                if main:
+                    with open(self.run / "metrics.jsonl", "a") as f:
+                        f.write(json.dumps({"step": step, **info}) + "\n")
+                    for k, v in info.items():
+                        writer.add_scalar(f"train/{k}", v, step)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(_postfix(info), refresh=False)
+            if main and tc.image_every and done % tc.image_every == 0:
+                self._log_images(writer, inputs, step)
+            if main and (done % tc.save_every == 0 or done == tc.steps):
+                extra = {"method": self.cfg.method}
+                last_ckpt = save_checkpoint(
+                    self.run, done, self.agent, self.optimizer, self.config_dict(), extra
+                )
+                if tc.keep_checkpoints:
+                    keep_last(self.run, tc.keep_checkpoints)
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        seconds = time.perf_counter() - t0
+        return {
+            "steps": step + 1 - self.start_step,
+            "seconds": seconds,
+            "metrics": last_info,
+            "checkpoint": last_ckpt,
+        }
+
+    def _log_images(self, writer: Any, inputs: dict, step: int) -> None:
+        from mgpp.train.images import training_grid  # deferred: plotting is only needed on rank 0
+
+        self.agent.eval()  # no dropout draws: image logging must not shift the training RNG stream
+        try:
+            grid = training_grid(self.agent, inputs)
+        finally:
+            self.agent.train()
+        if grid is not None:
+            writer.add_image("train/renders", grid, step, dataformats="HWC")
+
+
+def _lamb(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
+    from pytorch_optimizer import Lamb  # deferred: only training needs it
+
+    return Lamb(agent.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+
+
+def _optimizer_to(opt: torch.optim.Optimizer, device: torch.device) -> None:
+    for state in opt.state.values():
+        for k, v in state.items():
+            if isinstance(v, torch.Tensor):
+                state[k] = v.to(device)
+
+
+def _tensorboard(path: Path, purge_step: int) -> Any:
+    from torch.utils.tensorboard import SummaryWriter  # deferred: tensorboard import is slow
+
+    # purge_step drops events a killed run wrote after its last checkpoint
+    return SummaryWriter(str(path), purge_step=purge_step or None)
+
+
+def _progress(start: int, total: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)
+
+
+def _postfix(info: dict[str, float]) -> dict[str, str]:
+    keys = ("loss", "loss_bc", "loss_recon", "loss_pred", "trans_acc")
+    return {k.removeprefix("loss_") if k != "loss" else k: f"{info[k]:.3g}" for k in keys if k in info}
+
+
+def train(
+    data: list[str],
+    out: str,
+    method: str = "mgpp",
+    preset: str = "cpu",
+    resume: bool = False,
+    agent_cfg: AgentConfig | None = None,
+    **train_kwargs: Any,
+) -> dict[str, Any]:
+    """Build the config (method x preset, or `agent_cfg`), train, return the summary of `Trainer.fit`."""
+    tc = TrainConfig(data=[str(d) for d in data], out=str(out), **train_kwargs)
+    cfg = agent_cfg if agent_cfg is not None else make_config(method, preset, seed=tc.seed)
+    return Trainer(cfg, tc, resume=resume).fit()

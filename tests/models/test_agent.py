@@ -1,0 +1,181 @@
+"""The assembled agent on real samples: every method's branches, a tiny overfit, L_Pred gradients, decoding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mgpp.data.samples import SampleDataset, build_samples, collate
+from mgpp.geometry.voxel import SCENE_BOUNDS
+from mgpp.models.configuration_mgpp import METHODS, AgentConfig, make_config
+from mgpp.models.inputs import build_inputs, observation_batch
+from mgpp.models.language import LanguageEncoder
+from mgpp.models.modeling_mgpp import MGPPAgent
+from mgpp.sim.types import ARMS, CAMERAS
+
+# which info keys each method must (and must not) produce
+EXPECTED = {
+    "peract2": ({"loss_bc"}, {"loss_recon", "loss_task", "loss_pred"}),
+    "gs": ({"loss_recon"}, {"loss_task", "loss_pred"}),
+    "manigaussian": ({"loss_recon", "loss_pred_next"}, {"loss_task", "loss_pred_leader", "loss_pred_labels"}),
+    "task_gs": ({"loss_recon", "loss_task", "loss_pred_labels"}, {"loss_pred_leader"}),
+    "mgpp": ({"loss_recon", "loss_task", "loss_pred_leader", "loss_pred_labels"}, set()),
+}
+
+
+@pytest.fixture(scope="module")
+def language():
+    return LanguageEncoder(max_tokens=16)
+
+
+@pytest.fixture(scope="module")
+def dataset(tiny_dataset):
+    return SampleDataset(build_samples(tiny_dataset, CAMERAS), CAMERAS)
+
+
+def _inputs(dataset, cfg: AgentConfig, language, rows=(3,)) -> dict:
+    ds = SampleDataset(dataset.index, CAMERAS, voxel_size=cfg.inputs.voxel_size)
+    return build_inputs(collate([ds[i] for i in rows]), cfg.inputs, language)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_each_method_at_the_cpu_preset_runs_a_step_with_its_own_losses(method, dataset, language):
+    cfg = make_config(method, "cpu")
+    cfg.loss.pred_warmup_steps = cfg.loss.task_warmup_steps = 0
+    agent = MGPPAgent(cfg)
+    batch = _inputs(dataset, cfg, language)
+    loss, info = agent(batch, step=0)
+    loss.backward()
+    assert torch.isfinite(loss)
+    must, must_not = EXPECTED[method]
+    assert must <= set(info), (method, sorted(info))
+    assert not (must_not & set(info)), (method, sorted(info))
+    out = agent.scene(batch)
+    s = cfg.inputs.voxel_size
+    assert out["policy"].trans.shape == (1, 2, s, s, s)
+    assert out["policy"].rot.shape == (1, 2, 3, 72)
+    if method == "peract2":
+        assert agent.regressor is None and "gaussians" not in out
+        return
+    g = out["gaussians"]
+    assert g.means.shape == (1, cfg.gaussians.num_points, 3)
+    assert (g.logits is not None) == cfg.spec.instance_logits
+    if cfg.spec.instance_logits:
+        assert g.logits.shape[-1] == 4  # background, stabilizing arm, acting arm, task objects
+    assert ("next" in out) == (cfg.spec.world_model != "none")
+    assert (out.get("leader") is not None) == (cfg.spec.world_model == "hierarchical")
+
+
+@pytest.mark.slow
+def test_paper_preset_builds_and_runs_one_step_on_cpu(dataset, language):
+    cfg = make_config("mgpp", "paper")
+    cfg.loss.pred_warmup_steps = cfg.loss.task_warmup_steps = 0
+    agent = MGPPAgent(cfg)
+    assert cfg.inputs.voxel_size == 100 and cfg.policy.num_latents == 2048 and cfg.policy.latent_dim == 512
+    batch = _inputs(dataset, cfg, language)
+    loss, info = agent(batch, step=0)
+    loss.backward()
+    assert torch.isfinite(loss) and "loss_pred_leader" in info
+    assert all(p.grad is not None for p in agent.encoder.parameters())
+
+
+def test_config_round_trips_through_json():
+    import json
+
+    cfg = make_config("task_gs", "cpu", seed=3)
+    back = AgentConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        make_config("nope")
+    with pytest.raises(ValueError, match="unknown config keys"):
+        AgentConfig.from_dict({**cfg.to_dict(), "extra_field": 1})
+
+
+def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float]:
+    """(translation accuracy over all samples and arms, photometric loss over all six cameras)."""
+    from mgpp.models.losses import photometric_loss
+    from mgpp.models.policy import translation_argmax
+
+    agent.eval()
+    with torch.no_grad():
+        out = agent.scene(batch)
+        acc = (
+            (translation_argmax(out["policy"].trans) == batch["target"]["trans_index"]).all(-1).float().mean()
+        )
+        views = torch.arange(len(CAMERAS)).expand(len(batch["instruction"]), -1)
+        saved = agent.cfg.render.views_per_step
+        agent.cfg.render.views_per_step = len(CAMERAS)
+        t = agent._targets(batch["obs"], views)
+        agent.cfg.render.views_per_step = saved
+        recon = photometric_loss(agent._render(out["gaussians"], t)["rgb"], t["rgb"])
+    agent.train()
+    return float(acc), float(recon)
+
+
+def test_tiny_mgpp_overfits_a_few_samples(dataset, language, tiny_config):
+    """A few hundred LAMB steps on 4 fixed samples: translation accuracy rises, the render loss falls."""
+    from pytorch_optimizer import Lamb
+
+    cfg = tiny_config("mgpp")
+    agent = MGPPAgent(cfg)
+    n = len(dataset)
+    batch = _inputs(dataset, cfg, language, rows=(0, n // 3, 2 * n // 3, n - 1))
+    acc0, recon0 = _evaluate(agent, batch)
+    opt = Lamb(agent.parameters(), lr=3e-3, weight_decay=1e-6)
+    for step in range(250):
+        loss, info = agent(batch, step=step)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    acc1, recon1 = _evaluate(agent, batch)
+    assert acc0 <= 0.25 and acc1 >= 0.75, (acc0, acc1)
+    assert recon1 < 0.7 * recon0, (recon0, recon1)
+    assert info["label_acc"] > 0.5 and "loss_pred_leader" in info
+
+
+def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
+    """Gradients of L_Pred alone (no L_BC, L_Recon, L_Task) reach the 3D encoder the policy reads."""
+    from pytorch_optimizer import Lamb
+
+    cfg = tiny_config("mgpp")
+    agent = MGPPAgent(cfg)
+    batch = _inputs(dataset, cfg, language)
+    opt = Lamb(agent.parameters(), lr=1e-2)
+    loss, _ = agent(batch, step=10)  # one step moves the zero-initialized output layers off zero
+    loss.backward()
+    opt.step()
+    agent.zero_grad()
+    v = agent.encode(batch)
+    g = agent.gaussians(v, batch, agent._generator(11))
+    views = agent._views(batch, agent._generator(11))
+    l_pred, info = agent._prediction_loss(g, batch, views, agent._targets(batch["obs"], views))
+    l_pred.backward()
+    enc = [p.grad for p in agent.encoder.parameters()]
+    assert all(gr is not None for gr in enc)
+    assert sum(float(gr.abs().sum()) for gr in enc) > 0
+    assert all(p.grad is None for p in agent.policy.parameters())  # L_Pred does not touch the policy head
+    wm = [p.grad for p in agent.world_model.parameters()]
+    assert sum(float(gr.abs().sum()) for gr in wm if gr is not None) > 0
+
+
+def test_select_action_gives_executor_actions_from_a_live_observation(language, tiny_config):
+    from mgpp.sim.env import BimanualEnv
+
+    cfg = tiny_config("mgpp")
+    agent = MGPPAgent(cfg).eval()
+    env = BimanualEnv("bimanual_lift_tray", resolution=32, cameras=list(CAMERAS))
+    try:
+        obs = env.reset(seed=5)
+        batch = build_inputs(observation_batch(obs, env.instruction(), 0, CAMERAS), cfg.inputs, language)
+        (action,) = agent.select_action(batch)
+        assert set(action.arms) == set(ARMS)
+        lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
+        for a in action.arms.values():
+            assert np.all(a.pos >= lo) and np.all(a.pos <= hi)
+            assert abs(np.linalg.norm(a.quat) - 1) < 1e-6
+            assert a.gripper_open in (0.0, 1.0) and a.ignore_collisions in (0.0, 1.0)
+        result = env.step(action)  # an untrained policy may aim anywhere: a failure is a result, not a crash
+        assert result.error is None or isinstance(result.error, str)
+    finally:
+        env.close()

@@ -1,0 +1,256 @@
+"""PerceiverIO bimanual policy: shapes, gradients, language masking, argmax layout, BC losses, sizes."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mgpp.models.policy import (
+    BimanualPerceiver,
+    PolicyConfig,
+    PolicyOutput,
+    policy_losses,
+    translation_argmax,
+)
+
+TINY = PolicyConfig(
+    im_channels=8,
+    num_latents=16,
+    latent_dim=32,
+    arm_self_attn_layers=1,
+    joint_self_attn_layers=1,
+    latent_heads=2,
+    latent_dim_head=8,
+    cross_dim_head=8,
+    final_dim=8,
+    mlp_dim=32,
+    rotation_bins=12,
+    max_lang_tokens=10,
+)
+C, S, LD, L = 6, 20, 12, 7  # feature channels, voxel size, language width, language tokens
+
+
+def _inputs(b: int = 2, s: int = S, c: int = C, ld: int = LD, n: int = L, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn(b, c, s, s, s, generator=g)
+    lang = torch.randn(b, n, ld, generator=g)
+    mask = torch.ones(b, n, dtype=torch.bool)
+    mask[:, n // 2 :] = False  # second half is padding
+    proprio = torch.randn(b, 2, 4, generator=g)
+    return feats, lang, mask, proprio
+
+
+def _tiny(s: int = S, **kw) -> BimanualPerceiver:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(**{**TINY.__dict__, **kw})
+    return BimanualPerceiver(cfg, feature_channels=C, voxel_size=s, lang_dim=LD)
+
+
+def _check_shapes(out: PolicyOutput, b: int, s: int, r: int) -> None:
+    assert out.trans.shape == (b, 2, s, s, s)
+    assert out.rot.shape == (b, 2, 3, r)
+    assert out.gripper.shape == (b, 2, 2) and out.collision.shape == (b, 2, 2)
+    for t in (out.trans, out.rot, out.gripper, out.collision):
+        assert torch.isfinite(t).all()
+
+
+def _target(b: int, s: int, r: int, seed: int = 1) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "trans_index": torch.randint(0, s, (b, 2, 3), generator=g),
+        "rot_bins": torch.randint(0, r, (b, 2, 3), generator=g),
+        "gripper_open": torch.randint(0, 2, (b, 2), generator=g),
+        "ignore_collisions": torch.randint(0, 2, (b, 2), generator=g),
+    }
+
+
+def test_shapes_tiny() -> None:
+    model = _tiny()
+    out = model(*_inputs())
+    _check_shapes(out, 2, S, TINY.rotation_bins)
+    assert not torch.allclose(out.trans[:, 0], out.trans[:, 1])  # per-arm decoders and heads differ
+
+
+def test_shapes_non_trivial_size() -> None:
+    """S=36 with 3^3 patches (12^3 = 1728 tokens), wider latents, a few layers, full-length language."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig(
+        patch_size=3,
+        im_channels=16,
+        num_latents=64,
+        latent_dim=64,
+        arm_self_attn_layers=2,
+        joint_self_attn_layers=2,
+        latent_heads=4,
+        latent_dim_head=16,
+        cross_heads=2,
+        cross_dim_head=16,
+        final_dim=16,
+        mlp_dim=64,
+    )
+    model = BimanualPerceiver(cfg, feature_channels=32, voxel_size=36, lang_dim=384)
+    out = model(*_inputs(b=1, s=36, c=32, ld=384, n=77))
+    _check_shapes(out, 1, 36, 72)
+
+
+def test_gradient_reaches_features_lang_and_proprio() -> None:
+    model = _tiny()
+    feats, lang, mask, proprio = _inputs()
+    for t in (feats, lang, proprio):
+        t.requires_grad_(True)
+    loss, _ = policy_losses(model(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
+    loss.backward()
+    for name, t in (("features", feats), ("lang", lang), ("proprio", proprio)):
+        assert t.grad is not None and torch.isfinite(t.grad).all(), name
+        assert t.grad.abs().sum() > 0, name
+    assert (lang.grad[~mask] == 0).all()  # padded tokens get no gradient: they are masked out
+    assert (lang.grad[mask].abs().sum(-1) > 0).all()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert missing == []
+
+
+def test_lang_mask_masks() -> None:
+    model = _tiny().eval()
+    feats, lang, mask, proprio = _inputs()
+    with torch.no_grad():
+        ref = model(feats, lang, mask, proprio)
+        masked = lang.clone()
+        masked[:, -1] = 100.0  # padded position
+        same = model(feats, masked, mask, proprio)
+        real = lang.clone()
+        real[:, 0] += 1.0  # real token
+        other = model(feats, real, mask, proprio)
+    for name in ("trans", "rot", "gripper", "collision"):
+        torch.testing.assert_close(getattr(same, name), getattr(ref, name), atol=1e-6, rtol=0)
+        assert not torch.allclose(getattr(other, name), getattr(ref, name), atol=1e-5), name
+
+
+def test_translation_argmax_layout() -> None:
+    s = 7
+    trans = torch.randn(3, 2, s, s, s) * 0.01
+    want = torch.tensor([[[0, 0, 0], [6, 5, 4]], [[1, 2, 3], [3, 2, 1]], [[6, 0, 6], [0, 6, 0]]])
+    for b in range(3):
+        for a in range(2):
+            x, y, z = want[b, a].tolist()
+            trans[b, a, x, y, z] = 1.0  # [b, arm, x, y, z]
+    got = translation_argmax(trans)
+    assert got.dtype == torch.int64 and got.tolist() == want.tolist()
+    # policy_losses must agree on the layout: a peak at the target index is an exact hit.
+    out = PolicyOutput(trans * 100, torch.zeros(3, 2, 3, 4), torch.zeros(3, 2, 2), torch.zeros(3, 2, 2))
+    tgt = {
+        "trans_index": want,
+        "rot_bins": torch.zeros(3, 2, 3, dtype=torch.int64),
+        "gripper_open": torch.zeros(3, 2, dtype=torch.int64),
+        "ignore_collisions": torch.zeros(3, 2, dtype=torch.int64),
+    }
+    loss, info = policy_losses(out, tgt)
+    assert info["trans_acc"] == 1.0 and info["loss_trans"] < 1e-6
+    with pytest.raises(ValueError, match=r"^trans: expected"):
+        translation_argmax(torch.zeros(2, 7, 7, 7))
+
+
+def test_losses_at_uniform_logits() -> None:
+    b, s, r = 3, 5, 12
+    out = PolicyOutput(
+        torch.zeros(b, 2, s, s, s), torch.zeros(b, 2, 3, r), torch.zeros(b, 2, 2), torch.zeros(b, 2, 2)
+    )
+    loss, info = policy_losses(out, _target(b, s, r))
+    # Summed over the two arms (and three rotation axes), averaged over the batch.
+    assert info["loss_trans"] == pytest.approx(2 * math.log(s**3), rel=1e-5)
+    assert info["loss_rot"] == pytest.approx(2 * 3 * math.log(r), rel=1e-5)
+    assert info["loss_grip"] == pytest.approx(2 * math.log(2), rel=1e-5)
+    assert info["loss_coll"] == pytest.approx(2 * math.log(2), rel=1e-5)
+    expected = 2 * (math.log(s**3) + 3 * math.log(r) + 2 * math.log(2))
+    assert float(loss) == pytest.approx(expected, rel=1e-5) and info["loss_bc"] == pytest.approx(expected)
+    for key in ("trans_acc", "rot_acc", "rot_acc_all", "grip_acc", "coll_acc"):
+        assert 0.0 <= info[key] <= 1.0
+
+
+def test_fit_single_target() -> None:
+    s = 10  # 2^3 tokens, 1000 translation classes: small enough to stay fast on a busy machine
+    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0)
+    inputs = _inputs(b=1, s=s)
+    tgt = _target(1, s, TINY.rotation_bins)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        loss, info = policy_losses(model(*inputs), tgt)
+        first = info if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    _, last = policy_losses(model(*inputs), tgt)
+    r = TINY.rotation_bins  # at init the logits are near uniform: loss ~ sum of log(num classes)
+    assert first["loss_bc"] == pytest.approx(
+        2 * (math.log(s**3) + 3 * math.log(r) + 2 * math.log(2)), rel=0.05
+    )
+    assert last["loss_bc"] < 0.5 * first["loss_bc"]
+    assert last["loss_trans"] < first["loss_trans"] - 1.0
+    assert last["trans_acc"] == 1.0 and last["rot_acc"] == 1.0
+    assert last["grip_acc"] == 1.0 and last["coll_acc"] == 1.0
+    torch.testing.assert_close(translation_argmax(model(*inputs).trans), tgt["trans_index"])
+
+
+def test_bad_inputs_name_argument() -> None:
+    model = _tiny()
+    feats, lang, mask, proprio = _inputs()
+    cases = {
+        "features": (torch.zeros(2, C, S, S, S + 1), lang, mask, proprio),
+        "lang_tokens": (feats, torch.zeros(2, L, LD + 1), mask, proprio),
+        "lang_mask": (feats, lang, mask.float(), proprio),
+        "proprio": (feats, lang, mask, torch.zeros(2, 4)),
+    }
+    for name, args in cases.items():
+        with pytest.raises(ValueError, match=rf"^{name}: expected"):
+            model(*args)
+    with pytest.raises(ValueError, match=r"^features: expected \[B, 6, 20, 20, 20\]"):
+        model(torch.zeros(2, C + 1, S, S, S), lang, mask, proprio)
+    with pytest.raises(ValueError, match="max_lang_tokens"):
+        model(feats, torch.zeros(2, 11, LD), torch.ones(2, 11, dtype=torch.bool), proprio)
+    with pytest.raises(ValueError, match=r"^voxel_size: must be a positive multiple of patch_size=5, got 22"):
+        _tiny(s=22)
+    with pytest.raises(ValueError, match="^num_latents"):
+        _tiny(num_latents=15)
+
+
+def test_bad_targets() -> None:
+    out = PolicyOutput(
+        torch.zeros(1, 2, 4, 4, 4), torch.zeros(1, 2, 3, 6), torch.zeros(1, 2, 2), torch.zeros(1, 2, 2)
+    )
+    good = _target(1, 4, 6)
+    with pytest.raises(ValueError, match="missing 'rot_bins'"):
+        policy_losses(out, {k: v for k, v in good.items() if k != "rot_bins"})
+    with pytest.raises(ValueError, match=r"^target\['trans_index'\]: values must lie in 0..3"):
+        policy_losses(out, {**good, "trans_index": torch.full((1, 2, 3), 4)})
+    with pytest.raises(ValueError, match=r"^target\['gripper_open'\]: expected int64 \[1, 2\]"):
+        policy_losses(out, {**good, "gripper_open": good["gripper_open"].float()})
+
+
+def test_upstream_size_parameter_count() -> None:
+    """PerAct2 sizes: 100^3 grid, 5^3 patches (20^3 tokens), 2048 x 512 latents, 6 blocks per arm + joint."""
+    cfg = PolicyConfig()
+    assert (cfg.patch_size, cfg.num_latents, cfg.latent_dim, cfg.arm_self_attn_layers) == (5, 2048, 512, 6)
+    model = BimanualPerceiver(cfg, feature_channels=128, voxel_size=100, lang_dim=384)
+    assert model.latents.shape == (2048, 512) and model.pos.shape == (20**3, 128)
+    assert [len(arm) for arm in model.arm_layers] == [6, 6] and len(model.joint_layers) == 1
+    d, ff = 512, 4 * 512
+    attn = 2 * d + d * 3 * 512 + (512 * d + d)  # LayerNorm, q / kv (8 heads x 64), out projection
+    geglu = 2 * d + (d * 2 * ff + 2 * ff) + (ff * d + d)  # LayerNorm, in (value + gate), out
+    block = attn + geglu
+    n_blocks = sum(isinstance(m, type(model.joint_layers[0])) for m in model.modules())
+    assert n_blocks == 13 and sum(p.numel() for p in model.joint_layers[0].parameters()) == block
+    total = sum(p.numel() for p in model.parameters())
+    assert 13 * block < total < 13 * block + 12_000_000  # the rest: latents, cross-attn, convs, MLPs
+    assert 60e6 < total < 75e6
+
+
+def test_paper_config_forward_at_40() -> None:
+    """Paper widths at S=40 (8^3 tokens), batch 1, full 77-token language, forward only."""
+    torch.manual_seed(0)
+    model = BimanualPerceiver(PolicyConfig(), feature_channels=128, voxel_size=40, lang_dim=384).eval()
+    with torch.no_grad():
+        out = model(*_inputs(b=1, s=40, c=128, ld=384, n=77))
+    _check_shapes(out, 1, 40, 72)
+    assert translation_argmax(out.trans).shape == (1, 2, 3)

@@ -1,0 +1,137 @@
+"""The training loop end to end: `mgpp train` runs, resumes exactly after kill -9, stops on NaN, runs 2 ranks."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mgpp.train.checkpoint import list_checkpoints, load_checkpoint, resolve_checkpoint
+from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
+
+MGPP = [sys.executable, "-m", "mgpp.cli"]
+
+
+@pytest.fixture(scope="module")
+def config_file(tmp_path_factory, tiny_config) -> Path:
+    path = tmp_path_factory.mktemp("cfg") / "tiny.json"
+    path.write_text(json.dumps(tiny_config("mgpp").to_dict()))
+    return path
+
+
+def _train_args(config: Path, data: Path, out: Path, steps: int, *extra: str) -> list[str]:
+    return [
+        "train", "--config", str(config), "--data", str(data), "--out", str(out), "--steps", str(steps),
+        "--save-every", "3", "--log-every", "1", "--image-every", "0", "--no-progress", *extra,
+    ]  # fmt: skip
+
+
+def _metrics(run: Path) -> dict[int, dict]:
+    return {d["step"]: d for d in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())}
+
+
+def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path, config_file, tiny_dataset):
+    steps = 8
+    whole = tmp_path / "whole"
+    args = _train_args(config_file, tiny_dataset, whole, steps, "--workers", "1")
+    subprocess.run([*MGPP, *args], check=True, capture_output=True, timeout=300)
+
+    cut = tmp_path / "cut"
+    # a longer target so the process is surely still running when killed (steps are pure functions of
+    # the step index, so the stream is the same); kill -9 once a step after the first checkpoint is done
+    proc = subprocess.Popen([*MGPP, *_train_args(config_file, tiny_dataset, cut, 60, "--workers", "1")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if (cut / "metrics.jsonl").exists() and any(s >= 4 for s in _metrics(cut)):
+            break
+        if proc.poll() is not None:
+            pytest.fail("training exited before it could be killed")
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = max(s for s, _ in list_checkpoints(cut))
+    assert 3 <= killed_at < steps
+    resumed = subprocess.run(
+        [*MGPP, *_train_args(config_file, tiny_dataset, cut, steps, "--workers", "1"), "--resume"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    a, b = _metrics(whole), _metrics(cut)
+    assert sorted(a) == sorted(b) == list(range(steps))
+    for s in range(steps):
+        for key in ("loss", "loss_bc", "loss_recon", "loss_task"):
+            assert abs(a[s][key] - b[s][key]) <= 1e-6 * max(1.0, abs(a[s][key])), (
+                s,
+                key,
+                a[s][key],
+                b[s][key],
+            )
+    assert "loss_pred" in a[steps - 1]  # the resumed part crossed the L_Pred / L_Task warm-ups
+    assert (cut / "checkpoints" / "last").resolve().name == f"{steps:06d}"
+
+
+def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(
+    tmp_path, tiny_config, tiny_dataset, monkeypatch
+):
+    from mgpp.models.modeling_mgpp import MGPPAgent
+
+    real = MGPPAgent.forward
+
+    def poisoned(self, batch, step=0):
+        loss, info = real(self, batch, step)
+        return (loss * float("nan"), {**info, "loss_recon": float("nan")}) if step == 3 else (loss, info)
+
+    monkeypatch.setattr(MGPPAgent, "forward", poisoned)
+    run = tmp_path / "run"
+    tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=6, save_every=2, num_workers=0,
+                     image_every=0, progress=False)  # fmt: skip
+    with pytest.raises(
+        TrainingError, match=r"step 3: loss is nan .*loss_recon.*last good checkpoint: .*000002"
+    ):
+        Trainer(tiny_config("mgpp"), tc).fit()
+    assert [s for s, _ in list_checkpoints(run)] == [2]
+    state = load_checkpoint(resolve_checkpoint(run), MGPPAgent(tiny_config("mgpp")), restore_rng=False)
+    assert state["step"] == 2
+
+
+def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, config_file, tiny_dataset):
+    run = tmp_path / "run"
+    ok = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 2, "--workers", "0")],
+                        capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "checkpoint:" in ok.stdout and (run / "tensorboard").is_dir()
+    again = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 2, "--workers", "0")],
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert again.returncode == 1
+    assert "already holds checkpoints; pass --resume" in again.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_gloo_torchrun(tmp_path, config_file, tiny_dataset):
+    run = tmp_path / "ddp"
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_port()),
+        "-m", "mgpp.cli", *_train_args(config_file, tiny_dataset, run, 3, "--workers", "0", "--device", "cpu"),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert [s for s, _ in list_checkpoints(run)] == [3]
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(ln)["step"] for ln in lines] == [0, 1, 2]  # rank 0 alone writes
+    assert res.stdout.count("checkpoint:") == 1
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["world_size"] == 2
