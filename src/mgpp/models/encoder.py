@@ -3,9 +3,10 @@
 Upstream (ManiGaussian, after GNFactor) runs a shallow 3D UNet: a stem at stage_channels[0], three
 stride-2 stages (100 -> 50 -> 25 -> 13), transposed convs back up with skip *sums*, and a 1x1 conv to
 128 channels, so v has the grid's own size: [B, 128, 100, 100, 100]. The paper calls its encoder sparse
-conv; the sparse-conv libraries (spconv, MinkowskiEngine) are not usable in this project's CPU
-environment, so this is the dense equivalent. Dense costs more on mostly empty grids but keeps every voxel's feature
-defined, which the Gaussian regressor's trilinear sampling needs anyway.
+conv; spconv 2.3.8's CPU wheel runs forward but its backward asks for a CUDA stream (no training
+without a GPU), and MinkowskiEngine's last release (2021) is source-only, so this is the dense
+equivalent. Dense costs more on mostly empty grids but keeps every voxel's feature defined, which the
+Gaussian regressor's trilinear sampling needs anyway.
 
 Layout: [b, channel, x, y, z], the layout of mgpp.geometry.voxel. Odd sizes work: each stride-2 conv
 (k3, p1) gives ceil(n / 2), each transposed conv gives 2n, cropped to its skip's size.

@@ -1,0 +1,110 @@
+"""Training-step speed and peak memory per method and preset, on real samples (six cameras at 128x128).
+
+A step = build_inputs (back-projection, voxel grid, cached language) + forward + backward + LAMB step, batch
+1 (upstream's per-GPU batch), with every loss on (warm-ups set to 0). Each (method, preset) runs in its own
+process so the peak resident memory is that configuration's alone. Data loading is measured separately
+by bench/samples.py (workers overlap it with the step).
+
+.venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _machine import machine
+
+
+def one(data: str, method: str, preset: str, steps: int, warmup: int) -> dict:
+    import torch
+    from pytorch_optimizer import Lamb
+
+    from mgpp.data.augment import SampleAugmentation
+    from mgpp.data.samples import SampleDataset, build_samples, collate
+    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.models.inputs import build_inputs
+    from mgpp.models.language import LanguageEncoder
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.sim.types import CAMERAS
+
+    cfg = make_config(method, preset)
+    cfg.loss.pred_warmup_steps = cfg.loss.task_warmup_steps = 0
+    ds = SampleDataset(
+        build_samples([data], CAMERAS), CAMERAS, cfg.inputs.voxel_size, transform=SampleAugmentation(seed=0)
+    )
+    language = LanguageEncoder()
+    agent = MGPPAgent(cfg)
+    opt = Lamb(agent.parameters(), lr=5e-4, weight_decay=1e-6)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times = []
+    for step in range(warmup + steps):
+        raw = collate([ds[step % len(ds)]])
+        t = time.perf_counter()
+        batch = build_inputs(raw, cfg.inputs, language)
+        loss, _ = agent(batch, step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step >= warmup:
+            times.append(time.perf_counter() - t)
+    return {
+        "method": method,
+        "preset": preset,
+        "params_m": sum(p.numel() for p in agent.parameters()) / 1e6,
+        "s_per_step": statistics.median(times),
+        "min_s": min(times),
+        "steps": len(times),
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+        "rss_before_gb": rss0 / 1e6,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", nargs="+", default=["peract2", "gs", "manigaussian", "task_gs", "mgpp"])
+    ap.add_argument(
+        "--paper-methods", nargs="*", default=["peract2", "mgpp"], help="also at the paper preset"
+    )
+    ap.add_argument("--steps", type=int, default=5, help="timed steps at the cpu preset (after 2 warm-up)")
+    ap.add_argument("--paper-steps", type=int, default=1, help="timed steps at the paper preset (after 1)")
+    ap.add_argument("--task", default="bimanual_lift_tray")
+    ap.add_argument("--_one", nargs=5, help=argparse.SUPPRESS)  # child: data method preset steps warmup
+    args = ap.parse_args()
+    if args._one:
+        data, method, preset, steps, warmup = args._one
+        print(json.dumps(one(data, method, preset, int(steps), int(warmup))))
+        return
+    from mgpp.data.collect import CollectConfig, collect  # also selects the GL backend (MUJOCO_GL)
+
+    print(f"machine: {machine()}")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / args.task
+        collect(CollectConfig(args.task, 1, data, resolution=128, progress=False))
+        runs = [(m, "cpu", args.steps, 2) for m in args.methods]
+        runs += [(m, "paper", args.paper_steps, 1) for m in args.paper_methods]
+        print("method        preset  params   s/step (median, min)   peak RSS")
+        for method, preset, steps, warmup in runs:
+            cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup)]
+            res = subprocess.run(cmd, capture_output=True, text=True)
+            if res.returncode:
+                print(f"{method:13s} {preset:6s}  failed: {res.stderr.strip().splitlines()[-1]}")
+                continue
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            print(
+                f"{method:13s} {preset:6s}  {r['params_m']:5.1f}M   {r['s_per_step']:6.2f} s ({r['min_s']:.2f})"
+                f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   ({r['threads']} threads)"
+            )
+
+
+if __name__ == "__main__":
+    main()
