@@ -131,22 +131,77 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_quickstart(args: argparse.Namespace) -> int:
-    """The main job at this stage: collect a few demos and summarise them."""
-    out = Path(args.out)
-    print(f"mgpp quickstart: {args.episodes} expert demos of {args.task} at {args.resolution}px -> {out}")
-    print("(about a minute on a 2-core CPU; training and evaluation join this job as they land)")
-    ns = argparse.Namespace(
-        task=args.task,
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from mgpp.eval.rollout import EvalConfig, evaluate
+
+    cfg = EvalConfig(
+        checkpoint=args.checkpoint,
+        tasks=list(args.task),
+        out=args.out,
         episodes=args.episodes,
-        out=out / "demos",
-        seed=0,
-        resolution=args.resolution,
-        cameras=None,
-        keep_failed=False,
-        no_fast_render=False,
+        start_seed=args.start_seed,
+        max_steps=args.max_steps,
+        video=args.video,
+        video_cameras=tuple(args.video_cameras),
+        workers=args.workers,
     )
-    return _cmd_collect(ns)
+    try:
+        info = evaluate(cfg, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print("\ninterrupted; finished episodes are kept. Rerun the same command to go on.", file=sys.stderr)
+        return 130
+    for task, agg in info["per_task"].items():
+        print(
+            f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}), mean steps {agg['mean_steps']:.1f}"
+        )
+    print(f"-> {Path(args.out) / 'eval_info.json'}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from mgpp.eval.figures import render_episode
+
+    files = render_episode(args.checkpoint, args.data, args.episode, args.out, args.frames)
+    print(f"{len(files)} grid(s) -> {args.out}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from mgpp.eval.report import compare
+
+    md, png = compare(args.runs, args.out)
+    print(md.read_text().split("\n![")[0])
+    print(f"-> {md}, {png}")
+    return 0
+
+
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    from mgpp.quickstart import EXPECTED_MINUTES, QuickstartConfig, run
+
+    cfg = QuickstartConfig(
+        task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
+        workers=args.workers, method=args.method, resolution=args.resolution,
+    )  # fmt: skip
+    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (10, 1000, 5, 128)
+    print(
+        f"mgpp quickstart: {cfg.demos} demos of {cfg.task} -> train {cfg.method} for {cfg.steps} steps -> "
+        f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
+    )
+    if default:
+        print(f"(about {EXPECTED_MINUTES} minutes on a 2-core CPU; interrupt any time, rerun to resume)")
+    else:
+        print("(interrupt any time, rerun the same command to resume)")
+    try:
+        report = run(cfg)
+    except KeyboardInterrupt:
+        print("\ninterrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(f"report: {report}")
+    print(
+        f"  demos {Path(cfg.out) / 'demos'}, run {Path(cfg.out) / 'train'}, evaluation {Path(cfg.out) / 'eval'},"
+    )
+    print(f"  renders {Path(cfg.out) / 'renders'}, videos {Path(cfg.out) / 'eval' / 'videos'}")
+    return 0
 
 
 def _cameras() -> tuple[str, ...]:
@@ -260,13 +315,69 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frame", type=int, default=0, help="stored-frame position for --picture (default 0)")
     s.set_defaults(func=_cmd_dataset)
 
-    s = sub.add_parser("quickstart", help="the main job at a small scale (what `make demo` runs)")
-    s.add_argument(
-        "--task", default=QUICKSTART_TASK, type=_task_arg, help=f"task (default {QUICKSTART_TASK})"
+    s = sub.add_parser(
+        "eval",
+        help="closed-loop success rates of a checkpoint (RLBench2 protocol)",
+        description="Roll the policy out through the keyframe executor: episode i of a task uses seed "
+        "START_SEED + i, ends on success, after MAX_STEPS keyframe actions, or when the executor cannot reach "
+        "a predicted pose (a failure with its reason). Writes OUT/eval_info.json (per episode and per task "
+        "pc_success) and OUT/episodes.jsonl; an interrupted run rerun with the same arguments skips finished "
+        "episodes. Seeds that were training demos of the same task are refused.",
     )
-    s.add_argument("--episodes", type=int, default=3, help="demos to collect (default 3)")
-    s.add_argument("--resolution", type=int, default=128, help="image size (default 128)")
-    s.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
+    s.add_argument("--task", required=True, action="append", type=_task_arg, help="task (repeat for several)")
+    s.add_argument("--episodes", type=int, default=25, help="episodes per task (default 25, RLBench2)")
+    s.add_argument("--start-seed", type=int, default=1000, help="seed of episode 0 (default 1000)")
+    s.add_argument("--max-steps", type=int, default=25, help="keyframe steps per episode (default 25)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
+    s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
+    s.add_argument("--workers", type=int, default=1, help="parallel episode processes (default 1)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_eval)
+
+    s = sub.add_parser(
+        "render",
+        help="picture grids of what the model renders and predicts for a stored episode",
+        description="For each sample of one stored episode, a PNG grid: one row per camera (all six, also "
+        "those the model never supervises on), columns ground truth | current render | rendered instance map "
+        "| leader's predicted next keyframe | follower's | true next keyframe.",
+    )
+    s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
+    s.add_argument("--data", required=True, help="dataset folder")
+    s.add_argument("--episode", type=int, default=0, help="episode index in the dataset (default 0)")
+    s.add_argument("--frames", type=int, nargs="+", help="stored-frame positions (default: every sample)")
+    s.add_argument("--out", required=True, help="output folder for the PNGs")
+    s.set_defaults(func=_cmd_render)
+
+    s = sub.add_parser(
+        "compare",
+        help="table and bar chart of several evaluations (methods x tasks)",
+        description="Read eval_info.json files (or folders holding them) and write OUT/comparison.md (mean "
+        "success per method and task, with the sample std and count over runs of the same method, e.g. "
+        "training seeds) and OUT/comparison.png.",
+    )
+    s.add_argument("runs", nargs="+", help="eval folders or eval_info.json files")
+    s.add_argument("--out", default=".", help="output folder (default: current)")
+    s.set_defaults(func=_cmd_compare)
+
+    s = sub.add_parser(
+        "quickstart",
+        help="the main job at a small scale (what `make demo` runs)",
+        description="Collect demos of one task, train the agent at the cpu preset, evaluate a few episodes "
+        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 17 minutes on a "
+        "2-core CPU; flags scale it up. Every stage resumes when the command is rerun.",
+    )
+    s.add_argument(
+        "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"
+    )
+    s.add_argument("--demos", type=int, default=10, help="expert demos to collect (default 10)")
+    s.add_argument("--steps", type=int, default=1000, help="training steps (default 1000)")
+    s.add_argument("--episodes", type=int, default=5, help="evaluation episodes (default 5)")
+    s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
+    s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
+    s.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")
+    s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     s.set_defaults(func=_cmd_quickstart)
     return p
 

@@ -8,6 +8,7 @@ for the predictions), so a camera not used for supervision is a novel view.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -87,7 +88,73 @@ def _camera(frame: dict) -> dict[str, torch.Tensor]:
     }
 
 
-def write_png(grid: np.ndarray, path) -> None:  # noqa: ANN001
+def write_png(grid: np.ndarray, path: str | Path) -> None:
     import imageio.v3 as iio
 
     iio.imwrite(path, grid)
+
+
+def render_episode(
+    checkpoint: str | Path,
+    data: str | Path,  # dataset folder (from `mgpp collect`)
+    episode: int,  # episode index in the folder's manifest
+    out: str | Path,
+    frames: Sequence[int] | None = None,  # stored-frame positions to draw (default: every sample start)
+) -> list[Path]:
+    """PNG grids (every camera: truth | render | instances | leader | follower | next truth) for the
+    samples of one stored episode, from the checkpoint's agent. Returns the files written."""
+    from mgpp.data.dataset import episode_path
+    from mgpp.data.episode import read_episode
+    from mgpp.data.samples import SampleDataset, SampleIndex, collate, episode_samples
+    from mgpp.eval.rollout import load_agent
+    from mgpp.models.inputs import build_inputs
+    from mgpp.models.language import LanguageEncoder
+    from mgpp.sim.types import CAMERAS
+
+    agent, _, ckpt, step = load_agent(checkpoint)
+    if agent.regressor is None:
+        raise ValueError(f"{ckpt}: method {agent.cfg.method!r} has no Gaussian branch to render")
+    path = episode_path(Path(data), episode)
+    samples = episode_samples(path, read_episode(path, load_images=False))
+    if frames is not None:
+        wanted = set(frames)
+        samples = [s for s in samples if s.start_pos in wanted]
+        if not samples:
+            raise ValueError(f"{path}: none of the frames {sorted(wanted)} starts a sample")
+    ds = SampleDataset(SampleIndex(samples), CAMERAS, agent.cfg.inputs.voxel_size, agent.cfg.inputs.bounds,
+                       classes=agent.cfg.classes)  # fmt: skip
+    language = LanguageEncoder.from_config(agent.cfg.language)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for k in range(len(ds)):
+        s = samples[k]
+        batch = build_inputs(collate([ds[k]]), agent.cfg.inputs, language)
+        grid = scene_grid(agent, batch, CAMERAS)
+        file = out / f"episode{episode:03d}_frame{s.start_step:04d}_to{s.next_step:04d}.png"
+        title = (
+            f"{agent.cfg.method} @ step {step}: {path.name}, frame {s.start_step} -> keyframe {s.next_step}"
+        )
+        write_png(with_header(grid, COLUMNS, title), file)
+        written.append(file)
+    return written
+
+
+def with_header(grid: np.ndarray, columns: Sequence[str], title: str = "") -> np.ndarray:
+    """The grid with a caption strip above it: the title, then each column's name over its column."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = grid.shape[:2]
+    dpi, strip_h = 100, 34
+    fig = plt.figure(figsize=(w / dpi, strip_h / dpi), dpi=dpi)
+    fig.patch.set_facecolor("black")
+    fig.text(0.005, 0.75, title, va="center", ha="left", fontsize=7, color="white")
+    for i, name in enumerate(columns):
+        fig.text((i + 0.5) / len(columns), 0.25, name, va="center", ha="center", fontsize=7, color="white")
+    fig.canvas.draw()
+    strip = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    plt.close(fig)
+    return np.concatenate([strip[:strip_h, :w], grid], axis=0)

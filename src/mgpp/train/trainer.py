@@ -25,6 +25,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from mgpp.data.augment import SampleAugmentation
+from mgpp.data.dataset import load_manifest
 from mgpp.data.samples import SampleDataset, build_samples, collate, task_uniform_weights
 from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
@@ -90,6 +91,7 @@ class Trainer:
         self.run = Path(train_cfg.out)
         self.start_step = 0
         self.world_size = 1  # processes of the current launch (set in fit)
+        self.dataset_info: dict[str, Any] = {}
         self._resume_from: Path | None = None
         if resume:
             if not list_checkpoints(self.run):
@@ -108,7 +110,12 @@ class Trainer:
             raise TrainingError("no dataset folders given (--data DIR [DIR ...])")
 
     def config_dict(self) -> dict[str, Any]:
-        return {"agent": self.cfg.to_dict(), "train": asdict(self.tc), "world_size": self.world_size}
+        return {
+            "agent": self.cfg.to_dict(),
+            "train": asdict(self.tc),
+            "world_size": self.world_size,
+            "dataset": self.dataset_info,  # what evaluation needs: image size, and seeds it must not reuse
+        }
 
     # ------------------------------------------------------------------ set-up
     def _setup(self, dist: DistInfo) -> None:
@@ -118,6 +125,7 @@ class Trainer:
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
+        self.dataset_info = dataset_info(tc.data)
         transform = SampleAugmentation(cfg.inputs.bounds, seed=tc.seed, enabled=tc.augment)
         ds = SampleDataset(
             index, cams, cfg.inputs.voxel_size, cfg.inputs.bounds, classes=cfg.classes, transform=transform
@@ -241,6 +249,23 @@ class Trainer:
             self.agent.train()
         if grid is not None:
             writer.add_image("train/renders", grid, step, dataformats="HWC")
+
+
+def dataset_info(dirs: list[str]) -> dict[str, Any]:
+    """Image size, cameras and per-task demo seeds of the training folders (from their manifests)."""
+    tasks: dict[str, Any] = {}
+    resolutions = set()
+    for d in dirs:
+        m = load_manifest(Path(d))
+        resolutions.add(int(m["resolution"]))
+        entry = tasks.setdefault(m["task"], {"dirs": [], "seeds": []})
+        entry["dirs"].append(str(Path(d).resolve()))
+        entry["seeds"] = sorted(set(entry["seeds"]) | {int(e["seed"]) for e in m["episodes"]})
+    if len(resolutions) > 1:
+        raise TrainingError(
+            f"dataset folders mix image sizes {sorted(resolutions)}; collect them at one size"
+        )
+    return {"resolution": resolutions.pop() if resolutions else None, "tasks": tasks}
 
 
 def _lamb(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:

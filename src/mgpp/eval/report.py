@@ -1,0 +1,155 @@
+"""Reports: comparison tables across runs (methods x tasks, mean and spread over training seeds), bar
+charts, training curves, and the one-page quickstart report."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METHOD_ORDER = ("peract2", "gs", "manigaussian", "task_gs", "mgpp")
+
+
+def load_eval_info(path: str | Path) -> dict[str, Any]:
+    """An eval_info.json, given the file or the folder holding it; one-line errors naming the path."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "eval_info.json"
+    try:
+        info = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{p}: no eval_info.json (run `mgpp eval` first)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from None
+    for key in ("method", "per_task"):
+        if key not in info:
+            raise ValueError(f"{p}: not an eval_info.json (no {key!r})")
+    return info
+
+
+def comparison(infos: list[dict[str, Any]]) -> dict[str, Any]:
+    """{"tasks": [...], "methods": [...], "cells": {method: {task: [pc_success per run]}}}."""
+    cells: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    tasks: list[str] = []
+    for info in infos:
+        for task, agg in info["per_task"].items():
+            cells[info["method"]][task].append(float(agg["pc_success"]))
+            if task not in tasks:
+                tasks.append(task)
+    methods = sorted(cells, key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else 99, m))
+    return {"tasks": tasks, "methods": methods, "cells": {m: dict(cells[m]) for m in methods}}
+
+
+def _cell(values: list[float]) -> str:
+    if not values:
+        return "-"
+    mean = float(np.mean(values))
+    if len(values) == 1:
+        return f"{mean:.1f}"
+    return f"{mean:.1f} ± {float(np.std(values, ddof=1)):.1f} (n={len(values)})"
+
+
+def markdown_table(comp: dict[str, Any]) -> str:
+    """Methods x tasks: mean success (%) and, over several runs of a method, the sample std and count."""
+    tasks = comp["tasks"]
+    lines = ["| method | " + " | ".join(f"`{t}`" for t in tasks) + " | average |"]
+    lines.append("|---" * (len(tasks) + 2) + "|")
+    for m in comp["methods"]:
+        row = comp["cells"][m]
+        means = [float(np.mean(row[t])) for t in tasks if row.get(t)]
+        avg = f"{np.mean(means):.1f}" if means else "-"
+        lines.append(f"| `{m}` | " + " | ".join(_cell(row.get(t, [])) for t in tasks) + f" | {avg} |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(comp: dict[str, Any], path: str | Path, title: str = "success rate (%)") -> Path:
+    """Grouped bars (tasks on x, one bar per method), error bars = std over runs where there are several."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks, methods = comp["tasks"], comp["methods"]
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(tasks) + 1.5), 3.2), dpi=120)
+    x = np.arange(len(tasks))
+    for i, m in enumerate(methods):
+        vals = [comp["cells"][m].get(t, []) for t in tasks]
+        means = [float(np.mean(v)) if v else 0.0 for v in vals]
+        errs = [float(np.std(v, ddof=1)) if len(v) > 1 else 0.0 for v in vals]
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width, means, width, yerr=errs, capsize=2, label=m)
+    ax.set_xticks(x, [t.removeprefix("bimanual_") for t in tasks], rotation=15, fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel(title)
+    ax.legend(fontsize=7, ncol=min(len(methods), 5), loc="upper right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
+    """Write OUT/comparison.md and OUT/comparison.png from several eval_info files; returns both paths."""
+    infos = [load_eval_info(p) for p in paths]
+    comp = comparison(infos)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    png = bar_chart(comp, out / "comparison.png")
+    runs = "\n".join(
+        f"- `{info['method']}` (train seed {info.get('train_seed')}, step {info.get('step')}): "
+        f"{info['aggregated']['n_episodes']} episodes, checkpoint `{info['checkpoint']}`"
+        for info in infos
+    )
+    md = out / "comparison.md"
+    md.write_text(
+        "# Success rates (%)\n\nMean over runs; with several runs of a method: ± sample std over them and n.\n\n"
+        + markdown_table(comp)
+        + f"\n![success rates]({png.name})\n\nRuns:\n{runs}\n"
+    )
+    return md, png
+
+
+def training_curves(metrics_file: str | Path, path: str | Path) -> Path | None:
+    """Loss curves of a run's metrics.jsonl (BC, render, prediction losses; translation accuracy)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(ln) for ln in Path(metrics_file).read_text().splitlines() if ln.strip()]
+    if not rows:
+        return None
+    fig, axes = plt.subplots(1, 3, figsize=(10, 2.8), dpi=110)
+    panels = (
+        ("loss_bc", "loss_trans"),
+        ("loss_recon", "loss_pred_next", "loss_pred_leader"),
+        ("trans_acc", "rot_acc"),
+    )
+    for ax, keys in zip(axes, panels, strict=True):
+        for k in keys:
+            pts = [(r["step"], r[k]) for r in rows if k in r and math.isfinite(r[k])]
+            if pts:
+                s, v = zip(*pts, strict=True)
+                ax.plot(s, _smooth(np.asarray(v)), label=k, lw=1.2)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _smooth(v: np.ndarray, k: int = 5) -> np.ndarray:
+    if len(v) < 2 * k:
+        return v
+    pad = np.pad(v, (k // 2, k - 1 - k // 2), mode="edge")
+    return np.convolve(pad, np.ones(k) / k, mode="valid")

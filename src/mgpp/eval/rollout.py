@@ -1,0 +1,353 @@
+"""Closed-loop evaluation as RLBench2 does it: the policy acts through the keyframe executor until the task
+succeeds or the keyframe-step budget is spent; an executor failure ends the episode as a failure.
+
+Results go to OUT/eval_info.json (LeRobot-style: per-episode entries with seeds, aggregated `pc_success`
+per task and overall). Each finished episode is also appended to OUT/episodes.jsonl, so an interrupted
+evaluation rerun with the same arguments skips the episodes it already has.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+log = logging.getLogger(__name__)
+
+MAX_STEPS = 25  # keyframe steps per episode (RLBench2)
+EPISODES = 25  # episodes per task (RLBench2)
+START_SEED = 1000  # first evaluation seed; collection starts at 0, so defaults never overlap
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: str  # RUN, RUN/checkpoints, RUN/checkpoints/last or RUN/checkpoints/<step>
+    tasks: list[str]  # tasks to evaluate (need not be the training tasks)
+    out: str  # folder for eval_info.json, episodes.jsonl, videos/
+    episodes: int = EPISODES  # episodes per task
+    start_seed: int = START_SEED  # episode i of a task uses seed start_seed + i
+    max_steps: int = MAX_STEPS  # keyframe actions per episode before it counts as a failure
+    video: bool = False  # write videos/<task>_<index>_seed<seed>.mp4 per episode
+    video_cameras: tuple[str, ...] = ("front",)  # cameras side by side in the video
+    video_every: int = 2  # control steps between video frames
+    workers: int = 1  # parallel episode processes
+    device: str = "cpu"  # where the policy runs
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    index: int  # episode index within the task
+    seed: int
+    success: bool
+    steps: int  # keyframe actions taken
+    failure: str | None  # why it failed (executor error or step budget); None on success
+    seconds: float
+    inference_s: float  # building inputs + policy forward
+    simulation_s: float  # executor (physics and control)
+    rendering_s: float  # camera images for the policy (and video frames)
+    video: str | None = None
+
+
+def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
+    """(agent in eval mode, the run's full config dict, checkpoint folder, its training step)."""
+    from mgpp.models.configuration_mgpp import AgentConfig
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
+
+    path = resolve_checkpoint(Path(checkpoint))
+    full = read_config(path)
+    agent = MGPPAgent(AgentConfig.from_dict(full["agent"]))
+    state = load_checkpoint(path, agent, restore_rng=False)
+    return agent.to(device).eval(), full, path, int(state["step"])
+
+
+def check_seeds(full_config: dict, tasks: Sequence[str], start_seed: int, episodes: int) -> None:
+    """Refuse evaluation seeds that were training demos of the same task (they would measure recall)."""
+    if not (full_config.get("dataset") or {}).get("tasks"):
+        log.warning("checkpoint config lists no training seeds; cannot check evaluation seeds for overlap")
+    trained = (full_config.get("dataset") or {}).get("tasks", {})
+    seeds = set(range(start_seed, start_seed + episodes))
+    for task in tasks:
+        used = seeds & set(trained.get(task, {}).get("seeds", []))
+        if used:
+            hi = max(trained[task]["seeds"])
+            raise ValueError(
+                f"evaluation seeds {start_seed}..{start_seed + episodes - 1} of {task} overlap its "
+                f"{len(trained[task]['seeds'])} training demos' seeds ({len(used)} shared, e.g. {min(used)}); "
+                f"use --start-seed {hi + 1} or higher"
+            )
+
+
+class _Video:
+    def __init__(self, env: Any, cameras: Sequence[str], every: int) -> None:
+        self.env, self.cameras, self.every = env, list(cameras), max(1, every)
+        self.frames: list[np.ndarray] = []
+        self.seconds = 0.0
+
+    def grab(self) -> None:
+        t = time.perf_counter()
+        frames = self.env.renderer.render(self.env.env.sim.data._data, self.cameras)
+        self.frames.append(np.concatenate([frames[c].rgb for c in self.cameras], axis=1))
+        self.seconds += time.perf_counter() - t
+
+    def on_control_step(self) -> None:
+        if self.env.t % self.every == 0:
+            self.grab()
+
+    def write(self, path: Path, fps: int = 20) -> None:
+        import imageio.v2 as iio
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.mp4")
+        with iio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1, quality=7) as w:
+            for f in self.frames:
+                w.append_data(f)
+        os.replace(tmp, path)
+
+
+def run_episode(
+    agent: Any,
+    language: Any,
+    env: Any,
+    seed: int,
+    index: int,
+    max_steps: int = MAX_STEPS,
+    video_path: Path | None = None,
+    video_cameras: Sequence[str] = ("front",),
+    video_every: int = 2,
+) -> EpisodeResult:
+    """One closed-loop episode; never raises for what the policy does (errors become failure reasons)."""
+    from mgpp.models.inputs import build_inputs, observation_batch
+
+    cfg = agent.cfg
+    cams = list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera)))
+    t_start = time.perf_counter()
+    t_inf = t_sim = t_ren = 0.0
+    t = time.perf_counter()
+    obs = env.reset(seed, images=False)
+    t_sim += time.perf_counter() - t
+    t = time.perf_counter()
+    obs.cameras = env.observe(cams).cameras
+    t_ren += time.perf_counter() - t
+    instruction = env.instruction()
+    video = _Video(env, video_cameras, video_every) if video_path is not None else None
+    if video is not None:
+        video.grab()
+    success, failure, steps = False, None, 0
+    for k in range(max_steps):
+        t = time.perf_counter()
+        with torch.no_grad():
+            batch = build_inputs(
+                observation_batch(obs, instruction, k, cams), cfg.inputs, language, agent_device(agent)
+            )
+            (action,) = agent.select_action(batch)
+        t_inf += time.perf_counter() - t
+        t, grabbed = time.perf_counter(), video.seconds if video else 0.0
+        res = env.step(action, on_control_step=video.on_control_step if video else None, images=False)
+        in_step_video = (video.seconds - grabbed) if video else 0.0  # frames grabbed inside the control loop
+        t_sim += time.perf_counter() - t - in_step_video
+        steps = k + 1
+        if res.error is not None:
+            failure = f"executor: {res.error}"
+            break
+        if res.success:
+            success = True
+            break
+        t = time.perf_counter()
+        obs = res.obs
+        obs.cameras = env.observe(cams).cameras
+        t_ren += time.perf_counter() - t
+    else:
+        failure = f"no success within {max_steps} keyframe steps"
+    if video is not None:
+        video.grab()
+        video.write(video_path)
+        t_ren += video.seconds  # grabbing and encoding the video frames count as rendering
+    return EpisodeResult(
+        task=env.task,
+        index=index,
+        seed=seed,
+        success=success,
+        steps=steps,
+        failure=failure,
+        seconds=time.perf_counter() - t_start,
+        inference_s=t_inf,
+        simulation_s=t_sim,
+        rendering_s=t_ren,
+        video=str(video_path) if video_path is not None else None,
+    )
+
+
+def agent_device(agent: Any) -> torch.device:
+    return next(agent.parameters()).device
+
+
+# ---------------------------------------------------------------------------------------------- runner
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
+    torch.set_num_threads(threads)
+    from mgpp.models.language import LanguageEncoder
+
+    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device)
+    _WORKER.update(agent=agent, language=LanguageEncoder.from_config(agent.cfg.language, cfg.device), envs={})
+    _WORKER.update(cfg=cfg, resolution=resolution)
+
+
+def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
+    from mgpp.sim.env import BimanualEnv
+    from mgpp.sim.types import CAMERAS
+
+    task, index, seed = job
+    cfg: EvalConfig = _WORKER["cfg"]
+    envs = _WORKER["envs"]
+    if task not in envs:
+        envs[task] = BimanualEnv(task, resolution=_WORKER["resolution"], cameras=list(CAMERAS))
+    video = Path(cfg.out) / "videos" / f"{task}_{index:03d}_seed{seed}.mp4" if cfg.video else None
+    try:
+        return run_episode(
+            _WORKER["agent"], _WORKER["language"], envs[task], seed, index, cfg.max_steps, video,
+            cfg.video_cameras, cfg.video_every,
+        )  # fmt: skip
+    except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded, the evaluation goes on
+        log.exception("episode %s/%d (seed %d) crashed", task, index, seed)
+        return EpisodeResult(task, index, seed, False, 0, f"crash: {type(e).__name__}: {e}", 0.0, 0, 0, 0)
+
+
+def _done_episodes(path: Path, checkpoint: str, max_steps: int) -> dict[tuple[str, int], EpisodeResult]:
+    done = {}
+    if not path.exists():
+        return done
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a kill: that episode is simply redone
+            continue
+        if d.pop("checkpoint", None) == checkpoint and d.pop("max_steps", None) == max_steps:
+            r = EpisodeResult(**d)
+            done[(r.task, r.seed)] = r
+    return done
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    """Run every (task, episode), write OUT/eval_info.json, return its content."""
+    from mgpp.sim.tasks import task_names
+
+    unknown = [t for t in cfg.tasks if t not in task_names()]
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; `mgpp tasks` lists them")
+    if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.workers < 1:
+        raise ValueError("episodes, max_steps and workers must all be >= 1")
+    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
+    check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
+    resolution = int((full.get("dataset") or {}).get("resolution") or 128)
+    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt)})  # workers load exactly this folder
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "episodes.jsonl"
+    done = _done_episodes(log_path, str(ckpt), cfg.max_steps)
+    jobs = [
+        (task, i, cfg.start_seed + i)
+        for task in cfg.tasks
+        for i in range(cfg.episodes)
+        if (task, cfg.start_seed + i) not in done
+    ]
+    results = [
+        done[(t, cfg.start_seed + i)]
+        for t in cfg.tasks
+        for i in range(cfg.episodes)
+        if (t, cfg.start_seed + i) in done
+    ]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="eval", unit="episode", dynamic_ncols=True)
+    threads = max(1, (os.cpu_count() or 1) // cfg.workers)
+    with open(log_path, "a") as log_file:
+
+        def record(r: EpisodeResult) -> None:
+            results.append(r)
+            log_file.write(
+                json.dumps({**asdict(r), "checkpoint": str(ckpt), "max_steps": cfg.max_steps}) + "\n"
+            )
+            log_file.flush()
+            if bar is not None:
+                n_ok = sum(x.success for x in results)
+                bar.update(1)
+                bar.set_postfix(success=f"{n_ok}/{len(results)}", refresh=False)
+
+        if cfg.workers == 1:
+            _worker_init(cfg, resolution, torch.get_num_threads())
+            try:
+                for job in jobs:
+                    record(_worker_episode(job))
+            finally:
+                for env in _WORKER.get("envs", {}).values():
+                    env.close()
+                _WORKER.clear()
+        else:
+            ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
+            with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(cfg, resolution, threads)) as pool:
+                for r in pool.imap_unordered(_worker_episode, jobs):
+                    record(r)
+    if bar is not None:
+        bar.close()
+    info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0)
+    tmp = out / "eval_info.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2) + "\n")
+    os.replace(tmp, out / "eval_info.json")
+    return info
+
+
+def eval_info(
+    results: list[EpisodeResult], cfg: EvalConfig, full: dict, checkpoint: str, step: int, seconds: float
+) -> dict[str, Any]:
+    results = sorted(results, key=lambda r: (cfg.tasks.index(r.task), r.index))
+    per_task = {}
+    for task in cfg.tasks:
+        rs = [r for r in results if r.task == task]
+        per_task[task] = {
+            "pc_success": 100.0 * sum(r.success for r in rs) / max(len(rs), 1),
+            "n_episodes": len(rs),
+            "successes": sum(r.success for r in rs),
+            "mean_steps": float(np.mean([r.steps for r in rs])) if rs else 0.0,
+            "eval_s": float(sum(r.seconds for r in rs)),
+            "seeds": [r.seed for r in rs],
+        }
+    n = len(results)
+    return {
+        "checkpoint": checkpoint,
+        "step": step,
+        "method": full["agent"]["method"],
+        "preset": full["agent"].get("preset"),
+        "train_seed": full.get("train", {}).get("seed"),
+        "max_steps": cfg.max_steps,
+        "start_seed": cfg.start_seed,
+        "per_task": per_task,
+        "aggregated": {
+            "pc_success": 100.0 * sum(r.success for r in results) / max(n, 1),
+            "n_episodes": n,
+            "eval_s": seconds,
+            "mean_inference_s": float(np.mean([r.inference_s for r in results])) if n else 0.0,
+            "mean_simulation_s": float(np.mean([r.simulation_s for r in results])) if n else 0.0,
+            "mean_rendering_s": float(np.mean([r.rendering_s for r in results])) if n else 0.0,
+        },
+        "per_episode": [asdict(r) for r in results],
+        "eval_config": asdict(cfg),
+        "config": full,
+    }

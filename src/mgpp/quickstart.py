@@ -1,0 +1,166 @@
+"""The main job, small: collect demos -> train `mgpp` at the cpu preset -> evaluate -> render -> report.
+
+Every stage resumes: rerunning the same command after an interruption keeps the finished demos, continues
+training from the last checkpoint and skips evaluated episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+EXPECTED_MINUTES = 17  # measured default run on the 2-core development machine, rounded up
+
+
+@dataclass
+class QuickstartConfig:
+    task: str = "bimanual_lift_tray"  # the one task of the demo
+    demos: int = 10  # expert demonstrations to collect (seeds 0..demos-1)
+    resolution: int = 128  # camera image size
+    method: str = "mgpp"  # agent (--method of `mgpp train`)
+    steps: int = 1000  # training steps at the cpu preset
+    lr: float = 2e-3  # LAMB learning rate: 4x upstream's 5e-4, which needs ~100x more steps than this budget
+    episodes: int = 5  # evaluation episodes (seeds 1000..)
+    max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
+    workers: int = 2  # evaluation processes
+    out: str = "runs/quickstart"  # everything goes under this folder
+    seed: int = 0  # training seed
+
+
+def run(cfg: QuickstartConfig, log: Any = print) -> Path:
+    """Run all stages; returns the report's path."""
+    from mgpp.data.collect import CollectConfig, collect
+    from mgpp.data.dataset import format_summary, summarize
+    from mgpp.eval.figures import render_episode
+    from mgpp.eval.report import comparison, markdown_table, training_curves
+    from mgpp.eval.rollout import EvalConfig, evaluate
+    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.train.checkpoint import list_checkpoints
+    from mgpp.train.trainer import TrainConfig, Trainer
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    times: dict[str, float] = {}
+    demos, run_dir, eval_dir, renders = out / "demos", out / "train", out / "eval", out / "renders"
+
+    log(f"[1/4] collecting {cfg.demos} expert demos of {cfg.task} -> {demos}")
+    t = time.perf_counter()
+    collect(CollectConfig(cfg.task, cfg.demos, demos, resolution=cfg.resolution))
+    times["collect"] = time.perf_counter() - t
+
+    log(f"[2/4] training {cfg.method} (cpu preset) for {cfg.steps} steps -> {run_dir}")
+    t = time.perf_counter()
+    done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
+    if done < cfg.steps:
+        tc = TrainConfig(data=[str(demos)], out=str(run_dir), steps=cfg.steps, lr=cfg.lr, seed=cfg.seed,
+                         save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
+        Trainer(make_config(cfg.method, "cpu", seed=cfg.seed), tc, resume=done > 0).fit()
+    times["train"] = time.perf_counter() - t
+
+    log(f"[3/4] evaluating {cfg.episodes} episodes (seeds 1000..{999 + cfg.episodes}) -> {eval_dir}")
+    t = time.perf_counter()
+    info = evaluate(
+        EvalConfig(
+            str(run_dir),
+            [cfg.task],
+            str(eval_dir),
+            episodes=cfg.episodes,
+            max_steps=cfg.max_steps,
+            video=True,
+            video_cameras=("front", "overhead"),
+            workers=cfg.workers,
+        )  # fmt: skip
+    )
+    times["eval"] = time.perf_counter() - t
+
+    log(f"[4/4] rendering demo episode 0 from every camera -> {renders}")
+    t = time.perf_counter()
+    grids = render_episode(run_dir, demos, 0, renders)
+    times["render"] = time.perf_counter() - t
+
+    curves = training_curves(run_dir / "metrics.jsonl", out / "training_curves.png")
+    report = out / "report.md"
+    report.write_text(
+        _report(
+            cfg,
+            info,
+            format_summary(summarize(demos)),
+            grids,
+            curves,
+            times,
+            markdown_table(comparison([info])),
+        )
+    )
+    (out / "quickstart.json").write_text(
+        json.dumps({"config": asdict(cfg), "seconds": times}, indent=2) + "\n"
+    )
+    return report
+
+
+def _report(cfg, info, dataset_summary, grids, curves, times, table) -> str:  # noqa: ANN001
+    out = Path(cfg.out)
+    rel = lambda p: Path(p).resolve().relative_to(out.resolve()).as_posix()  # noqa: E731
+    agg = info["aggregated"]
+    last = _last_metrics(out / "train" / "metrics.jsonl")
+    eps = "\n".join(
+        f"| {e['index']} | {e['seed']} | {'yes' if e['success'] else 'no'} | {e['steps']} | "
+        f"{e['failure'] or ''} | {e['seconds']:.1f} | "
+        + (f"[mp4]({rel(e['video'])})" if e.get("video") else "")
+        + " |"
+        for e in info["per_episode"]
+    )
+    grid = grids[min(len(grids) - 1, len(grids) // 2)] if grids else None
+    total = sum(times.values())
+    return f"""# mgpp quickstart report
+
+`mgpp quickstart --task {cfg.task} --demos {cfg.demos} --steps {cfg.steps} --episodes {cfg.episodes}`
+(method `{cfg.method}`, cpu preset, LAMB lr {cfg.lr}, seed {cfg.seed}); total {total / 60:.1f} min:
+collect {times["collect"]:.0f} s, train {times["train"]:.0f} s, evaluate {times["eval"]:.0f} s,
+render {times["render"]:.0f} s.
+
+## Data
+
+```
+{dataset_summary}
+```
+
+## Training
+
+Last logged step: {_fmt(last)}
+
+![training curves]({rel(curves) if curves else ""})
+
+## Evaluation ({agg["n_episodes"]} episodes, at most {cfg.max_steps} keyframe steps, seeds from {info["start_seed"]})
+
+{table}
+| episode | seed | success | steps | failure | seconds | video |
+|---|---|---|---|---|---|---|
+{eps}
+
+Per episode on average: policy inference {agg["mean_inference_s"]:.1f} s, simulation
+{agg["mean_simulation_s"]:.1f} s, rendering {agg["mean_rendering_s"]:.1f} s.
+
+## What the world model sees and predicts
+
+Rows: the six cameras (front, overhead, over-shoulder left/right, wrist left/right); the model's input
+grid merges them all, and every panel is rendered from that camera's real pose. Columns: ground truth |
+current render | rendered instance map | leader's prediction (stabilizing arm's move) | follower's
+prediction (both arms) | true next keyframe.
+
+![render grid]({rel(grid) if grid else ""})
+
+All grids of demo episode 0: `renders/`. Full results: `eval/eval_info.json`.
+"""
+
+
+def _last_metrics(path: Path) -> dict[str, float]:
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()] if path.exists() else []
+    return json.loads(lines[-1]) if lines else {}
+
+
+def _fmt(m: dict[str, float]) -> str:
+    keys = ("step", "loss", "loss_bc", "trans_acc", "rot_acc", "loss_recon", "loss_task", "loss_pred")
+    return ", ".join(f"{k} {m[k]:.4g}" for k in keys if k in m) or "none"

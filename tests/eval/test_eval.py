@@ -1,0 +1,143 @@
+"""Evaluation end to end at the tiniest size, seed refusal, executor failures, resume, and `compare`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from mgpp.eval.report import compare, comparison, markdown_table
+from mgpp.eval.rollout import EvalConfig, check_seeds, evaluate, load_agent, run_episode
+
+MGPP = [sys.executable, "-m", "mgpp.cli"]
+TASK = "bimanual_lift_tray"
+
+
+@pytest.fixture(scope="module")
+def quickstart(tmp_path_factory) -> Path:
+    """`mgpp quickstart` at the tiniest size: 1 demo, 3 training steps, 1 evaluation episode, 32 px."""
+    out = tmp_path_factory.mktemp("qs") / "run"
+    res = subprocess.run(
+        [*MGPP, "quickstart", "--task", TASK, "--demos", "1", "--steps", "3", "--episodes", "1",
+         "--resolution", "32", "--workers", "1", "--out", str(out)],
+        capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert f"report: {out / 'report.md'}" in res.stdout
+    return out
+
+
+def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
+    info = json.loads((quickstart / "eval" / "eval_info.json").read_text())
+    assert info["method"] == "mgpp" and info["step"] == 3
+    (ep,) = info["per_episode"]
+    assert ep["seed"] == 1000 and ep["task"] == TASK and isinstance(ep["success"], bool)
+    assert 1 <= ep["steps"] <= 25 and (ep["success"] or ep["failure"])
+    assert ep["seconds"] > 0 and ep["inference_s"] > 0 and ep["simulation_s"] > 0
+    agg = info["per_task"][TASK]
+    assert agg["n_episodes"] == 1 and agg["pc_success"] == 100.0 * ep["success"]
+    assert info["aggregated"]["n_episodes"] == 1
+
+    import imageio_ffmpeg
+
+    frames = imageio_ffmpeg.read_frames(ep["video"])
+    meta = next(frames)
+    assert meta["size"] == (64, 32)  # front | overhead, 32 px each
+    assert sum(1 for _ in frames) >= 2
+
+    grids = sorted((quickstart / "renders").glob("episode000_*.png"))
+    assert grids
+    img = iio.imread(grids[0])
+    assert img.shape[1] == 6 * 32 and img.shape[0] >= 6 * 32  # six columns; six camera rows + caption
+    assert img[-6 * 32 :, :32].std() > 0  # the truth column shows a real image
+
+    report = (quickstart / "report.md").read_text()
+    assert "| `mgpp` |" in report and "![render grid](renders/" in report
+    assert (quickstart / "training_curves.png").exists()
+
+
+def test_seeds_of_training_demos_are_refused(quickstart):
+    res = subprocess.run(
+        [*MGPP, "eval", "--checkpoint", str(quickstart / "train"), "--task", TASK, "--start-seed", "0",
+         "--episodes", "2", "--out", str(quickstart / "bad_eval")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert "overlap" in res.stderr and "--start-seed 1" in res.stderr
+    assert not (quickstart / "bad_eval" / "eval_info.json").exists()
+    full = {"dataset": {"tasks": {TASK: {"seeds": [0, 1, 2]}}}}
+    check_seeds(full, [TASK], 3, 25)  # just past the demos: fine
+    check_seeds(full, ["bimanual_push_box"], 0, 25)  # another task's seeds are its own
+    with pytest.raises(ValueError, match="overlap"):
+        check_seeds(full, [TASK], 2, 1)
+
+
+def test_executor_failure_is_a_recorded_failure_not_a_crash(quickstart):
+    from mgpp.models.language import LanguageEncoder
+    from mgpp.sim.env import BimanualEnv
+    from mgpp.sim.types import CAMERAS, ArmAction, BimanualAction
+
+    agent, _, _, _ = load_agent(quickstart / "train")
+    down = np.array([1.0, 0.0, 0.0, 0.0])  # xyzw: gripper pointing down
+    cases = {
+        # each arm reaching across to the far side of the other: inside the workspace, not reachable
+        "executor: unreachable": {
+            "right": ArmAction(np.array([0.40, 0.62, 0.85]), down, 1.0),
+            "left": ArmAction(np.array([0.40, -0.62, 0.85]), down, 1.0),
+        },
+        # a voxel the grid has but the executor's workspace (2 cm inside the scene bounds) does not
+        "executor: right arm target": {
+            "right": ArmAction(np.array([-0.41, 0.0, 0.79]), down, 1.0),
+            "left": ArmAction(np.array([0.0, 0.3, 1.1]), down, 1.0),
+        },
+    }
+    env = BimanualEnv(TASK, resolution=32, cameras=list(CAMERAS))
+    try:
+        for expected, arms in cases.items():
+            agent.select_action = lambda batch, arms=arms: [BimanualAction(arms)]
+            r = run_episode(agent, LanguageEncoder(), env, seed=1005, index=0, max_steps=3)
+            assert not r.success and r.steps == 1
+            assert r.failure.startswith(expected), r.failure
+    finally:
+        env.close()
+
+
+def test_interrupted_evaluation_skips_finished_episodes(quickstart, tmp_path):
+    out = tmp_path / "ev"
+    cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=2)
+    first = evaluate(cfg, progress=False)
+    more = evaluate(EvalConfig(**{**cfg.__dict__, "episodes": 2}), progress=False)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 2  # episode 0 was not run again
+    assert more["per_episode"][0] == first["per_episode"][0]
+    assert [e["seed"] for e in more["per_episode"]] == [1000, 1001]
+
+
+def _info(method: str, seed: int, rates: dict[str, float]) -> dict:
+    per_task = {t: {"pc_success": r, "n_episodes": 25, "successes": round(r / 4)} for t, r in rates.items()}
+    return {"method": method, "train_seed": seed, "step": 100, "checkpoint": f"runs/{method}{seed}",
+            "per_task": per_task, "aggregated": {"n_episodes": 25 * len(rates)}}  # fmt: skip
+
+
+def test_compare_two_synthetic_eval_infos(tmp_path):
+    a = tmp_path / "a" / "eval_info.json"
+    b = tmp_path / "b.json"
+    a.parent.mkdir()
+    a.write_text(json.dumps(_info("mgpp", 0, {"lift": 40.0, "push": 80.0})))
+    b.write_text(json.dumps(_info("peract2", 0, {"lift": 20.0, "push": 8.0})))
+    md, png = compare([a.parent, b], tmp_path / "cmp")
+    text = md.read_text()
+    assert "| `peract2` | 20.0 | 8.0 | 14.0 |" in text
+    assert "| `mgpp` | 40.0 | 80.0 | 60.0 |" in text
+    assert text.index("`peract2`") < text.index("`mgpp` |")  # ablation order, baseline first
+    assert iio.imread(png).ndim == 3
+    # two training seeds of one method: mean and sample std
+    two = markdown_table(comparison([_info("mgpp", 0, {"lift": 40.0}), _info("mgpp", 1, {"lift": 60.0})]))
+    assert "| `mgpp` | 50.0 ± 14.1 (n=2) | 50.0 |" in two
+    with pytest.raises(FileNotFoundError, match="no eval_info.json"):
+        compare([tmp_path / "nothing"], tmp_path / "cmp")
