@@ -40,6 +40,8 @@ bench: $(STAMP)
 	$(PY) bench/voxelize.py
 	$(PY) bench/language.py
 	$(PY) bench/samples.py
+	$(PY) bench/train_step.py
+	$(PY) bench/eval.py   # needs a run: make demo first
 
 clean-venv:
 	rm -rf $(VENV)
