@@ -22,7 +22,7 @@ class QuickstartConfig:
     resolution: int = 128  # camera image size
     method: str = "mgpp"  # agent (--method of `mgpp train`)
     steps: int = 1000  # training steps at the cpu preset
-    lr: float = 2e-3  # LAMB learning rate: 4x upstream's 5e-4, which needs ~100x more steps than this budget
+    lr: float = 5e-4  # LAMB learning rate (upstream's)
     episodes: int = 5  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
     workers: int = 2  # evaluation processes

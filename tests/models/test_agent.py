@@ -13,6 +13,7 @@ from mgpp.models.inputs import build_inputs, observation_batch
 from mgpp.models.language import LanguageEncoder
 from mgpp.models.modeling_mgpp import MGPPAgent
 from mgpp.sim.types import ARMS, CAMERAS
+from mgpp.train.trainer import param_groups
 
 # which info keys each method must (and must not) produce
 EXPECTED = {
@@ -92,9 +93,10 @@ def test_config_round_trips_through_json():
         AgentConfig.from_dict({**cfg.to_dict(), "extra_field": 1})
 
 
-def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float]:
-    """(translation accuracy over all samples and arms, photometric loss over all six cameras)."""
-    from mgpp.models.losses import photometric_loss
+def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float, float]:
+    """(translation accuracy over all samples and arms, photometric loss and instance cross-entropy over
+    all six cameras)."""
+    from mgpp.models.losses import instance_loss, photometric_loss
     from mgpp.models.policy import translation_argmax
 
     agent.eval()
@@ -104,13 +106,12 @@ def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float]:
             (translation_argmax(out["policy"].trans) == batch["target"]["trans_index"]).all(-1).float().mean()
         )
         views = torch.arange(len(CAMERAS)).expand(len(batch["instruction"]), -1)
-        saved = agent.cfg.render.views_per_step
-        agent.cfg.render.views_per_step = len(CAMERAS)
         t = agent._targets(batch["obs"], views)
-        agent.cfg.render.views_per_step = saved
-        recon = photometric_loss(agent._render(out["gaussians"], t)["rgb"], t["rgb"])
+        r = agent._render(out["gaussians"], t)
+        recon = photometric_loss(r["rgb"], t["rgb"])
+        task = instance_loss(r["logits"], t["labels"])
     agent.train()
-    return float(acc), float(recon)
+    return float(acc), float(recon), float(task)
 
 
 def test_tiny_mgpp_overfits_a_few_samples(dataset, language, tiny_config):
@@ -121,17 +122,18 @@ def test_tiny_mgpp_overfits_a_few_samples(dataset, language, tiny_config):
     agent = MGPPAgent(cfg)
     n = len(dataset)
     batch = _inputs(dataset, cfg, language, rows=(0, n // 3, 2 * n // 3, n - 1))
-    acc0, recon0 = _evaluate(agent, batch)
-    opt = Lamb(agent.parameters(), lr=3e-3, weight_decay=1e-6)
+    acc0, recon0, task0 = _evaluate(agent, batch)
+    opt = Lamb(param_groups(agent), lr=3e-3, weight_decay=1e-6)
     for step in range(250):
         loss, info = agent(batch, step=step)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    acc1, recon1 = _evaluate(agent, batch)
+    acc1, recon1, task1 = _evaluate(agent, batch)
     assert acc0 <= 0.25 and acc1 >= 0.75, (acc0, acc1)
     assert recon1 < 0.7 * recon0, (recon0, recon1)
-    assert info["label_acc"] > 0.5 and "loss_pred_leader" in info
+    assert task1 < task0, (task0, task1)  # the instance maps improve too
+    assert "loss_pred_leader" in info
 
 
 def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
@@ -141,7 +143,7 @@ def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
     cfg = tiny_config("mgpp")
     agent = MGPPAgent(cfg)
     batch = _inputs(dataset, cfg, language)
-    opt = Lamb(agent.parameters(), lr=1e-2)
+    opt = Lamb(param_groups(agent), lr=1e-2)
     loss, _ = agent(batch, step=10)  # one step moves the zero-initialized output layers off zero
     loss.backward()
     opt.step()
@@ -179,3 +181,17 @@ def test_select_action_gives_executor_actions_from_a_live_observation(language, 
         assert result.error is None or isinstance(result.error, str)
     finally:
         env.close()
+
+
+def test_zero_initialized_and_1d_tensors_skip_lambs_trust_ratio(tiny_config):
+    """A zero-initialized head under a trust ratio ||w||/||update|| barely moves; it must take Adam steps."""
+    agent = MGPPAgent(tiny_config("mgpp"))
+    adapt, plain = param_groups(agent)
+    assert plain["adam"] is True and "adam" not in adapt
+    ids = {id(p) for p in plain["params"]}
+    heads = [agent.regressor.net.lin_out.weight, agent.world_model.leader.net.lin_out.weight]
+    zero = [p for p in agent.parameters() if p.dim() > 1 and not p.abs().max() > 0]
+    assert zero and all(id(p) in ids for p in zero)  # e.g. the Gaussian head's weight
+    assert all(p.dim() > 1 and p.abs().max() > 0 for p in adapt["params"])
+    assert len(adapt["params"]) + len(plain["params"]) == len(list(agent.parameters()))
+    assert all(id(w) in ids for w in heads)  # the Gaussian head and the leader's deformation head

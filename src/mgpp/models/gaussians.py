@@ -296,7 +296,8 @@ def render_gaussians(
     Ks: Tensor,  # [B, V, 3, 3] pinhole intrinsics
     width: int,
     height: int,
-    background: float = 0.0,  # RGB behind everything (logits always composite over 0)
+    background: float = 0.0,  # RGB behind everything
+    background_logits: Tensor | None = None,  # [K] logits behind everything (None: 0, i.e. uniform)
     backend: str = "auto",
 ) -> dict[str, Tensor]:
     """Render each of the B Gaussian sets into its V cameras; differentiable.
@@ -316,6 +317,8 @@ def render_gaussians(
     colors = g.colors if g.logits is None else torch.cat([g.colors, g.logits.to(dtype)], dim=-1)
     bg = colors.new_zeros(viewmats.shape[1], colors.shape[-1])
     bg[:, :3] = background
+    if background_logits is not None and g.logits is not None:
+        bg[:, 3:] = background_logits.to(bg)
     rgb, alpha, depth, logits = [], [], [], []
     for i in range(b):  # rasterize takes one Gaussian set; B is small (1-2 per process)
         out, d, a = rasterize(

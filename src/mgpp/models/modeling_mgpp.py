@@ -118,7 +118,20 @@ class MGPPAgent(nn.Module):
     def _render(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
         h, w = t["rgb"].shape[2:4]
         r = self.cfg.render
-        return render_gaussians(g, t["viewmats"], t["Ks"], w, h, background=r.background, backend=r.backend)
+        bg_logits = None
+        if g.logits is not None and "background" in self.cfg.classes:
+            bg_logits = g.means.new_zeros(g.logits.shape[-1])
+            bg_logits[self.cfg.classes["background"]] = r.background_logit
+        return render_gaussians(
+            g,
+            t["viewmats"],
+            t["Ks"],
+            w,
+            h,
+            background=r.background,
+            background_logits=bg_logits,
+            backend=r.backend,
+        )
 
     def encode(self, batch: dict) -> Tensor:  # [B, C, S, S, S]
         return self.encoder(batch["voxels"])

@@ -268,10 +268,28 @@ def dataset_info(dirs: list[str]) -> dict[str, Any]:
     return {"resolution": resolutions.pop() if resolutions else None, "tasks": tasks}
 
 
+def param_groups(agent: torch.nn.Module) -> list[dict[str, Any]]:
+    """LAMB groups: weight matrices get the layer-wise trust ratio; biases, norm parameters and tensors that
+    start at zero take plain Adam steps (``adam=True``).
+
+    The trust ratio scales a tensor's step by ||w|| / ||update||, so a weight initialised to zero (the
+    Gaussian and deformation heads, the identity ResNet-FC blocks) can grow by at most a factor (1 + lr)
+    per step: after 1000 steps the world model still predicted "nothing moves". Excluding such tensors and
+    the 1-D ones from layer adaptation is LAMB's usual practice (as for BERT). Decided from the fresh
+    model, before any checkpoint is loaded, so a resumed run gets the same groups.
+    """
+    adapt, plain = [], []
+    for p in agent.parameters():
+        if not p.requires_grad:
+            continue
+        (plain if p.dim() <= 1 or not bool(p.detach().abs().max() > 0) else adapt).append(p)
+    return [{"params": adapt}, {"params": plain, "adam": True}]
+
+
 def _lamb(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
     from pytorch_optimizer import Lamb  # deferred: only training needs it
 
-    return Lamb(agent.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    return Lamb(param_groups(agent), lr=tc.lr, weight_decay=tc.weight_decay)
 
 
 def _optimizer_to(opt: torch.optim.Optimizer, device: torch.device) -> None:
