@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from mgpp.fileio import fsync_dir, fsync_file
 from mgpp.sim.types import ARMS, ArmState, CameraFrame, Observation
 
 SCHEMA_VERSION = 1
@@ -210,20 +211,12 @@ def write_episode(path: Path, rec: EpisodeRecord) -> None:
             for k, (_, dtype) in WAYPOINT_FIELDS.items():
                 wp.create_dataset(k, data=np.asarray(rec.waypoints[k], dtype=dtype))
             a["complete"] = True  # last, so a file without it was never finished
-        _fsync(tmp)
+        fsync_file(tmp)
         os.replace(tmp, path)
-        _fsync(path.parent)  # make the rename itself durable
+        fsync_dir(path.parent)  # make the rename itself durable
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _open(path: Path) -> h5py.File:

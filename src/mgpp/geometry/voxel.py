@@ -43,7 +43,8 @@ CPU_VOXEL_SIZE = 50
 CHANNELS = 10
 
 
-def _bounds(bounds: Bounds | Tensor, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+def split_bounds(bounds: Bounds | Tensor, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(lo [3], hi [3]) tensors of checked bounds (six values, max > min per axis)."""
     b = torch.as_tensor(bounds, dtype=dtype, device=device).reshape(-1)
     if b.numel() != 6:
         raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax), got {b.numel()} values")
@@ -67,7 +68,7 @@ def _to_index(points: Tensor, lo: Tensor, hi: Tensor, size: int) -> Tensor:
 
 def in_bounds(points: Tensor, bounds: Bounds | Tensor) -> Tensor:
     """Mask [...] of the finite points [..., 3] inside the (inclusive) bounds."""
-    lo, hi = _bounds(bounds, points.device, points.dtype)
+    lo, hi = split_bounds(bounds, points.device, points.dtype)
     return (torch.isfinite(points).all(-1) & (points >= lo).all(-1) & (points <= hi).all(-1)).to(torch.bool)
 
 
@@ -81,7 +82,7 @@ def world_to_voxel(points: Tensor | np.ndarray, bounds: Bounds | Tensor, size: i
     p = torch.from_numpy(np.asarray(points, dtype=np.float64)) if is_np else points
     if not torch.isfinite(p).all():
         raise ValueError("world_to_voxel: points contain NaN or inf")
-    lo, hi = _bounds(bounds, p.device, p.dtype)
+    lo, hi = split_bounds(bounds, p.device, p.dtype)
     idx = _to_index(p, lo, hi, size)
     return idx.numpy() if is_np else idx
 
@@ -92,7 +93,7 @@ def voxel_to_world(indices: Tensor | np.ndarray, bounds: Bounds | Tensor, size: 
     is_np = isinstance(indices, np.ndarray)
     i = torch.from_numpy(np.asarray(indices)) if is_np else indices
     dtype = torch.float64 if is_np else torch.get_default_dtype()
-    lo, hi = _bounds(bounds, i.device, dtype)
+    lo, hi = split_bounds(bounds, i.device, dtype)
     centres = lo + (i.to(dtype) + 0.5) * ((hi - lo) / size)
     return centres.numpy() if is_np else centres
 
@@ -131,7 +132,7 @@ def voxelize(
     b, p = points.shape[:2]
     dtype, device = points.dtype, points.device
     colors = colors.to(dtype)
-    lo, hi = _bounds(bounds, device, dtype)
+    lo, hi = split_bounds(bounds, device, dtype)
     nvox = size**3
 
     finite = torch.isfinite(points).all(-1) & torch.isfinite(colors).all(-1)  # [B, P]

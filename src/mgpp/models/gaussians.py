@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mgpp.geometry.voxel import Bounds
+from mgpp.geometry.voxel import Bounds, split_bounds
 from mgpp.render.rasterize import rasterize
 
 # Fixed head layout: [3 offset | 1 opacity | 3 scale | 4 quat wxyz | 3 colour | K logits]
@@ -26,13 +26,8 @@ HEAD_FIXED = 14
 
 
 def bounds_lo_hi(bounds: Bounds | Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
-    b = torch.as_tensor(bounds, dtype=like.dtype, device=like.device).reshape(-1)
-    if b.numel() != 6:
-        raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax), got {b.numel()} values")
-    lo, hi = b[:3], b[3:]
-    if not bool((hi > lo).all()):
-        raise ValueError(f"bounds must have max > min on every axis, got {tuple(b.tolist())}")
-    return lo, hi
+    """`split_bounds` on the device and dtype of `like`."""
+    return split_bounds(bounds, like.device, like.dtype)
 
 
 def normalize_points(points: Tensor, bounds: Bounds | Tensor) -> Tensor:  # [..., 3] -> [..., 3]

@@ -34,6 +34,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.optim import Optimizer
 
+from mgpp.fileio import fsync_dir, fsync_file
+
 CHECKPOINTS = "checkpoints"
 LAST = "last"
 CONFIG_FILE = "config.json"
@@ -127,20 +129,6 @@ def _as_tuples(x: Any) -> Any:
 # ---------------------------------------------------------------------------------------------------- save
 
 
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_dir(path: Path) -> None:
-    # the rename itself is only durable once the containing directory is flushed
-    with contextlib.suppress(OSError):  # some filesystems refuse fsync on directories
-        _fsync_file(path)
-
-
 def _write_json(path: Path, obj: Any, what: str) -> None:
     try:
         text = json.dumps(obj, indent=2)
@@ -231,13 +219,13 @@ def save_checkpoint(
         save_file(
             _safetensors_dict(unwrap_model(model).state_dict()), tmp / MODEL_FILE, metadata={"format": "pt"}
         )
-        _fsync_file(tmp / MODEL_FILE)
+        fsync_file(tmp / MODEL_FILE)
         if optimizer is not None:
             _torch_save(optimizer.state_dict(), tmp / STATE_DIR / OPTIMIZER_FILE)
         _torch_save(capture_rng_state(), tmp / STATE_DIR / RNG_FILE)
         _write_json(tmp / STATE_DIR / STEP_FILE, {"step": step, **extra}, "extra")
-        _fsync_dir(tmp / STATE_DIR)
-        _fsync_dir(tmp)
+        fsync_dir(tmp / STATE_DIR)
+        fsync_dir(tmp)
 
         if final.exists():
             # directories cannot be os.replace'd over non-empty ones: move the old one aside first; it is a
@@ -252,14 +240,14 @@ def save_checkpoint(
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, final)
-        _fsync_dir(root)
+        fsync_dir(root)
 
         link = root / f"{TMP_PREFIX}last-{pid}"
         with contextlib.suppress(FileNotFoundError):
             link.unlink()
         os.symlink(final.name, link)  # relative: the run folder can be moved or copied
         os.replace(link, root / LAST)
-        _fsync_dir(root)
+        fsync_dir(root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
