@@ -30,8 +30,10 @@ def main() -> None:
     args = ap.parse_args()
     if not Path(args.checkpoint).exists():
         raise SystemExit(f"{args.checkpoint}: no such run; `make demo` (or mgpp train) makes one")
-    from mgpp.eval.rollout import EvalConfig, evaluate  # also selects the GL backend
+    from mgpp.eval.rollout import EvalConfig, evaluate
+    from mgpp.sim.gl import select_gl_backend
 
+    select_gl_backend()
     print(f"machine: {machine()}")
     with tempfile.TemporaryDirectory() as tmp:
         cfg = EvalConfig(args.checkpoint, [args.task], tmp, episodes=args.episodes, start_seed=2000,

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-EXPECTED_MINUTES = 17  # measured default run on the 2-core development machine, rounded up
+EXPECTED_MINUTES = 12  # default run measured on the 2-core development machine (11.6 min), rounded up
 
 
 @dataclass

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from mgpp.data.preview import INSTANCE_PALETTE
-from mgpp.models.modeling_mgpp import MGPPAgent
+from mgpp.models.modeling_mgpp import MGPPAgent, invert_rigid
 
 COLUMNS = ("truth", "render", "instances", "leader", "follower", "next truth")
 
@@ -76,8 +76,6 @@ def _select(inputs: dict, b: int) -> dict:
 
 def _camera(frame: dict) -> dict[str, torch.Tensor]:
     """One camera of a batch-of-one frame in the agent's view layout (V = 1), at full resolution."""
-    from mgpp.models.modeling_mgpp import invert_rigid
-
     c2w = frame["extrinsics"].float()[:, None]
     return {
         "rgb": frame["rgb"].float()[:, None] / 255.0,

@@ -201,8 +201,8 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
     from mgpp.models.language import LanguageEncoder
 
     agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device)
-    _WORKER.update(agent=agent, language=LanguageEncoder.from_config(agent.cfg.language, cfg.device), envs={})
-    _WORKER.update(cfg=cfg, resolution=resolution)
+    language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
+    _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
 
 
 def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:

@@ -69,10 +69,6 @@ class TrainConfig:
     progress: bool = True  # tqdm progress bar on rank 0
 
 
-def _agent_config(path_or_dict: dict) -> AgentConfig:
-    return AgentConfig.from_dict(path_or_dict)
-
-
 def _cameras_needed(cfg: AgentConfig) -> list[str]:
     return list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera, *cfg.render.cameras)))
 
@@ -98,7 +94,9 @@ class Trainer:
                 raise TrainingError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
             self._resume_from = resolve_checkpoint(self.run)
             saved = read_config(self._resume_from)
-            self.cfg = _agent_config(saved["agent"])  # the network is the checkpoint's, whatever was asked
+            self.cfg = AgentConfig.from_dict(
+                saved["agent"]
+            )  # the network is the checkpoint's, whatever was asked
             saved_train = {**saved["train"], "steps": train_cfg.steps, "progress": train_cfg.progress}
             saved_train.update(device=train_cfg.device, num_workers=train_cfg.num_workers)
             self.tc = TrainConfig(**saved_train)
