@@ -1,1 +1,1 @@
-"""Evaluation and visual reports: pictures of what the agent sees and predicts."""
+"""Evaluation and visual reports: closed-loop rollouts, success rates, render grids, comparisons."""
