@@ -229,7 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=textwrap.dedent(
             """\
             ManiGaussian++ re-implemented: bimanual manipulation on MuJoCo/robosuite.
-            Two Franka Pandas, six cameras, RLBench2-style tasks and scripted experts."""
+            Two Franka Pandas, six cameras, RLBench2-style tasks and scripted experts.
+
+            Flow: mgpp collect -> mgpp train -> mgpp eval / render / compare.
+            `mgpp quickstart` (make demo) runs all of it at a small scale."""
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
