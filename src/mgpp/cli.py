@@ -90,7 +90,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         out=args.out,
         steps=args.steps,
         batch_size=args.batch_size,
+        optimizer=args.optimizer,
         lr=args.lr,
+        warmup_steps=args.warmup,
+        schedule=args.schedule,
         num_workers=args.workers,
         augment=not args.no_augment,
         seed=args.seed,
@@ -99,6 +102,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         save_every=args.save_every,
         device=args.device,
         progress=not args.no_progress,
+        val_data=list(args.val_data or []),
+        val_every=args.val_every,
+        val_samples=args.val_samples,
     )
     if args.config:
         import json
@@ -158,6 +164,51 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_release(args: argparse.Namespace) -> int:
+    from mgpp.train.checkpoint import MODEL_FILE, export_release
+
+    out = export_release(Path(args.checkpoint), Path(args.out), fp16=not args.fp32)
+    size = (out / MODEL_FILE).stat().st_size / 2**20
+    print(f"released {args.checkpoint} -> {out} ({size:.1f} MiB of weights)")
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from mgpp.eval.replay import ReplayConfig, replay
+
+    cfg = ReplayConfig(list(args.data), args.out, args.discretize, args.voxel_size, episodes=args.episodes)
+    info = replay(cfg, progress=not args.no_progress)
+    for task, agg in info["per_task"].items():
+        print(f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']})")
+        for seed, why in agg["failures"].items():
+            print(f"    seed {seed}: {why}")
+    print(f"-> {Path(args.out) / 'replay_info.json'}")
+    return 0
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    from mgpp.eval.open_loop import format_open_loop, open_loop
+    from mgpp.eval.rollout import load_agent
+    from mgpp.models.language import LanguageEncoder
+
+    agent, _, path, step = load_agent(args.checkpoint)
+    language = LanguageEncoder.from_config(agent.cfg.language, "cpu")
+    res = open_loop(
+        agent, language, args.data, args.max_samples, render_cameras=args.render_cameras,
+        progress=not args.no_progress,
+    )  # fmt: skip
+    res.update(checkpoint=str(path), step=step, method=agent.cfg.method, data=[str(d) for d in args.data])
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"{agent.cfg.method} @ step {step} ({path})")
+    print(format_open_loop(res))
+    print(f"-> {out}")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from mgpp.eval.figures import render_episode
 
@@ -175,6 +226,13 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_curves(args: argparse.Namespace) -> int:
+    from mgpp.eval.report import learning_curves
+
+    print(f"-> {learning_curves(args.runs, args.out)}")
+    return 0
+
+
 def _cmd_quickstart(args: argparse.Namespace) -> int:
     from mgpp.quickstart import EXPECTED_MINUTES, QuickstartConfig, run
 
@@ -182,7 +240,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution,
     )  # fmt: skip
-    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (10, 1000, 5, 128)
+    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (10, 1000, 10, 128)
     print(
         f"mgpp quickstart: {cfg.demos} demos of {cfg.task} -> train {cfg.method} for {cfg.steps} steps -> "
         f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
@@ -292,7 +350,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--steps", type=int, default=1000, help="total optimizer steps (default 1000)")
     s.add_argument("--batch-size", type=int, default=1, help="samples per process and step (default 1)")
-    s.add_argument("--lr", type=float, default=5e-4, help="LAMB learning rate (default 5e-4, upstream)")
+    s.add_argument(
+        "--optimizer", default="adamw", choices=["adamw", "lamb"], help="adamw (default) or lamb (upstream)"
+    )
+    s.add_argument(
+        "--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3; upstream LAMB 5e-4)"
+    )
+    s.add_argument("--warmup", type=int, default=200, help="linear warm-up steps (default 200)")
+    s.add_argument(
+        "--schedule", default="cosine", choices=["cosine", "constant"], help="after warm-up (default cosine)"
+    )
     s.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default 2)")
     s.add_argument(
         "--seed", type=int, default=0, help="seed of data order, augmentation and init (default 0)"
@@ -306,7 +373,65 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
     s.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument(
+        "--val-data", nargs="+", metavar="DIR", help="held-out dataset folders for open-loop validation"
+    )
+    s.add_argument(
+        "--val-every", type=int, default=0, help="steps between validations -> RUN/val.jsonl (0: off)"
+    )
+    s.add_argument("--val-samples", type=int, default=48, help="held-out samples per validation (default 48)")
     s.set_defaults(func=_cmd_train)
+
+    s = sub.add_parser(
+        "release",
+        help="export a checkpoint's weights (fp16) and config for sharing, e.g. under checkpoints/NAME",
+        description="Write config.json, model.safetensors (float16 unless --fp32) and the step file of a "
+        "checkpoint to OUT. `mgpp eval`, `diagnose` and `render` take OUT as --checkpoint; it cannot be "
+        "resumed (no optimizer state).",
+    )
+    s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
+    s.add_argument("--out", required=True, help="new folder")
+    s.add_argument("--fp32", action="store_true", help="keep float32 weights (twice the size)")
+    s.set_defaults(func=_cmd_release)
+
+    s = sub.add_parser(
+        "replay",
+        help="replay stored demos' keyframe actions through the evaluation executor (the action ceiling)",
+        description="Reset each stored episode from its own seed and send its expert keyframe actions one "
+        "keyframe step at a time through the same executor evaluation uses. With --discretize the actions "
+        "first go through the policy's representation (voxel grid, Euler bins, bin centres, clipped into the "
+        "workspace) exactly as predictions are decoded. Writes OUT/replay_info.json: per-task pc_success, "
+        "failure reasons and per-step reach errors.",
+    )
+    s.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folders")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--discretize", action="store_true", help="send bin-centre actions (as a policy would)")
+    s.add_argument(
+        "--voxel-size", type=int, default=50, help="grid side for --discretize (default 50, cpu preset)"
+    )
+    s.add_argument("--episodes", type=int, help="first N episodes per folder (default: all)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_replay)
+
+    s = sub.add_parser(
+        "diagnose",
+        help="open-loop accuracy and render quality of a checkpoint on stored (held-out) demos",
+        description="Decode the policy on every sample of the given dataset folders exactly as evaluation "
+        "does and compare with the expert's next keyframe: per arm translation error (cm; exact voxel, "
+        "within one voxel), rotation error (deg), gripper and collision accuracy, also per keyframe. For "
+        "Gaussian methods also PSNR of the current render and of the leader's / follower's predicted next "
+        "keyframe, beside copying the current image (a world model that predicts no motion). No simulation: "
+        "seconds to minutes. Writes the full result to --out as JSON.",
+    )
+    s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
+    s.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folders (held-out demos)")
+    s.add_argument("--out", required=True, help="JSON file to write")
+    s.add_argument("--max-samples", type=int, help="evenly spaced subset of the samples (default: all)")
+    s.add_argument(
+        "--render-cameras", nargs="*", default=["front", "overhead"], help="cameras for PSNR (none: skip)"
+    )
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_diagnose)
 
     s = sub.add_parser("dataset", help="inspect or validate a dataset folder")
     s.add_argument(
@@ -365,6 +490,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_compare)
 
     s = sub.add_parser(
+        "curves",
+        help="learning curves: held-out open-loop accuracy vs training minutes of several runs",
+        description="Plot RUN/val.jsonl (written by `mgpp train --val-data DIR --val-every N`) of each run: "
+        "translation within one voxel, rotation within 10 degrees and gripper accuracy against training "
+        "minutes, one line per run.",
+    )
+    s.add_argument("runs", nargs="+", metavar="RUN", help="run folders trained with --val-every")
+    s.add_argument("--out", required=True, help="PNG file to write")
+    s.set_defaults(func=_cmd_curves)
+
+    s = sub.add_parser(
         "quickstart",
         help="the main job at a small scale (what `make demo` runs)",
         description="Collect demos of one task, train the agent at the cpu preset, evaluate a few episodes "
@@ -376,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--demos", type=int, default=10, help="expert demos to collect (default 10)")
     s.add_argument("--steps", type=int, default=1000, help="training steps (default 1000)")
-    s.add_argument("--episodes", type=int, default=5, help="evaluation episodes (default 5)")
+    s.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
     s.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")

@@ -22,8 +22,9 @@ class QuickstartConfig:
     resolution: int = 128  # camera image size
     method: str = "mgpp"  # agent (--method of `mgpp train`)
     steps: int = 1000  # training steps at the cpu preset
-    lr: float = 5e-4  # LAMB learning rate (upstream's)
-    episodes: int = 5  # evaluation episodes (seeds 1000..)
+    lr: float = 1e-3  # AdamW peak learning rate (mgpp train's default)
+    augment: bool = False  # SE(3) augmentation (off: see docs/experiments.md for the measured comparison)
+    episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
     workers: int = 2  # evaluation processes
     out: str = "runs/quickstart"  # everything goes under this folder
@@ -56,6 +57,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
     if done < cfg.steps:
         tc = TrainConfig(data=[str(demos)], out=str(run_dir), steps=cfg.steps, lr=cfg.lr, seed=cfg.seed,
+                         augment=cfg.augment,
                          save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
         Trainer(make_config(cfg.method, "cpu", seed=cfg.seed), tc, resume=done > 0).fit()
     times["train"] = time.perf_counter() - t
@@ -117,7 +119,8 @@ def _report(cfg, info, dataset_summary, grids, curves, times, table) -> str:  # 
     return f"""# mgpp quickstart report
 
 `mgpp quickstart --task {cfg.task} --demos {cfg.demos} --steps {cfg.steps} --episodes {cfg.episodes}`
-(method `{cfg.method}`, cpu preset, LAMB lr {cfg.lr}, seed {cfg.seed}); total {total / 60:.1f} min:
+(method `{cfg.method}`, cpu preset, AdamW lr {cfg.lr} with warm-up and cosine decay, augmentation
+{"on" if cfg.augment else "off"}, seed {cfg.seed}); total {total / 60:.1f} min:
 collect {times["collect"]:.0f} s, train {times["train"]:.0f} s, evaluate {times["eval"]:.0f} s,
 render {times["render"]:.0f} s.
 

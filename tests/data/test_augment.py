@@ -191,8 +191,10 @@ def test_sampled_yaw_and_translation_ranges():
     steps = yaws / 5.0
     np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
     assert set(np.round(steps).astype(int)) == set(range(-9, 10))  # all 19 yaw values, ends included
-    assert (np.abs(trans) <= 0.125 * extent + 1e-12).all()
-    assert (np.abs(trans).max(axis=0) > 0.9 * 0.125 * extent).all()  # the range is used, per axis
+    frac = np.array([0.125, 0.125, 0.025])  # z is small: the bounds end 2 cm below the table top
+    assert (np.abs(trans) <= frac * extent + 1e-12).all()
+    assert (np.abs(trans).max(axis=0) > 0.9 * frac * extent).all()  # the range is used, per axis
+    assert np.abs(trans[:, 2]).max() < 0.02  # the table (z = 0.80) never leaves the grid (z >= 0.78)
     # Rotation about the vertical axis through the bounds centre: the centre only translates.
     t = sample_se3(np.random.default_rng(1), yaw_deg=45, trans_frac=0.0)
     centre = (LO + HI) / 2

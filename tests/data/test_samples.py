@@ -9,7 +9,16 @@ from scipy.spatial.transform import Rotation
 
 from mgpp.data.collect import CollectConfig, collect
 from mgpp.data.episode import EpisodeError, read_episode
-from mgpp.data.samples import Sample, SampleDataset, SampleIndex, build_samples, make_loader
+from mgpp.data.samples import (
+    Sample,
+    SampleDataset,
+    SampleIndex,
+    action_keyframes,
+    build_samples,
+    episode_samples,
+    keyframe_runs,
+    make_loader,
+)
 from mgpp.geometry.discretize import DiscreteArmAction, continuous_arm, euler_bins_to_degrees
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.sim.types import ARMS
@@ -44,15 +53,17 @@ def test_every_sample_targets_the_next_keyframe(datasets, index):
     assert len(by_file) == len(TASKS)
     for file, samples in by_file.items():
         rec = read_episode(Path(file), load_images=False)
-        keys = rec.keyframes.tolist()
+        runs = keyframe_runs(rec)
+        assert runs[-1][1] == rec.keyframes[-1] and [b for _, b in runs] == action_keyframes(rec).tolist()
         for s in samples:
-            assert s.next_step in keys and s.next_step > s.start_step
-            assert not [k for k in keys if s.start_step < k < s.next_step]  # the first one after it
+            (first, last), *_ = [r for r in runs if r[0] > s.start_step]  # the first run not yet reached
+            assert s.next_step == last and s.next_step > s.start_step
+            assert s.actions_taken == sum(r[0] <= s.start_step for r in runs)
             assert rec.frame_index[s.start_pos] == s.start_step and rec.frame_index[s.next_pos] == s.next_step
-        # every stored frame before the last keyframe starts exactly one sample; the last keyframe none
-        expected = [int(f) for f in rec.frame_index if f < keys[-1]]
+        # every stored frame before the last run is reached starts exactly one sample; later ones none
+        expected = [int(f) for f in rec.frame_index if f < runs[-1][0]]
         assert [s.start_step for s in samples] == expected
-        assert set(range(0, keys[-1], 10)) <= set(expected)
+        assert set(range(0, runs[-1][0], 10)) <= set(expected)
 
 
 def test_targets_round_trip_within_half_a_bin(index):
@@ -73,9 +84,9 @@ def test_targets_round_trip_within_half_a_bin(index):
             assert np.all(np.abs(diff) <= 2.5 + 1e-4), (k, j, diff)
             assert back.gripper_open == round(float(a["gripper_open"][j]))
             assert back.ignore_collisions == round(float(a["ignore_collisions"][j]))
-        # proprio time: PerAct2's (1 - k/25) * 2 - 1 with k = keyframes reached by the start frame
-        kf = read_episode(Path(index.samples[k].file), load_images=False).keyframes
-        taken = int((np.asarray(kf) <= x["start_step"]).sum())
+        # proprio time: PerAct2's (1 - k/25) * 2 - 1 with k = keyframe runs reached by the start frame
+        runs = keyframe_runs(read_episode(Path(index.samples[k].file), load_images=False))
+        taken = sum(first <= x["start_step"] for first, _ in runs)
         assert np.allclose(x["proprio"][:, 3], (1 - taken / 25) * 2 - 1)
         if x["start_step"] == 0:
             assert np.allclose(x["proprio"][:, 3], 1.0)
@@ -165,14 +176,14 @@ def test_sampler_is_uniform_over_tasks():
 def test_ignore_collisions_comes_from_the_move_before_the_keyframe():
     from types import SimpleNamespace
 
-    from mgpp.data.samples import _ignore_collisions
+    from mgpp.data.samples import ignore_collisions_at
 
     wp = {"reached_step": np.array([10, 20, 30]), "ignore_collisions": np.array([[1, 1], [0, 1], [1, 0]])}
     rec = SimpleNamespace(waypoints=wp)
-    assert _ignore_collisions(rec, 11).tolist() == [1, 1]  # step 10 is the last of move 0
-    assert _ignore_collisions(rec, 12).tolist() == [0, 1]
-    assert _ignore_collisions(rec, 31).tolist() == [1, 0]
-    assert _ignore_collisions(rec, 40).tolist() == [1, 0]  # after the last move: its value
+    assert ignore_collisions_at(rec, 11).tolist() == [1, 1]  # step 10 is the last of move 0
+    assert ignore_collisions_at(rec, 12).tolist() == [0, 1]
+    assert ignore_collisions_at(rec, 31).tolist() == [1, 0]
+    assert ignore_collisions_at(rec, 40).tolist() == [1, 0]  # after the last move: its value
 
 
 def test_sample_augmentation_moves_actions_and_cameras_together(index):
@@ -243,3 +254,32 @@ def test_current_pose_is_the_start_frame_pose(datasets, index):
     item = SampleDataset(index, CAMS)[len(index) // 2]
     assert np.array_equal(item["pose"]["pos"], rec.dense["eef_pos"][s.start_step])
     assert np.array_equal(item["pose"]["quat"], rec.dense["eef_quat"][s.start_step])
+
+
+def test_runs_of_near_duplicate_keyframes_become_one_action_step(make_record):
+    rec = make_record(t=40)
+    rec.keyframes = np.array([8, 12, 15, 20, 30, 35, 39])
+    d = rec.dense
+    d["eef_quat"][:] = [1.0, 0.0, 0.0, 0.0]
+    d["gripper_open"][:] = 1.0
+    d["gripper_open"][15:30] = 0.0  # both grippers close at 15, open at 30
+    d["eef_pos"][:] = 0.0
+    d["eef_pos"][12] = [0.004, 0.0, 0.0]  # 8, 12: a pause 4 mm apart -> one step (the settled 12)
+    d["eef_pos"][20] = [0.0, 0.0, 0.005]  # 15 (gripper change) and 20: same pose, same gripper -> 20
+    d["eef_pos"][35:] = [0.0, 0.0, 0.10]  # 30 opens; 35, 39: lifted -> 39
+    assert keyframe_runs(rec) == [(8, 12), (15, 20), (30, 30), (35, 39)]
+    assert action_keyframes(rec).tolist() == [12, 20, 30, 39]
+    assert action_keyframes(rec, pos_m=0).tolist() == rec.keyframes.tolist()  # PerAct2's raw keyframes
+    # a frame inside a run already holds its pose: it targets the next run, never "stay"
+    rec.frame_index = np.array([0, 8, 10, 12, 15, 20, 30, 35, 39])
+    targets = {s.start_step: (s.next_step, s.actions_taken) for s in episode_samples(Path("x.h5"), rec)}
+    assert targets == {0: (12, 0), 8: (20, 1), 10: (20, 1), 12: (20, 1), 15: (30, 2), 20: (30, 2),
+                       30: (39, 3)}  # fmt: skip
+    d["eef_quat"][12] = Rotation.from_euler("z", 10, degrees=True).as_quat()  # turned: a real move
+    assert action_keyframes(rec).tolist() == [8, 12, 20, 30, 39]
+    # a slow drift is measured from the run's first keyframe, so it cannot chain past the tolerance
+    rec.keyframes = np.array([8, 12, 16])
+    d["eef_quat"][:] = [1.0, 0.0, 0.0, 0.0]
+    d["gripper_open"][:] = 1.0
+    d["eef_pos"][8], d["eef_pos"][12], d["eef_pos"][16] = [0, 0, 0], [0.007, 0, 0], [0.014, 0, 0]
+    assert action_keyframes(rec).tolist() == [12, 16]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -16,20 +15,6 @@ from mgpp.eval.rollout import EvalConfig, check_seeds, evaluate, load_agent, run
 
 MGPP = [sys.executable, "-m", "mgpp.cli"]
 TASK = "bimanual_lift_tray"
-
-
-@pytest.fixture(scope="module")
-def quickstart(tmp_path_factory) -> Path:
-    """`mgpp quickstart` at the tiniest size: 1 demo, 3 training steps, 1 evaluation episode, 32 px."""
-    out = tmp_path_factory.mktemp("qs") / "run"
-    res = subprocess.run(
-        [*MGPP, "quickstart", "--task", TASK, "--demos", "1", "--steps", "3", "--episodes", "1",
-         "--resolution", "32", "--workers", "1", "--out", str(out)],
-        capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert f"report: {out / 'report.md'}" in res.stdout
-    return out
 
 
 def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
@@ -141,3 +126,20 @@ def test_compare_two_synthetic_eval_infos(tmp_path):
     assert "| `mgpp` | 50.0 ± 14.1 (n=2) | 50.0 |" in two
     with pytest.raises(FileNotFoundError, match="no eval_info.json"):
         compare([tmp_path / "nothing"], tmp_path / "cmp")
+
+
+def test_learning_curves_plot_val_logs_and_name_a_run_without_one(tmp_path):
+    from mgpp.eval.report import learning_curves
+
+    for method in ("mgpp", "peract2"):
+        run = tmp_path / method
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"agent": {"method": method}}))
+        rows = [{"step": s, "train_minutes": s / 100, "within_1_voxel": s / 1000, "rot_within_10_deg": 0.5,
+                 "gripper_acc": 0.9} for s in (100, 200, 300)]  # fmt: skip
+        (run / "val.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    png = learning_curves([tmp_path / "mgpp", tmp_path / "peract2"], tmp_path / "out" / "curves.png")
+    assert iio.imread(png).ndim == 3
+    (tmp_path / "bare").mkdir()
+    with pytest.raises(FileNotFoundError, match="no validation log"):
+        learning_curves([tmp_path / "bare"], tmp_path / "x.png")

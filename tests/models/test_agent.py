@@ -107,7 +107,7 @@ def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float, float]:
         )
         views = torch.arange(len(CAMERAS)).expand(len(batch["instruction"]), -1)
         t = agent._targets(batch["obs"], views)
-        r = agent._render(out["gaussians"], t)
+        r = agent.render_views(out["gaussians"], t)
         recon = photometric_loss(r["rgb"], t["rgb"])
         task = instance_loss(r["logits"], t["labels"])
     agent.train()
@@ -195,3 +195,26 @@ def test_zero_initialized_and_1d_tensors_skip_lambs_trust_ratio(tiny_config):
     assert all(p.dim() > 1 and p.abs().max() > 0 for p in adapt["params"])
     assert len(adapt["params"]) + len(plain["params"]) == len(list(agent.parameters()))
     assert all(id(w) in ids for w in heads)  # the Gaussian head and the leader's deformation head
+
+
+def test_border_voxels_decode_inside_the_executor_workspace():
+    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.policy import PolicyOutput
+    from mgpp.sim.executor import WORKSPACE_BOUNDS, check_action
+
+    cfg = make_config("peract2", "cpu")
+    S, R = cfg.inputs.voxel_size, cfg.policy.rotation_bins
+    trans = torch.zeros(3, 2, S, S, S)
+    trans[0, :, 0, 0, 0] = 1  # the grid's lowest corner: 2 cm below and beside the workspace
+    trans[1, :, S - 1, S - 1, S - 1] = 1  # the highest corner
+    trans[2, :, S // 2, S // 2, 1] = 1  # z-index 1: 0.8007 m at 50^3, under the 0.805 m floor
+    rot = torch.zeros(3, 2, 3, R)
+    rot[..., R // 2] = 1
+    out = PolicyOutput(trans, rot, torch.zeros(3, 2, 2), torch.zeros(3, 2, 2))
+    lo, hi = np.array(WORKSPACE_BOUNDS[:3]), np.array(WORKSPACE_BOUNDS[3:])
+    for action in decode_actions(out, cfg):
+        assert check_action(action) is None
+        for a in action.arms.values():
+            assert (a.pos >= lo).all() and (a.pos <= hi).all()
+    middle = decode_actions(out, cfg)[2].arms["right"].pos
+    assert middle[2] == pytest.approx(WORKSPACE_BOUNDS[2])  # clipped up to the floor, x and y untouched

@@ -254,3 +254,35 @@ def test_paper_config_forward_at_40() -> None:
         out = model(*_inputs(b=1, s=40, c=128, ld=384, n=77))
     _check_shapes(out, 1, 40, 72)
     assert translation_argmax(out.trans).shape == (1, 2, 3)
+
+
+def test_local_features_read_the_given_voxel_in_training_and_the_peak_at_inference() -> None:
+    model = _tiny(local_features=True).eval()
+    feats, lang, mask, proprio = _inputs(b=1)
+    with torch.no_grad():
+        free = model(feats, lang, mask, proprio)
+        peak = translation_argmax(free.trans)
+        at_peak = model(feats, lang, mask, proprio, peak)
+        elsewhere = model(feats, lang, mask, proprio, (peak + 3) % S)
+    # no index = the predicted peak: the same heads as passing the peak explicitly
+    torch.testing.assert_close(free.rot, at_peak.rot)
+    torch.testing.assert_close(free.gripper, at_peak.gripper)
+    # another voxel changes rotation / gripper logits but not the translation heatmap
+    assert not torch.allclose(free.rot, elsewhere.rot)
+    torch.testing.assert_close(free.trans, elsewhere.trans)
+    # without the option the index is ignored
+    plain = _tiny(local_features=False).eval()
+    with torch.no_grad():
+        a, b = plain(feats, lang, mask, proprio, peak), plain(feats, lang, mask, proprio, (peak + 3) % S)
+    torch.testing.assert_close(a.rot, b.rot)
+
+
+def test_gripper_head_reads_proprio() -> None:
+    """The current gripper state reaches the gripper logits directly (not only through attention)."""
+    model = _tiny().eval()
+    feats, lang, mask, proprio = _inputs(b=1)
+    other = proprio.clone()
+    other[..., 0] = 1.0 - other[..., 0]
+    with torch.no_grad():
+        a, b = model(feats, lang, mask, proprio), model(feats, lang, mask, other)
+    assert not torch.allclose(a.gripper, b.gripper)

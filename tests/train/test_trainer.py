@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from mgpp.train.checkpoint import list_checkpoints, load_checkpoint, resolve_checkpoint
 from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
@@ -135,3 +136,28 @@ def test_two_process_gloo_torchrun(tmp_path, config_file, tiny_dataset):
     assert res.stdout.count("checkpoint:") == 1
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["world_size"] == 2
+
+
+def test_learning_rate_schedule_warms_up_then_decays_to_its_floor():
+    from mgpp.train.trainer import lr_at
+
+    tc = TrainConfig(steps=1000, lr=1e-3, warmup_steps=100, schedule="cosine", min_lr_ratio=0.05)
+    lrs = [lr_at(s, tc) for s in range(1000)]
+    assert lrs[0] == pytest.approx(1e-5) and lrs[99] == pytest.approx(1e-3)
+    assert all(a <= b for a, b in zip(lrs[:100], lrs[1:100], strict=False))  # warm-up rises
+    assert all(a >= b for a, b in zip(lrs[100:], lrs[101:], strict=False))  # then only falls
+    assert lrs[-1] == pytest.approx(5e-5, rel=0.01)
+    const = TrainConfig(steps=1000, lr=1e-3, warmup_steps=0, schedule="constant")
+    assert {lr_at(s, const) for s in (0, 500, 999)} == {1e-3}
+
+
+def test_unknown_optimizer_or_schedule_is_refused(tiny_config):
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.train.trainer import make_optimizer
+
+    agent = MGPPAgent(tiny_config("peract2"))
+    assert isinstance(make_optimizer(agent, TrainConfig()), torch.optim.AdamW)
+    with pytest.raises(TrainingError, match="unknown optimizer 'sgd'"):
+        make_optimizer(agent, TrainConfig(optimizer="sgd"))
+    with pytest.raises(TrainingError, match="unknown schedule 'step'"):
+        make_optimizer(agent, TrainConfig(schedule="step"))

@@ -1,7 +1,7 @@
 """SE(3) training augmentation: one rigid world transform applied to everything a sample holds.
 
 The transform is a yaw about the vertical axis through the workspace centre (the bounds centre) followed
-by a translation, as in PerAct / PerAct2 (translation up to +-12.5% of the bounds' extent per axis, yaw
+by a translation, as in PerAct / PerAct2 (translation up to +-12.5% of the bounds' extent in x and y, 2.5% in z, yaw
 in +-45 degrees in 5-degree steps). Unlike upstream (which moved only the point cloud and the input
 cameras), it is applied to the point cloud, every pose (both arms' targets, the world-model actions,
 the proprioceptive end-effector poses) and every camera's extrinsics, current *and* next keyframe. A
@@ -24,7 +24,11 @@ from scipy.spatial.transform import Rotation
 
 from mgpp.geometry.voxel import SCENE_BOUNDS, Bounds
 
-TRANS_FRAC = 0.125  # translation range per axis, as a fraction of the bounds' extent (PerAct2: 0.125)
+# Translation range per axis (x, y, z), as a fraction of the bounds' extent. PerAct2 uses 0.125 on every
+# axis, but its bounds leave ~15 cm below the table; SCENE_BOUNDS end 2 cm below the table top, so a z
+# shift of +-8.6 cm (0.125 x 0.69 m) pushed the table and the objects' bases out of the grid in a large
+# share of samples, a view evaluation never sees. z keeps +-1.7 cm (0.025), inside that margin.
+TRANS_FRAC = (0.125, 0.125, 0.025)
 YAW_DEG = 45.0  # yaw range, degrees (PerAct2 rotation augmentation [0, 0, 45])
 YAW_STEP_DEG = 5.0  # yaw is drawn on this grid, the Euler bin width, so augmented targets stay on bins
 
@@ -58,7 +62,7 @@ def _split_bounds(bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
 def sample_se3(
     rng: np.random.Generator,
     bounds: Bounds = SCENE_BOUNDS,
-    trans_frac: float = TRANS_FRAC,
+    trans_frac: float | tuple[float, float, float] = TRANS_FRAC,
     yaw_deg: float = YAW_DEG,
     yaw_step_deg: float = YAW_STEP_DEG,
 ) -> np.ndarray:
@@ -68,10 +72,11 @@ def sample_se3(
     uniform in +-trans_frac * extent per axis. The bounds centre maps to centre + translation.
     """
     lo, hi = _split_bounds(bounds)
-    if trans_frac < 0 or yaw_deg < 0 or yaw_step_deg <= 0:
+    trans_frac = np.broadcast_to(np.asarray(trans_frac, dtype=np.float64), (3,))
+    if (trans_frac < 0).any() or yaw_deg < 0 or yaw_step_deg <= 0:
         raise ValueError(
             f"sample_se3: need trans_frac >= 0, yaw_deg >= 0, yaw_step_deg > 0; "
-            f"got {trans_frac}, {yaw_deg}, {yaw_step_deg}"
+            f"got {trans_frac.tolist()}, {yaw_deg}, {yaw_step_deg}"
         )
     steps = int(math.floor(yaw_deg / yaw_step_deg + 1e-9))  # 9 at 45 / 5
     yaw = math.radians(int(rng.integers(-steps, steps + 1)) * yaw_step_deg)
@@ -188,7 +193,7 @@ def augment(
     bounds: Bounds = SCENE_BOUNDS,
     enabled: bool = True,
     transform: np.ndarray | None = None,
-    trans_frac: float = TRANS_FRAC,
+    trans_frac: float | tuple[float, float, float] = TRANS_FRAC,
     yaw_deg: float = YAW_DEG,
     yaw_step_deg: float = YAW_STEP_DEG,
 ) -> Augmented:

@@ -15,6 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler, get_worker_info
 
 from mgpp.data.dataset import load_manifest
@@ -26,6 +27,8 @@ from mgpp.sim.types import ARMS, ArmAction
 
 MAX_OPEN_FILES = 64  # per worker; episodes beyond that are reopened (LRU)
 TIME_HORIZON = 25  # keyframe steps per episode in PerAct2's time feature (its evaluation step budget)
+MERGE_POS_M = 0.01  # consecutive keyframes closer than this (both arms) ...
+MERGE_ROT_DEG = 5.0  # ... and this, with no gripper change, are one action step (see action_keyframes)
 
 
 def keyframe_time(actions_taken: int, horizon: int = TIME_HORIZON) -> float:
@@ -41,6 +44,7 @@ class Sample:
     start_step: int  # its control step
     next_pos: int  # stored-frame position of the next keyframe
     next_step: int  # control step of the next keyframe
+    actions_taken: int = 0  # action keyframes at or before the start frame (the time feature's k)
 
 
 @dataclass
@@ -55,28 +59,77 @@ class SampleIndex:
         return sorted({s.task for s in self.samples})
 
 
-def episode_samples(path: Path, rec: EpisodeRecord) -> list[Sample]:
-    """Samples of one episode: every stored frame that has a later keyframe, with that next keyframe."""
-    keyframes = np.asarray(rec.keyframes)
+def _same_action(dense: dict[str, np.ndarray], a: int, b: int, pos_m: float, rot_deg: float) -> bool:
+    """Both arms' keyframe actions at control steps a and b are the same move: equal gripper states,
+    positions within pos_m and orientations within rot_deg."""
+    if not np.array_equal(dense["gripper_open"][a] > 0.5, dense["gripper_open"][b] > 0.5):
+        return False
+    if np.linalg.norm(dense["eef_pos"][a] - dense["eef_pos"][b], axis=-1).max() >= pos_m:
+        return False
+    ra, rb = Rotation.from_quat(dense["eef_quat"][a]), Rotation.from_quat(dense["eef_quat"][b])
+    return bool(np.degrees((ra.inv() * rb).magnitude()).max() < rot_deg)
+
+
+def keyframe_runs(
+    rec: EpisodeRecord, pos_m: float = MERGE_POS_M, rot_deg: float = MERGE_ROT_DEG
+) -> list[tuple[int, int]]:
+    """(first, last) control steps of each run of near-duplicate keyframes, in order.
+
+    PerAct2's rule also fires when both arms merely pause (an arm that settles twice above a handle, a
+    gripper still closing), so a demo holds runs of keyframes with the same pose and gripper state. Through
+    the keyframe executor each keyframe is a whole move, so such a repeat is a no-op step that only the time
+    feature tells apart from the real next move, and the two arms, decided from the same observation,
+    fell out of step on it (one lifting while the other still waited; measured in closed loop). A run is
+    a keyframe and the ones after it within ``pos_m`` / ``rot_deg`` of it with no gripper change.
+    ``pos_m <= 0``: every keyframe is its own run (PerAct2's raw keyframes).
+    """
+    runs: list[list[int]] = []
+    for k in (int(k) for k in np.asarray(rec.keyframes)):
+        if runs and pos_m > 0 and _same_action(rec.dense, runs[-1][0], k, pos_m, rot_deg):
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    return [(a, b) for a, b in runs]
+
+
+def action_keyframes(
+    rec: EpisodeRecord, pos_m: float = MERGE_POS_M, rot_deg: float = MERGE_ROT_DEG
+) -> np.ndarray:
+    """The keyframes a policy steps through: the last (settled) keyframe of each `keyframe_runs` run."""
+    return np.asarray([last for _, last in keyframe_runs(rec, pos_m, rot_deg)], np.int64)
+
+
+def episode_samples(path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_POS_M) -> list[Sample]:
+    """Samples of one episode: every stored frame before the last action keyframe, targeting the next one.
+
+    A run of near-duplicate keyframes (`keyframe_runs`) counts as reached at its *first* keyframe: a frame
+    inside a run already holds that pose, so it targets the next run (the action a policy must take from
+    there), never "stay where you are". The target is a run's last, settled keyframe; the time feature's
+    k is the number of runs reached by the start frame. ``merge_pos_m`` 0 = PerAct2's raw keyframes.
+    """
+    runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
     out = []
     for pos, step in enumerate(rec.frame_index.tolist()):
-        later = keyframes[keyframes > step]
-        if not later.size:
+        later = [r for r in runs if r[0] > step]
+        if not later:
             continue
-        nxt = int(later[0])
+        nxt = later[0][1]
         if nxt not in where:
             raise EpisodeError(path, f"keyframe {nxt} has no stored frame")
-        out.append(Sample(str(path), rec.task, pos, int(step), where[nxt], nxt))
+        out.append(Sample(str(path), rec.task, pos, int(step), where[nxt], nxt, len(runs) - len(later)))
     return out
 
 
 def build_samples(
-    dataset_dirs: Path | str | Sequence[Path | str], cameras: Sequence[str] | None = None
+    dataset_dirs: Path | str | Sequence[Path | str],
+    cameras: Sequence[str] | None = None,
+    merge_pos_m: float = MERGE_POS_M,
 ) -> SampleIndex:
     """Index the samples of one or more dataset folders (one task each, as ``collect`` writes them).
 
     ``cameras``: raise now (one line naming the file and camera) if an episode lacks one of them.
+    ``merge_pos_m``: keyframe merge distance (`action_keyframes`); 0 keeps PerAct2's raw keyframes.
     """
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
@@ -87,17 +140,28 @@ def build_samples(
             for cam in cameras or ():
                 if cam not in rec.cameras:
                     raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
-            samples.extend(episode_samples(path, rec))
+            samples.extend(episode_samples(path, rec, merge_pos_m))
     return SampleIndex(samples)
 
 
-def _ignore_collisions(rec: EpisodeRecord, step: int) -> np.ndarray:
+def ignore_collisions_at(rec: EpisodeRecord, step: int) -> np.ndarray:
     """Per-arm ignore_collisions [2] of the expert move in progress at ``step - 1`` (PerAct2 reads the frame
     before the keyframe): the first waypoint that finished at or after that step."""
     reached = rec.waypoints["reached_step"]
     later = np.flatnonzero(reached >= step - 1)
     w = int(later[0]) if later.size else len(reached) - 1
     return rec.waypoints["ignore_collisions"][w].astype(np.float32)
+
+
+def keyframe_action(rec: EpisodeRecord, step: int) -> dict[str, np.ndarray]:
+    """Both arms' expert action at keyframe control step ``step``: what a sample targets and replay sends."""
+    d = rec.dense
+    return {
+        "pos": d["eef_pos"][step].astype(np.float32),  # [2, 3]
+        "quat": d["eef_quat"][step].astype(np.float32),  # [2, 4] xyzw
+        "gripper_open": d["gripper_open"][step].astype(np.float32),  # [2]
+        "ignore_collisions": ignore_collisions_at(rec, step),  # [2]
+    }
 
 
 class SampleDataset(Dataset):
@@ -180,15 +244,9 @@ class SampleDataset(Dataset):
         s = self.index.samples[k]
         rec = self._read(s)
         d, t, nxt = rec.dense, s.start_step, s.next_step
-        ignore = _ignore_collisions(rec, nxt)
-        action = {
-            "pos": d["eef_pos"][nxt].astype(np.float32),  # [2, 3]
-            "quat": d["eef_quat"][nxt].astype(np.float32),  # [2, 4] xyzw
-            "gripper_open": d["gripper_open"][nxt].astype(np.float32),  # [2]
-            "ignore_collisions": ignore,  # [2]
-        }
-        # actions already taken = keyframes reached by the start frame: what an evaluation rollout knows
-        time = np.full((2, 1), keyframe_time(int((np.asarray(rec.keyframes) <= t).sum())), np.float32)
+        action = keyframe_action(rec, nxt)
+        # actions already taken = action keyframes reached by the start frame: what a rollout knows
+        time = np.full((2, 1), keyframe_time(s.actions_taken), np.float32)
         proprio = np.concatenate([d["gripper_open"][t][:, None], d["finger_joints"][t], time], axis=1)
         sample = {
             "task": rec.task,

@@ -46,7 +46,7 @@ def scene_grid(
     rows = []
     for cam in cams:
         cur = _camera(one["obs"][cam])
-        r = agent._render(out["gaussians"], cur)
+        r = agent.render_views(out["gaussians"], cur)
         h, w = cur["rgb"].shape[2:4]
         black = np.zeros((h, w, 3), np.uint8)
         panels = {"truth": _to_u8(cur["rgb"][0, 0]), "render": _to_u8(r["rgb"][0, 0])}
@@ -55,9 +55,9 @@ def scene_grid(
         )
         if "next" in out and "next_obs" in one:
             nxt = _camera(one["next_obs"][cam])
-            panels["follower"] = _to_u8(agent._render(out["next"], nxt)["rgb"][0, 0])
+            panels["follower"] = _to_u8(agent.render_views(out["next"], nxt)["rgb"][0, 0])
             if out.get("leader") is not None:
-                panels["leader"] = _to_u8(agent._render(out["leader"], nxt)["rgb"][0, 0])
+                panels["leader"] = _to_u8(agent.render_views(out["leader"], nxt)["rgb"][0, 0])
             panels["next truth"] = _to_u8(nxt["rgb"][0, 0])
         rows.append(np.concatenate([panels.get(c, black) for c in COLUMNS], axis=1))
     return np.concatenate(rows, axis=0)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -153,3 +154,42 @@ def _smooth(v: np.ndarray, k: int = 5) -> np.ndarray:
         return v
     pad = np.pad(v, (k // 2, k - 1 - k // 2), mode="edge")
     return np.convolve(pad, np.ones(k) / k, mode="valid")
+
+
+LEARNING_PANELS = (  # (val.jsonl key, axis label) of `learning_curves`
+    ("within_1_voxel", "translation within 1 voxel"),
+    ("rot_within_10_deg", "rotation within 10 deg"),
+    ("gripper_acc", "gripper accuracy"),
+)
+
+
+def learning_curves(runs: Sequence[str | Path], path: str | Path) -> Path:
+    """Held-out open-loop accuracy vs training minutes of runs trained with --val-every (RUN/val.jsonl),
+    one line per run labelled by its method and folder name."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(LEARNING_PANELS), figsize=(11, 3.0), dpi=110)
+    for run in map(Path, runs):
+        val = run / "val.jsonl"
+        if not val.is_file():
+            raise FileNotFoundError(f"{val}: no validation log (train with --val-data DIR --val-every N)")
+        rows = [json.loads(ln) for ln in val.read_text().splitlines() if ln.strip()]
+        method = json.loads((run / "config.json").read_text())["agent"]["method"]
+        for ax, (key, _) in zip(axes, LEARNING_PANELS, strict=True):
+            ax.plot([r["train_minutes"] for r in rows], [100 * r[key] for r in rows], marker=".",
+                    label=f"{method} ({run.name})")  # fmt: skip
+    for ax, (_, label) in zip(axes, LEARNING_PANELS, strict=True):
+        ax.set_xlabel("training minutes (2-core CPU)")
+        ax.set_ylabel(f"{label} (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

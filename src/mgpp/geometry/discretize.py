@@ -103,3 +103,10 @@ def continuous_arm(
         gripper_open=float(d.gripper_open),
         ignore_collisions=float(d.ignore_collisions),
     )
+
+
+def clip_to_bounds(pos: np.ndarray, bounds: Bounds) -> np.ndarray:
+    """Positions [..., 3] clipped into ``bounds``: a decoded border voxel becomes the nearest executable
+    point (the grid reaches 2 cm past the executor's workspace, e.g. z-index 1 at 50^3 is 4 mm too low)."""
+    b = np.asarray(bounds, dtype=np.float64)
+    return np.clip(np.asarray(pos, dtype=np.float64), b[:3], b[3:])

@@ -157,6 +157,7 @@ def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> Age
         final_dim=32,
         final_kernel=1,
         mlp_dim=128,
+        local_features=True,
     )
     cfg.gaussians = GaussianConfig(hidden=128, blocks=3, num_points=4096)
     cfg.deformation = DeformationConfig(leader_hidden=64, follower_hidden=128, single_hidden=128, blocks=3)

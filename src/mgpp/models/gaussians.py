@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -71,6 +71,12 @@ class Gaussians:
                 raise _shape_error("Gaussians", name, f"[{b}, {n}, *]", t)
         if self.features is None:
             raise ValueError("Gaussians: features must be a [B, N, F] tensor, got None")
+
+    def select(self, b: int) -> Gaussians:
+        """Batch row ``b`` as a batch of one."""
+        return Gaussians(
+            **{f.name: (None if (t := getattr(self, f.name)) is None else t[b : b + 1]) for f in fields(self)}
+        )
 
     @property
     def batch_size(self) -> int:

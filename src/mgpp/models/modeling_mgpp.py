@@ -17,12 +17,11 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mgpp.geometry.discretize import euler_bins_to_quat
+from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.voxel import voxel_to_world
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
@@ -31,6 +30,7 @@ from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
 from mgpp.models.policy import BimanualPerceiver, PolicyOutput, policy_losses, translation_argmax
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
+from mgpp.sim.executor import WORKSPACE_BOUNDS
 from mgpp.sim.types import ARMS, ArmAction, BimanualAction
 
 EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
@@ -115,7 +115,8 @@ class MGPPAgent(nn.Module):
             K[..., :2, :] /= f  # pixel-corner origin: scaling keeps centres at (u + 0.5) / f
         return {"rgb": rgb, "labels": labels, "viewmats": invert_rigid(c2w), "Ks": K, "c2w": c2w}
 
-    def _render(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
+    def render_views(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Render Gaussians into the views of `t` (the layout of `_targets`): rgb [B,V,H,W,3] (+ logits)."""
         h, w = t["rgb"].shape[2:4]
         r = self.cfg.render
         bg_logits = None
@@ -137,7 +138,10 @@ class MGPPAgent(nn.Module):
         return self.encoder(batch["voxels"])
 
     def act(self, v: Tensor, batch: dict) -> PolicyOutput:
-        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"])
+        # Training reads local features at the target voxel (teacher forcing); inference at the predicted one.
+        target = batch.get("target") if self.training else None
+        trans_index = None if target is None else target["trans_index"]
+        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"], trans_index)
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator) -> Gaussians:
         anchors = select_anchors(
@@ -167,7 +171,7 @@ class MGPPAgent(nn.Module):
         g = self.gaussians(v, batch, gen)
         views = self._views(batch, gen)
         cur = self._targets(batch["obs"], views)
-        rend = self._render(g, cur)
+        rend = self.render_views(g, cur)
         l_recon = photometric_loss(rend["rgb"], cur["rgb"])
         loss = loss + lc.recon * l_recon
         info["loss_recon"] = float(l_recon.detach())
@@ -189,7 +193,7 @@ class MGPPAgent(nn.Module):
         lc = self.cfg.loss
         leader, nxt = self.predict_next(g, batch)
         t = self._targets(batch["next_obs"], views)
-        r = self._render(nxt, t)
+        r = self.render_views(nxt, t)
         l_next = photometric_loss(r["rgb"], t["rgb"])
         info = {"loss_pred_next": float(l_next.detach())}
         if nxt.logits is not None:
@@ -206,7 +210,7 @@ class MGPPAgent(nn.Module):
             mask = t["labels"] != acting
             static = torch.isclose(cur["c2w"], t["c2w"], atol=1e-5).flatten(-2).all(-1)  # [B, V]
             mask &= ~((cur["labels"] == acting) & static[..., None, None])
-        rl = self._render(leader, t)
+        rl = self.render_views(leader, t)
         l_leader = photometric_loss(rl["rgb"], t["rgb"], mask)
         l_pred = lc.leader_share * l_leader + lc.follower_share * l_next
         info.update(loss_pred_leader=float(l_leader.detach()), loss_pred=float(l_pred.detach()))
@@ -232,7 +236,8 @@ class MGPPAgent(nn.Module):
 
 
 def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:
-    """Argmax of every head -> continuous per-arm actions at the bin centres."""
+    """Argmax of every head -> continuous per-arm actions at the bin centres, positions clipped into the
+    executor's workspace (the grid's border voxels lie up to 2 cm outside it)."""
     idx = translation_argmax(out.trans).cpu().numpy()  # [B, 2, 3]
     rot = out.rot.argmax(-1).cpu().numpy()  # [B, 2, 3]
     grip = out.gripper.argmax(-1).cpu().numpy()  # [B, 2]
@@ -242,7 +247,7 @@ def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:
     for b in range(idx.shape[0]):
         arms = {
             arm: ArmAction(
-                pos=np.asarray(voxel_to_world(idx[b, j], bounds, size), np.float64),
+                pos=clip_to_bounds(voxel_to_world(idx[b, j], bounds, size), WORKSPACE_BOUNDS),
                 quat=euler_bins_to_quat(rot[b, j]),
                 gripper_open=float(grip[b, j]),
                 ignore_collisions=float(coll[b, j]),

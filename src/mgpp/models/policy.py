@@ -13,8 +13,10 @@ Structure (PerAct2, `peract_bimanual/agents/bimanual_peract/perceiver_lang_io.py
   half of the latents. Upsampling (ConvTranspose3d k = s = p) and the 3x3x3 `final` conv on
   cat(d0, upsampled) are shared by the arms (as upstream); the translation head (3x3x3 -> 1) is per arm.
 - Rotation / gripper / collision logits per arm from global max pools (d0, that arm's decoded tokens,
-  that arm's final volume, that arm's latent half) through a per-arm MLP -> 3 * R + 2 + 2.
-  Upstream also concatenates spatial-softmax keypoints; they are left out here.
+  that arm's final volume, that arm's latent half) and the projected proprio, through a per-arm
+  LayerNorm + MLP with leaky ReLUs (as PerAct's dense blocks) -> 3 * R + 2 + 2. With `local_features`
+  the MLP also reads both volumes at the arm's voxel. Upstream also concatenates spatial-softmax
+  keypoints; they are left out here.
 
 Grid layout is [b, c, x, y, z] (mgpp.geometry.voxel), so trans[b, arm].flatten() index = x*S*S + y*S + z.
 """
@@ -54,6 +56,9 @@ class PolicyConfig:
     max_lang_tokens: int = 77  # L_max: length of the language positional embedding (CLIP / PerAct: 77)
     latent_init_std: float = 1.0  # std of the learned latents' init (upstream torch.randn: 1.0)
     pos_init_std: float = 0.02  # std of the learned positional embeddings' init
+    local_features: bool = False  # rotation/gripper/collision MLP also reads the arm's voxel of the final
+    # volume and of d0: the target voxel in training, the predicted one at inference (RVT-2's local read-out).
+    # Pools alone do not say *where* the arm goes, and the grasp's yaw and gripper state depend on it.
 
 
 @dataclass
@@ -173,13 +178,18 @@ class BimanualPerceiver(nn.Module):
         self.final_feat = nn.Conv3d(feature_channels, fd, k, padding=k // 2)
         self.final_up = nn.Conv3d(fd, fd, k, padding=k // 2, bias=False)
         self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
-        flat = feature_channels + d_in + fd + d_lat
+        flat = feature_channels + d_in + fd + d_lat + ic
+        if cfg.local_features:
+            flat += feature_channels + fd
+        # LayerNorm: the pools mix scales (std-1 latents, ReLU volumes); without it a large early step left
+        # the plain-ReLU MLP dead and the gripper head at chance (measured at lr 3e-3).
         self.mlp = nn.ModuleList(
             nn.Sequential(
+                nn.LayerNorm(flat),
                 nn.Linear(flat, cfg.mlp_dim),
-                nn.ReLU(inplace=True),
+                nn.LeakyReLU(0.02, inplace=True),
                 nn.Linear(cfg.mlp_dim, fd),
-                nn.ReLU(inplace=True),
+                nn.LeakyReLU(0.02, inplace=True),
                 nn.Linear(fd, 3 * R + 2 + 2),
             )
             for _ in range(NUM_ARMS)
@@ -210,6 +220,7 @@ class BimanualPerceiver(nn.Module):
         lang_tokens: Tensor,  # [B, L, lang_dim]
         lang_mask: Tensor,  # [B, L] bool, True = real token
         proprio: Tensor,  # [B, 2, proprio_dim]
+        trans_index: Tensor | None = None,  # [B, 2, 3] voxel read by local_features; None = predicted peak
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio)
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
@@ -217,7 +228,8 @@ class BimanualPerceiver(nn.Module):
 
         # Input sequence [B, L + g^3, d_in].
         patches = F.relu(self.patchify(features)).flatten(2).transpose(1, 2)  # [B, g^3, ic]
-        prop = F.relu(self.proprio(proprio.flatten(1)))[:, None].expand(-1, patches.shape[1], -1)
+        prop_vec = F.relu(self.proprio(proprio.flatten(1)))  # [B, ic]
+        prop = prop_vec[:, None].expand(-1, patches.shape[1], -1)
         tokens = torch.cat([patches, prop], dim=-1) + self.pos  # [B, g^3, d_in]
         lang = self.lang(lang_tokens.to(tokens.dtype)) + self.lang_pos[:L]  # [B, L, d_in]
         inputs = torch.cat([lang, tokens], dim=1)
@@ -246,15 +258,21 @@ class BimanualPerceiver(nn.Module):
         hid = F.relu(up_part + self.final_feat(features)[:, None])  # [B, 2, fd, S, S, S], d0 part broadcast
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
 
-        pooled = torch.cat(
-            [
-                features.amax(dim=(2, 3, 4))[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
-                dec.amax(dim=2),  # [B, 2, d_in]
-                hid.amax(dim=(3, 4, 5)),  # [B, 2, fd]
-                torch.stack([h.amax(dim=1) for h in arm_latents], 1),  # [B, 2, d_lat]
-            ],
-            dim=-1,
-        )
+        parts = [
+            features.amax(dim=(2, 3, 4))[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
+            dec.amax(dim=2),  # [B, 2, d_in]
+            hid.amax(dim=(3, 4, 5)),  # [B, 2, fd]
+            torch.stack([h.amax(dim=1) for h in arm_latents], 1),  # [B, 2, d_lat]
+            prop_vec[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, ic]
+        ]
+        if cfg.local_features:
+            idx = translation_argmax(trans.detach()) if trans_index is None else trans_index
+            flat_idx = idx[..., 0] * (S * S) + idx[..., 1] * S + idx[..., 2]  # [B, 2]
+            at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
+            at_d0 = features.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
+            at_d0 = at_d0.gather(3, flat_idx[:, :, None, None].expand(-1, -1, features.shape[1], 1))
+            parts += [at_hid[..., 0], at_d0[..., 0]]  # [B, 2, fd], [B, 2, C]
+        pooled = torch.cat(parts, dim=-1)
         heads = torch.stack([self.mlp[a](pooled[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 3R + 4]
         return PolicyOutput(
             trans=trans,

@@ -408,3 +408,27 @@ def load_checkpoint(
         except Exception as e:
             raise CheckpointError(f"corrupt checkpoint file {rng_file}: {type(e).__name__}: {e}") from None
     return _read_json(folder / STATE_DIR / STEP_FILE)
+
+
+def export_release(src: Path, dst: Path, fp16: bool = True) -> Path:
+    """A weights-only copy of the checkpoint ``src`` resolves to, for sharing: config.json,
+    model.safetensors (floating tensors in float16 when ``fp16``: half the size, loaded back into the
+    float32 model) and training_state/training_step.json. Evaluation and rendering load it like any
+    checkpoint; it cannot be resumed (no optimizer or RNG state)."""
+    folder = resolve_checkpoint(Path(src))
+    dst = Path(dst)
+    if dst.exists() and any(dst.iterdir()):
+        raise CheckpointError(f"{dst} exists and is not empty; choose another folder or remove it")
+    state = load_file(folder / MODEL_FILE)
+    if fp16:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    (dst / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in state.items()}, str(dst / MODEL_FILE))
+    shutil.copyfile(folder / CONFIG_FILE, dst / CONFIG_FILE)
+    info = _read_json(folder / STATE_DIR / STEP_FILE)
+    _write_json(
+        dst / STATE_DIR / STEP_FILE,
+        {**info, "released_from": f"{folder.parent.parent.name}/{folder.name}", "fp16": fp16},
+        "step",
+    )
+    return _validate(dst)

@@ -55,11 +55,17 @@ class TrainConfig:
     out: str = "runs/mgpp"  # run folder: checkpoints, metrics, tensorboard
     steps: int = 1000  # total optimizer steps (a resumed run continues up to this)
     batch_size: int = 1  # samples per process and step (upstream: 1 per GPU)
-    lr: float = 5e-4  # LAMB learning rate (upstream 5e-4)
-    weight_decay: float = 1e-6  # LAMB weight decay (upstream 1e-6)
+    optimizer: str = "adamw"  # adamw | lamb (upstream: LAMB; at batch 1 its trust ratio throttles learning)
+    lr: float = 1e-3  # peak learning rate (upstream LAMB: 5e-4)
+    warmup_steps: int = 200  # linear warm-up from 0 to lr (upstream: none)
+    schedule: str = "cosine"  # after warm-up: cosine | constant (upstream: constant)
+    min_lr_ratio: float = 0.05  # cosine ends at lr * this at the last step
+    weight_decay: float = 1e-6  # decoupled weight decay on weight matrices (upstream LAMB 1e-6)
     grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
     num_workers: int = 2  # DataLoader worker processes per rank
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
+    merge_keyframes_m: float = 0.01  # merge runs of near-duplicate keyframes (data.samples.action_keyframes);
+    # 0 = PerAct2's raw keyframes
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
     image_every: int = 200  # steps between TensorBoard image grids; 0 = never
@@ -67,18 +73,24 @@ class TrainConfig:
     keep_checkpoints: int = 3  # step folders kept (older ones pruned); 0 = keep all
     device: str = "auto"  # auto (cuda if available), cpu, cuda, cuda:N
     progress: bool = True  # tqdm progress bar on rank 0
+    val_data: list[str] = field(default_factory=list)  # held-out dataset folders for open-loop validation
+    val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never
+    val_samples: int = 48  # evenly spaced held-out samples per validation
 
 
-def _cameras_needed(cfg: AgentConfig) -> list[str]:
+def cameras_needed(cfg: AgentConfig) -> list[str]:
     return list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera, *cfg.render.cameras)))
 
 
-def _metrics_truncate(path: Path, before_step: int) -> None:
-    """Drop metric lines of steps a resumed run will redo (they happened after the last checkpoint)."""
+def _metrics_truncate(path: Path, before_step: int) -> list[dict]:
+    """Drop metric lines of steps a resumed run will redo (they happened after the last checkpoint);
+    returns the records kept."""
     if not path.exists():
-        return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] < before_step]
-    path.write_text("".join(ln + "\n" for ln in keep))
+        return []
+    keep = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    keep = [r for r in keep if r["step"] < before_step]
+    path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+    return keep
 
 
 class Trainer:
@@ -118,8 +130,8 @@ class Trainer:
     # ------------------------------------------------------------------ set-up
     def _setup(self, dist: DistInfo) -> None:
         cfg, tc = self.cfg, self.tc
-        cams = _cameras_needed(cfg)
-        index = build_samples(tc.data, cams)
+        cams = cameras_needed(cfg)
+        index = build_samples(tc.data, cams, tc.merge_keyframes_m)
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
@@ -130,7 +142,7 @@ class Trainer:
         )
         self.agent = MGPPAgent(cfg)
         self.agent.rank = dist.rank
-        self.optimizer = _lamb(self.agent, tc)
+        self.optimizer = make_optimizer(self.agent, tc)
         if self._resume_from is not None:
             state = load_checkpoint(self._resume_from, self.agent, self.optimizer, map_location="cpu")
             self.start_step = int(state["step"])
@@ -182,6 +194,9 @@ class Trainer:
             self.run.mkdir(parents=True, exist_ok=True)
             (self.run / "config.json").write_text(json.dumps(self.config_dict(), indent=2) + "\n")
             _metrics_truncate(self.run / "metrics.jsonl", self.start_step)
+            kept = _metrics_truncate(self.run / "val.jsonl", self.start_step)
+            self._train_s0 = 60.0 * kept[-1]["train_minutes"] if kept else 0.0
+            self._val_s = 0.0
             writer = _tensorboard(self.run / "tensorboard", purge_step=self.start_step)
         last_ckpt = self._resume_from
         bar = _progress(self.start_step, tc.steps, main and tc.progress)
@@ -198,6 +213,7 @@ class Trainer:
                 )
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            info["lr"] = set_lr(self.optimizer, lr_at(step, tc))
             if tc.grad_clip > 0:
                 info["grad_norm"] = float(
                     torch.nn.utils.clip_grad_norm_(self.agent.parameters(), tc.grad_clip)
@@ -225,6 +241,8 @@ class Trainer:
                 )
                 if tc.keep_checkpoints:
                     keep_last(self.run, tc.keep_checkpoints)
+            if main and tc.val_every and tc.val_data and (done % tc.val_every == 0 or done == tc.steps):
+                self._validate(writer, step, time.perf_counter() - t0)
         if bar is not None:
             bar.close()
         if writer is not None:
@@ -236,6 +254,29 @@ class Trainer:
             "metrics": last_info,
             "checkpoint": last_ckpt,
         }
+
+    def _validate(self, writer: Any, step: int, elapsed: float) -> None:
+        """Open-loop metrics on the held-out folders -> RUN/val.jsonl and TensorBoard val/ (rank 0)."""
+        from mgpp.eval.open_loop import open_loop  # deferred: eval imports the trainer
+
+        t = time.perf_counter()
+        res = open_loop(self.agent, self.language, self.tc.val_data, max_samples=self.tc.val_samples,
+                        render_cameras=("front",))  # fmt: skip
+        m = res["all"]
+        rec = {
+            "step": step,
+            "train_minutes": (self._train_s0 + elapsed - self._val_s) / 60.0,
+            **{k: m[k] for k in ("trans_err_cm_median", "exact_voxel", "within_1_voxel", "within_2_cm")},
+            **{k: m[k] for k in ("rot_err_deg_median", "rot_within_10_deg", "gripper_acc", "collision_acc")},
+        }
+        for k, v in res.get("render", {}).get("front", {}).items():
+            rec[f"front_{k}"] = v
+        self._val_s += time.perf_counter() - t
+        with open(self.run / "val.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        for k, v in rec.items():
+            if k != "step" and math.isfinite(v):
+                writer.add_scalar(f"val/{k}", v, step)
 
     def _log_images(self, writer: Any, inputs: dict, step: int) -> None:
         from mgpp.train.images import training_grid  # deferred: plotting is only needed on rank 0
@@ -284,10 +325,45 @@ def param_groups(agent: torch.nn.Module) -> list[dict[str, Any]]:
     return [{"params": adapt}, {"params": plain, "adam": True}]
 
 
-def _lamb(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
+OPTIMIZERS = ("adamw", "lamb")
+SCHEDULES = ("cosine", "constant")
+
+
+def make_optimizer(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW (weight decay on weight matrices only) or upstream's LAMB (groups of `param_groups`)."""
+    if tc.optimizer not in OPTIMIZERS:
+        raise TrainingError(f"unknown optimizer {tc.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+    if tc.schedule not in SCHEDULES:
+        raise TrainingError(f"unknown schedule {tc.schedule!r}; choose one of {', '.join(SCHEDULES)}")
+    groups = param_groups(agent)
+    if tc.optimizer == "adamw":
+        decay, rest = [], []
+        for p in agent.parameters():
+            if p.requires_grad:
+                (decay if p.dim() > 1 else rest).append(p)
+        groups = [{"params": decay}, {"params": rest, "weight_decay": 0.0}]
+        return torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
     from pytorch_optimizer import Lamb  # deferred: only training needs it
 
-    return Lamb(param_groups(agent), lr=tc.lr, weight_decay=tc.weight_decay)
+    return Lamb(groups, lr=tc.lr, weight_decay=tc.weight_decay)
+
+
+def lr_at(step: int, tc: TrainConfig) -> float:
+    """Learning rate of optimizer step ``step`` (0-based): a pure function of the step, so a resumed run
+    follows the same schedule without scheduler state."""
+    if step < tc.warmup_steps:
+        return tc.lr * (step + 1) / tc.warmup_steps
+    if tc.schedule == "constant":
+        return tc.lr
+    span = max(tc.steps - tc.warmup_steps, 1)
+    t = min((step - tc.warmup_steps) / span, 1.0)
+    return tc.lr * (tc.min_lr_ratio + (1 - tc.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> float:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 def _optimizer_to(opt: torch.optim.Optimizer, device: torch.device) -> None:

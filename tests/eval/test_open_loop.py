@@ -1,0 +1,83 @@
+"""Open-loop diagnostics: an oracle policy scores perfectly, a one-voxel shift is caught, and the CLI
+writes its JSON with render metrics for a Gaussian method."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from mgpp.eval.open_loop import format_open_loop, open_loop
+from mgpp.eval.rollout import load_agent
+from mgpp.models.language import LanguageEncoder
+from mgpp.models.policy import PolicyOutput
+
+MGPP = [sys.executable, "-m", "mgpp.cli"]
+
+
+def _oracle(agent, shift: int = 0):
+    """Replace the policy by one whose logits peak at the batch's own targets (x index moved by shift)."""
+    S = agent.cfg.inputs.voxel_size
+    R = agent.cfg.policy.rotation_bins
+
+    def act(v, batch):
+        t = batch["target"]
+        B = t["trans_index"].shape[0]
+        trans = torch.zeros(B, 2, S, S, S)
+        for b in range(B):
+            for a in range(2):
+                x, y, z = t["trans_index"][b, a].tolist()
+                trans[b, a, min(x + shift, S - 1), y, z] = 1.0
+        rot = torch.nn.functional.one_hot(t["rot_bins"], R).float()
+        grip = torch.nn.functional.one_hot(t["gripper_open"], 2).float()
+        coll = torch.nn.functional.one_hot(t["ignore_collisions"], 2).float()
+        return PolicyOutput(trans, rot, grip, coll)
+
+    agent.act = act
+    return agent
+
+
+@pytest.fixture(scope="module")
+def trained(quickstart):
+    agent, _, _, _ = load_agent(quickstart / "train")
+    return agent, LanguageEncoder.from_config(agent.cfg.language, "cpu")
+
+
+def test_oracle_policy_is_exact_and_a_one_voxel_shift_is_not(quickstart, trained):
+    agent, language = trained
+    data = [quickstart / "demos"]
+    perfect = open_loop(_oracle(agent), language, data, render_cameras=())
+    m = perfect["all"]
+    assert perfect["samples"] == perfect["of_samples"] > 0
+    assert m["exact_voxel"] == 1.0 and m["within_1_voxel"] == 1.0
+    assert m["gripper_acc"] == 1.0 and m["collision_acc"] == 1.0
+    # bin centres: at most half a voxel diagonal off (plus the workspace clip near the table)
+    lo, hi = torch.tensor(agent.cfg.inputs.bounds[:3]), torch.tensor(agent.cfg.inputs.bounds[3:])
+    half_diag_cm = 100 * float(((hi - lo) / agent.cfg.inputs.voxel_size).norm()) / 2
+    assert m["trans_err_cm_median"] <= half_diag_cm + 1.0
+    assert m["rot_err_deg_median"] <= 5.0  # within one 5-degree bin per axis
+    shifted = open_loop(_oracle(agent, shift=1), language, data, render_cameras=())["all"]
+    assert shifted["exact_voxel"] < 0.2 and shifted["within_1_voxel"] == 1.0
+    assert shifted["trans_err_cm_median"] > m["trans_err_cm_median"]
+    assert "per keyframe" in format_open_loop(perfect)
+
+
+def test_diagnose_cli_writes_policy_and_render_metrics(quickstart, tmp_path):
+    out = tmp_path / "diag.json"
+    res = subprocess.run(
+        [*MGPP, "diagnose", "--checkpoint", str(quickstart / "train"), "--data", str(quickstart / "demos"),
+         "--out", str(out), "--max-samples", "4", "--no-progress"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    d = json.loads(out.read_text())
+    assert d["samples"] <= 4 and d["method"] == "mgpp" and d["step"] == 3
+    assert set(d["arms"]) == {"right", "left"}
+    for cam in ("front", "overhead"):
+        r = d["render"][cam]
+        assert 0 < r["current_psnr"] < 60 and r["copy_psnr"] > 0
+        assert "follower_psnr" in r and "leader_psnr" in r
+    assert "render front:" in res.stdout
