@@ -96,6 +96,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         schedule=args.schedule,
         num_workers=args.workers,
         augment=not args.no_augment,
+        gripper_change_weight=args.gripper_change_weight,
+        merge_keyframes_m=args.merge_keyframes,
         seed=args.seed,
         log_every=args.log_every,
         image_every=args.image_every,
@@ -240,7 +242,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution,
     )  # fmt: skip
-    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (10, 1000, 10, 128)
+    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (20, 1000, 10, 128)
     print(
         f"mgpp quickstart: {cfg.demos} demos of {cfg.task} -> train {cfg.method} for {cfg.steps} steps -> "
         f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
@@ -365,6 +367,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=0, help="seed of data order, augmentation and init (default 0)"
     )
     s.add_argument("--no-augment", action="store_true", help="switch SE(3) augmentation off")
+    s.add_argument(
+        "--gripper-change-weight",
+        type=float,
+        default=4.0,
+        help="draw samples whose target opens or closes a gripper this many times as often (default 4; 1 = off)",
+    )
+    s.add_argument(
+        "--merge-keyframes",
+        type=float,
+        default=0.01,
+        metavar="M",
+        help="one action step per run of keyframes within M metres, no gripper change (default 0.01; 0 = PerAct2's)",
+    )
     s.add_argument("--log-every", type=int, default=10, help="steps between metric lines (default 10)")
     s.add_argument(
         "--image-every", type=int, default=200, help="steps between TensorBoard image grids (0: off)"
@@ -510,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"
     )
-    s.add_argument("--demos", type=int, default=10, help="expert demos to collect (default 10)")
+    s.add_argument("--demos", type=int, default=20, help="expert demos to collect (default 20)")
     s.add_argument("--steps", type=int, default=1000, help="training steps (default 1000)")
     s.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")

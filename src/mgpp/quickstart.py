@@ -18,12 +18,12 @@ EXPECTED_MINUTES = 12  # default run measured on the 2-core development machine 
 @dataclass
 class QuickstartConfig:
     task: str = "bimanual_lift_tray"  # the one task of the demo
-    demos: int = 10  # expert demonstrations to collect (seeds 0..demos-1)
+    demos: int = 20  # expert demonstrations to collect (seeds 0..demos-1)
     resolution: int = 128  # camera image size
     method: str = "mgpp"  # agent (--method of `mgpp train`)
     steps: int = 1000  # training steps at the cpu preset
     lr: float = 1e-3  # AdamW peak learning rate (mgpp train's default)
-    augment: bool = False  # SE(3) augmentation (off: see docs/experiments.md for the measured comparison)
+    augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
     episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
     workers: int = 2  # evaluation processes

@@ -13,6 +13,7 @@ import pytest
 from mgpp.data.collect import CollectConfig, collect
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import read_episode
+from mgpp.data.samples import action_keyframes
 from mgpp.eval.replay import ReplayConfig, replay, replay_actions
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.sim.executor import WORKSPACE_BOUNDS
@@ -50,7 +51,7 @@ def test_replayed_targets_are_executable_bin_centres(one_demo_per_task):
     rec = read_episode(d / load_manifest(d)["episodes"][0]["file"], load_images=False)
     raw = replay_actions(rec, False, 50, SCENE_BOUNDS)
     disc = replay_actions(rec, True, 50, SCENE_BOUNDS)
-    assert len(raw) == len(disc) == len(rec.keyframes)
+    assert len(raw) == len(disc) == len(action_keyframes(rec)) < len(rec.keyframes)  # merged steps
     lo, hi = np.array(WORKSPACE_BOUNDS[:3]), np.array(WORKSPACE_BOUNDS[3:])
     for a, b in zip(raw, disc, strict=True):
         for arm in ("right", "left"):

@@ -138,13 +138,15 @@ def test_tiny_mgpp_overfits_a_few_samples(dataset, language, tiny_config):
 
 def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
     """Gradients of L_Pred alone (no L_BC, L_Recon, L_Task) reach the 3D encoder the policy reads."""
-    from pytorch_optimizer import Lamb
+    from mgpp.train.trainer import TrainConfig, make_optimizer
 
     cfg = tiny_config("mgpp")
     agent = MGPPAgent(cfg)
     batch = _inputs(dataset, cfg, language)
-    opt = Lamb(param_groups(agent), lr=1e-2)
-    loss, _ = agent(batch, step=10)  # one step moves the zero-initialized output layers off zero
+    # one step of the trainer's optimizer moves the zero-initialized output layers off zero (a much larger
+    # step, e.g. LAMB at lr 1e-2, put every Gaussian at the 5 cm scale cap and left no gradient to flow back)
+    opt = make_optimizer(agent, TrainConfig(lr=1e-3))
+    loss, _ = agent(batch, step=10)
     loss.backward()
     opt.step()
     agent.zero_grad()

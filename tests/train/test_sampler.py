@@ -71,6 +71,18 @@ def test_task_uniform_weights_balance_tasks():
     assert set(per_b) == set(range(90, 100)) and min(per_b.values()) > 120
 
 
+def test_gripper_changes_are_drawn_more_often_and_tasks_stay_balanced():
+    # task a: 80 samples, 8 of them close or open a gripper; task b: 20 samples, none do
+    samples = [Sample(f"/a{i}.h5", "a", 0, 0, 1, 10, 0, i < 8) for i in range(80)]
+    samples += [Sample(f"/b{i}.h5", "b", 0, 0, 1, 10) for i in range(20)]
+    w = task_uniform_weights(SampleIndex(samples), gripper_change_weight=4.0)
+    assert float(w[:80].sum()) == pytest.approx(0.5) and float(w[80:].sum()) == pytest.approx(0.5)
+    assert float(w[0] / w[8]) == pytest.approx(4.0)  # a change sample is 4x as likely as a plain one
+    assert float(w[:8].sum() / w[:80].sum()) == pytest.approx(32 / 104)  # 8 * 4 of 8 * 4 + 72
+    plain = task_uniform_weights(SampleIndex(samples))
+    assert float(plain[0]) == pytest.approx(float(plain[8]))
+
+
 def test_zero_weight_never_drawn():
     w = torch.tensor([0.0, 1.0, 0.0, 3.0])
     drawn = {i for batch in StepSampler(w, 16, seed=0, total_steps=30) for i, _ in batch}

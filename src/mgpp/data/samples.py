@@ -45,6 +45,7 @@ class Sample:
     next_pos: int  # stored-frame position of the next keyframe
     next_step: int  # control step of the next keyframe
     actions_taken: int = 0  # action keyframes at or before the start frame (the time feature's k)
+    gripper_change: bool = False  # an arm's gripper state at the target differs from the start frame's
 
 
 @dataclass
@@ -117,7 +118,11 @@ def episode_samples(path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_P
         nxt = later[0][1]
         if nxt not in where:
             raise EpisodeError(path, f"keyframe {nxt} has no stored frame")
-        out.append(Sample(str(path), rec.task, pos, int(step), where[nxt], nxt, len(runs) - len(later)))
+        grip = rec.dense["gripper_open"] > 0.5
+        change = bool((grip[step] != grip[nxt]).any())
+        out.append(
+            Sample(str(path), rec.task, pos, int(step), where[nxt], nxt, len(runs) - len(later), change)
+        )
     return out
 
 
@@ -309,11 +314,22 @@ def collate(items: list):
     return torch.from_numpy(np.stack([np.asarray(it) for it in items]))
 
 
-def task_uniform_weights(index: SampleIndex) -> torch.Tensor:
-    """Per-sample weights [N] so every task is drawn equally often whatever its number of samples."""
+def task_uniform_weights(index: SampleIndex, gripper_change_weight: float = 1.0) -> torch.Tensor:
+    """Per-sample weights [N] so every task is drawn equally often whatever its number of samples.
+
+    ``gripper_change_weight``: within a task, a sample whose target changes a gripper's state (the one
+    or two "close here" / "open here" frames per grasp) is drawn this many times as often as the others;
+    at 1.0 a head that copies the current gripper state was right on ~86% of lift_tray samples and never
+    closed a gripper (measured: 0% on those samples, held-out and training alike).
+    """
     tasks = [s.task for s in index.samples]
-    counts = {t: tasks.count(t) for t in set(tasks)}
-    return torch.tensor([1.0 / (len(counts) * counts[t]) for t in tasks], dtype=torch.float64)
+    raw = [gripper_change_weight if s.gripper_change else 1.0 for s in index.samples]
+    totals: dict[str, float] = {}
+    for t, w in zip(tasks, raw, strict=True):
+        totals[t] = totals.get(t, 0.0) + w
+    return torch.tensor(
+        [w / (len(totals) * totals[t]) for t, w in zip(tasks, raw, strict=True)], dtype=torch.float64
+    )
 
 
 def make_loader(

@@ -64,6 +64,9 @@ class TrainConfig:
     grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
     num_workers: int = 2  # DataLoader worker processes per rank
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
+    gripper_change_weight: float = (
+        4.0  # draw samples whose target opens/closes a gripper this much more often
+    )
     merge_keyframes_m: float = 0.01  # merge runs of near-duplicate keyframes (data.samples.action_keyframes);
     # 0 = PerAct2's raw keyframes
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
@@ -151,7 +154,7 @@ class Trainer:
         # Unused parameters: the world model before its warm-up ends, the instance head before L_Task's.
         self.model = wrap_ddp(self.agent, dist, find_unused_parameters=self.agent.world_model is not None)
         self.sampler = StepSampler(
-            task_uniform_weights(index),
+            task_uniform_weights(index, tc.gripper_change_weight),
             tc.batch_size,
             tc.seed,
             start_step=self.start_step,
