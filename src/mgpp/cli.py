@@ -519,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
         "quickstart",
         help="the main job at a small scale (what `make demo` runs)",
         description="Collect demos of one task, train the agent at the cpu preset, evaluate a few episodes "
-        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 12 minutes on a "
+        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 15 minutes on a "
         "2-core CPU; flags scale it up. Every stage resumes when the command is rerun.",
     )
     s.add_argument(

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-EXPECTED_MINUTES = 12  # default run measured on the 2-core development machine (11.6 min), rounded up
+EXPECTED_MINUTES = 15  # default run measured on the 2-core development machine (14.1 min), rounded up
 
 
 @dataclass

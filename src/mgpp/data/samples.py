@@ -1,7 +1,8 @@
 """Training samples: (episode, start frame, next keyframe) triples, a torch Dataset and a task-uniform loader.
 
 PerAct2's demo augmentation: a sample starts at every stored frame (keyframes and every 10th control step)
-and targets the first keyframe strictly after it. "Next" always means the next keyframe, never the next
+and targets the next action step: the next run of near-duplicate keyframes not yet reached (`keyframe_runs`;
+with merging off, the first keyframe strictly after it). "Next" always means a keyframe, never the next
 simulation step (upstream mixes the two).
 """
 

@@ -64,11 +64,8 @@ class TrainConfig:
     grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
     num_workers: int = 2  # DataLoader worker processes per rank
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
-    gripper_change_weight: float = (
-        4.0  # draw samples whose target opens/closes a gripper this much more often
-    )
-    merge_keyframes_m: float = 0.01  # merge runs of near-duplicate keyframes (data.samples.action_keyframes);
-    # 0 = PerAct2's raw keyframes
+    gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
+    merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
     image_every: int = 200  # steps between TensorBoard image grids; 0 = never
