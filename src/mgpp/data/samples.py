@@ -111,6 +111,7 @@ def episode_samples(path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_P
     """
     runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
+    grip = rec.dense["gripper_open"] > 0.5  # [T, 2]
     out = []
     for pos, step in enumerate(rec.frame_index.tolist()):
         later = [r for r in runs if r[0] > step]
@@ -119,7 +120,6 @@ def episode_samples(path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_P
         nxt = later[0][1]
         if nxt not in where:
             raise EpisodeError(path, f"keyframe {nxt} has no stored frame")
-        grip = rec.dense["gripper_open"] > 0.5
         change = bool((grip[step] != grip[nxt]).any())
         out.append(
             Sample(str(path), rec.task, pos, int(step), where[nxt], nxt, len(runs) - len(later), change)

@@ -40,12 +40,12 @@ def scene_grid(
     """
     if agent.regressor is None:
         return None
-    one = _select(inputs, sample)
+    one = batch_row(inputs, sample)
     out = agent.scene(one)
     cams = list(cameras or one["obs"].keys())
     rows = []
     for cam in cams:
-        cur = _camera(one["obs"][cam])
+        cur = camera_view(one["obs"][cam])
         r = agent.render_views(out["gaussians"], cur)
         h, w = cur["rgb"].shape[2:4]
         black = np.zeros((h, w, 3), np.uint8)
@@ -54,7 +54,7 @@ def scene_grid(
             _labels_rgb(r["logits"][0, 0].argmax(-1).cpu().numpy()) if "logits" in r else black
         )
         if "next" in out and "next_obs" in one:
-            nxt = _camera(one["next_obs"][cam])
+            nxt = camera_view(one["next_obs"][cam])
             panels["follower"] = _to_u8(agent.render_views(out["next"], nxt)["rgb"][0, 0])
             if out.get("leader") is not None:
                 panels["leader"] = _to_u8(agent.render_views(out["leader"], nxt)["rgb"][0, 0])
@@ -63,10 +63,10 @@ def scene_grid(
     return np.concatenate(rows, axis=0)
 
 
-def _select(inputs: dict, b: int) -> dict:
+def batch_row(inputs: dict, b: int) -> dict:
     """Batch row ``b`` of a (nested) batch, keeping a batch dimension of one."""
     if isinstance(inputs, dict):
-        return {k: _select(v, b) for k, v in inputs.items()}
+        return {k: batch_row(v, b) for k, v in inputs.items()}
     if isinstance(inputs, torch.Tensor):
         return inputs[b : b + 1]
     if isinstance(inputs, list):
@@ -74,7 +74,7 @@ def _select(inputs: dict, b: int) -> dict:
     return inputs
 
 
-def _camera(frame: dict) -> dict[str, torch.Tensor]:
+def camera_view(frame: dict) -> dict[str, torch.Tensor]:
     """One camera of a batch-of-one frame in the agent's view layout (V = 1), at full resolution."""
     c2w = frame["extrinsics"].float()[:, None]
     return {

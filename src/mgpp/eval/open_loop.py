@@ -44,20 +44,6 @@ def _psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = 
     return 10.0 * math.log10(1.0 / max(mse, 1e-10))
 
 
-def _frame_view(frame: dict, b: int) -> dict[str, torch.Tensor]:
-    """Row b of a collated camera frame in the agent's render layout (one view)."""
-    from mgpp.models.modeling_mgpp import invert_rigid
-
-    c2w = frame["extrinsics"][b : b + 1, None].float()
-    return {
-        "rgb": frame["rgb"][b : b + 1, None].float() / 255.0,
-        "labels": frame["labels"][b : b + 1, None].long(),
-        "viewmats": invert_rigid(c2w),
-        "Ks": frame["intrinsics"][b : b + 1, None].float(),
-        "c2w": c2w,
-    }
-
-
 def _inbounds(frame: dict, b: int, bounds: Any) -> torch.Tensor:  # [H, W] bool
     """Pixels of row b whose depth back-projects inside the scene bounds (what Gaussians can cover)."""
     from mgpp.geometry.pointcloud import backproject_batch
@@ -104,6 +90,7 @@ def open_loop(
 ) -> dict[str, Any]:
     """Open-loop metrics of ``agent`` on the samples of dataset folders ``data`` (see the module doc)."""
     from mgpp.data.samples import SampleDataset, build_samples, collate
+    from mgpp.geometry.voxel import world_to_voxel
     from mgpp.models.inputs import build_inputs
     from mgpp.models.modeling_mgpp import decode_actions
     from mgpp.train.trainer import cameras_needed
@@ -124,7 +111,6 @@ def open_loop(
     agent.eval()
     rows: list[dict] = []
     renders: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    size, lo, hi = cfg.inputs.voxel_size, np.array(cfg.inputs.bounds[:3]), np.array(cfg.inputs.bounds[3:])
     chunks = [picks[i : i + batch_size] for i in range(0, len(picks), batch_size)]
     bar = None
     if progress:
@@ -138,8 +124,8 @@ def open_loop(
             v = agent.encode(inputs)
             out = agent.act(v, inputs)
             decoded = decode_actions(out, cfg)
-            pred_idx = (np.stack([[d.arms[a].pos for a in ARMS] for d in decoded]) - lo) / (hi - lo) * size
-            pred_idx = np.clip(np.floor(pred_idx), 0, size - 1).astype(np.int64)  # [B, 2, 3]
+            pred_pos = np.stack([[d.arms[a].pos for a in ARMS] for d in decoded])  # [B, 2, 3]
+            pred_idx = world_to_voxel(pred_pos, cfg.inputs.bounds, cfg.inputs.voxel_size)
             act, tgt = batch["action"], batch["target"]
             for j, i in enumerate(chunk):
                 s = index.samples[i]
@@ -195,6 +181,8 @@ def _render_metrics(
     agent: Any, v: torch.Tensor, inputs: dict, cameras: Sequence[str], acc: dict[str, dict[str, list[float]]]
 ) -> None:
     """Append per-image PSNRs of one batch to ``acc[camera][metric]``."""
+    from mgpp.eval.figures import batch_row, camera_view
+
     g = agent.gaussians(v, inputs, agent._generator(None))
     leader, nxt = (None, None)
     if agent.world_model is not None:
@@ -204,7 +192,7 @@ def _render_metrics(
     for b in range(v.shape[0]):
         gb = g.select(b)
         for cam in cameras:
-            cur = _frame_view(inputs["obs"][cam], b)
+            cur = camera_view(batch_row(inputs["obs"][cam], b))
             r = agent.render_views(gb, cur)["rgb"][0, 0]
             truth = cur["rgb"][0, 0]
             acc[cam]["current_psnr"].append(_psnr(r, truth))
@@ -215,7 +203,7 @@ def _render_metrics(
             )
             if nxt is None:
                 continue
-            t = _frame_view(inputs["next_obs"][cam], b)
+            t = camera_view(batch_row(inputs["next_obs"][cam], b))
             nxt_truth = t["rgb"][0, 0]
             moving = fg_cur | (t["labels"][0, 0] != background)
             changed = moving & ((truth - nxt_truth).abs().amax(-1) > 0.05)

@@ -76,18 +76,18 @@ def replay_actions(
 
 
 def replay_episode(env: Any, rec: Any, cfg: ReplayConfig) -> ReplayEpisode:
-    from mgpp.data.samples import action_keyframes, keyframe_action
     from mgpp.sim.types import ARMS
 
     t0 = time.perf_counter()
     env.reset(rec.seed, variation=rec.variation, images=False)
-    actions = replay_actions(rec, cfg.discretize, cfg.voxel_size, cfg.bounds, cfg.merge_pos_m)
-    steps = action_keyframes(rec, cfg.merge_pos_m).tolist()
+    stored = replay_actions(rec, False, cfg.voxel_size, cfg.bounds, cfg.merge_pos_m)
+    actions = (
+        replay_actions(rec, True, cfg.voxel_size, cfg.bounds, cfg.merge_pos_m) if cfg.discretize else stored
+    )
     ep = ReplayEpisode(rec.task, int(rec.seed), False, 0, None, 0.0)
-    for k, (step, action) in enumerate(zip(steps, actions, strict=True)):
-        stored = keyframe_action(rec, int(step))["pos"]
+    for k, (raw, action) in enumerate(zip(stored, actions, strict=True)):
         ep.target_shift_cm.append(
-            {arm: 100 * float(np.linalg.norm(action.arms[arm].pos - stored[j])) for j, arm in enumerate(ARMS)}
+            {arm: 100 * float(np.linalg.norm(action.arms[arm].pos - raw.arms[arm].pos)) for arm in ARMS}
         )
         res = env.step(action, images=False)
         ep.steps = k + 1

@@ -88,12 +88,7 @@ def bar_chart(comp: dict[str, Any], path: str | Path, title: str = "success rate
     ax.set_ylabel(title)
     ax.legend(fontsize=7, ncol=min(len(methods), 5), loc="upper right")
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
@@ -142,8 +137,16 @@ def training_curves(metrics_file: str | Path, path: str | Path) -> Path | None:
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
+    return _save_figure(fig, path)
+
+
+def _save_figure(fig: Any, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close a matplotlib figure; returns the path."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
     return path
@@ -187,9 +190,4 @@ def learning_curves(runs: Sequence[str | Path], path: str | Path) -> Path:
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)

@@ -335,7 +335,6 @@ def make_optimizer(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optim
         raise TrainingError(f"unknown optimizer {tc.optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
     if tc.schedule not in SCHEDULES:
         raise TrainingError(f"unknown schedule {tc.schedule!r}; choose one of {', '.join(SCHEDULES)}")
-    groups = param_groups(agent)
     if tc.optimizer == "adamw":
         decay, rest = [], []
         for p in agent.parameters():
@@ -345,7 +344,7 @@ def make_optimizer(agent: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optim
         return torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
     from pytorch_optimizer import Lamb  # deferred: only training needs it
 
-    return Lamb(groups, lr=tc.lr, weight_decay=tc.weight_decay)
+    return Lamb(param_groups(agent), lr=tc.lr, weight_decay=tc.weight_decay)
 
 
 def lr_at(step: int, tc: TrainConfig) -> float:
