@@ -12,6 +12,7 @@ from mgpp.models.policy import (
     PolicyConfig,
     PolicyOutput,
     policy_losses,
+    pose_features,
     translation_argmax,
 )
 
@@ -64,6 +65,32 @@ def _target(b: int, s: int, r: int, seed: int = 1) -> dict[str, torch.Tensor]:
         "gripper_open": torch.randint(0, 2, (b, 2), generator=g),
         "ignore_collisions": torch.randint(0, 2, (b, 2), generator=g),
     }
+
+
+def test_pose_features_are_scaled_position_and_rotation_columns() -> None:
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.random(6, random_state=0)
+    quat = torch.tensor(rot.as_quat(), dtype=torch.float32)  # xyzw
+    bounds = (-0.5, -1.0, 0.0, 0.5, 1.0, 2.0)
+    pos = torch.tensor([[-0.5, -1.0, 0.0], [0.5, 1.0, 2.0], [0.0, 0.0, 1.0]] * 2)
+    f = pose_features(pos, -quat, bounds)  # -q is the same rotation
+    m = torch.tensor(rot.as_matrix(), dtype=torch.float32)
+    assert torch.allclose(f[:, :3], torch.tensor([[-1.0, -1, -1], [1, 1, 1], [0, 0, 0]] * 2))
+    assert torch.allclose(f[:, 3:6], m[:, :, 0], atol=1e-6) and torch.allclose(
+        f[:, 6:9], m[:, :, 1], atol=1e-6
+    )
+
+
+def test_pose_proprio_widens_proprio_and_reaches_the_rotation_head() -> None:
+    model = _tiny(pose_proprio=True).eval()
+    feats, lang, mask, proprio = _inputs()
+    with pytest.raises(ValueError, match="proprio"):
+        model(feats, lang, mask, proprio)  # 4 features per arm: the pose is missing
+    wide = torch.cat([proprio, torch.zeros(2, 2, 9)], -1)
+    moved = wide.clone()
+    moved[..., 4:] = 0.5
+    assert not torch.allclose(model(feats, lang, mask, wide).rot, model(feats, lang, mask, moved).rot)
 
 
 def test_shapes_tiny() -> None:

@@ -27,7 +27,13 @@ from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchors
 from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
-from mgpp.models.policy import BimanualPerceiver, PolicyOutput, policy_losses, translation_argmax
+from mgpp.models.policy import (
+    BimanualPerceiver,
+    PolicyOutput,
+    policy_losses,
+    pose_features,
+    translation_argmax,
+)
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
 from mgpp.sim.executor import WORKSPACE_BOUNDS
@@ -141,7 +147,13 @@ class MGPPAgent(nn.Module):
         # Training reads local features at the target voxel (teacher forcing); inference at the predicted one.
         target = batch.get("target") if self.training else None
         trans_index = None if target is None else target["trans_index"]
-        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"], trans_index)
+        proprio = batch["proprio"]
+        if self.cfg.policy.pose_proprio:
+            pose = batch["pose"]
+            proprio = torch.cat(
+                [proprio, pose_features(pose["pos"], pose["quat"], self.cfg.inputs.bounds)], -1
+            )
+        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index)
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator) -> Gaussians:
         anchors = select_anchors(

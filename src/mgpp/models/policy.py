@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 NUM_ARMS = 2
+POSE_FEATURES = 9  # per arm with pose_proprio: position scaled to [-1, 1] in the bounds + 6D rotation
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,9 @@ class PolicyConfig:
     local_features: bool = False  # rotation/gripper/collision MLP also reads the arm's voxel of the final
     # volume and of d0: the target voxel in training, the predicted one at inference (RVT-2's local read-out).
     # Pools alone do not say *where* the arm goes, and the grasp's yaw and gripper state depend on it.
+    pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
+    # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
+    # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
 
 
 @dataclass
@@ -67,6 +71,19 @@ class PolicyOutput:
     rot: Tensor  # [B, 2, 3, R] Euler-bin logits per arm and axis
     gripper: Tensor  # [B, 2, 2] gripper (closed, open) logits per arm
     collision: Tensor  # [B, 2, 2] ignore_collisions (no, yes) logits per arm
+
+
+def pose_features(pos: Tensor, quat: Tensor, bounds: tuple[float, ...]) -> Tensor:
+    """Per-arm pose features [..., 9] of end-effector positions [..., 3] (world, metres) and quaternions
+    [..., 4] (xyzw): the position scaled to [-1, 1] inside ``bounds`` and the first two columns of the
+    rotation matrix (the continuous 6D rotation; a quaternion's sign is ambiguous)."""
+    b = torch.as_tensor(bounds, dtype=pos.dtype, device=pos.device)
+    lo, hi = b[:3], b[3:]
+    scaled = 2.0 * (pos - lo) / (hi - lo) - 1.0
+    x, y, z, w = torch.unbind(quat / quat.norm(dim=-1, keepdim=True), dim=-1)
+    col0 = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], -1)
+    col1 = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1)
+    return torch.cat([scaled, col0, col1], -1)
 
 
 class _Attention(nn.Module):
@@ -153,7 +170,8 @@ class BimanualPerceiver(nn.Module):
 
         # Inputs: patch tokens + tiled proprio, language tokens prepended.
         self.patchify = nn.Conv3d(feature_channels, ic, p, stride=p)
-        self.proprio = nn.Linear(NUM_ARMS * cfg.proprio_dim, ic)
+        self.proprio_width = cfg.proprio_dim + (POSE_FEATURES if cfg.pose_proprio else 0)  # per arm
+        self.proprio = nn.Linear(NUM_ARMS * self.proprio_width, ic)
         self.lang = nn.Linear(lang_dim, d_in)
         self.pos = nn.Parameter(torch.randn(self.grid**3, d_in) * cfg.pos_init_std)
         self.lang_pos = nn.Parameter(torch.randn(cfg.max_lang_tokens, d_in) * cfg.pos_init_std)
@@ -211,15 +229,15 @@ class BimanualPerceiver(nn.Module):
             raise ValueError(
                 f"lang_mask: expected bool [{B}, {L}], got {lang_mask.dtype} {list(lang_mask.shape)}"
             )
-        if tuple(proprio.shape) != (B, NUM_ARMS, self.cfg.proprio_dim):
-            raise _shape_error("proprio", f"[{B}, {NUM_ARMS}, {self.cfg.proprio_dim}]", proprio)
+        if tuple(proprio.shape) != (B, NUM_ARMS, self.proprio_width):
+            raise _shape_error("proprio", f"[{B}, {NUM_ARMS}, {self.proprio_width}]", proprio)
 
     def forward(
         self,
         features: Tensor,  # [B, C, S, S, S] encoder output d0
         lang_tokens: Tensor,  # [B, L, lang_dim]
         lang_mask: Tensor,  # [B, L] bool, True = real token
-        proprio: Tensor,  # [B, 2, proprio_dim]
+        proprio: Tensor,  # [B, 2, proprio_dim (+ POSE_FEATURES with pose_proprio, see pose_features)]
         trans_index: Tensor | None = None,  # [B, 2, 3] voxel read by local_features; None = predicted peak
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio)
