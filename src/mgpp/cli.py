@@ -13,6 +13,17 @@ from mgpp import __version__
 QUICKSTART_TASK = "bimanual_handover_item_easy"
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (a count of steps, episodes, demos, workers)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from mgpp.sim.tasks import task_info, task_names
 
@@ -121,7 +132,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = make_config(args.method, args.preset, seed=args.seed)
     try:
-        summary = Trainer(cfg, tc, resume=args.resume).fit()
+        summary = Trainer(cfg, tc, resume=args.resume, allow_new_data=args.allow_new_data).fit()
     except KeyboardInterrupt:
         print("\ninterrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
         return 130
@@ -309,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
         "file per episode plus manifest.json. Interrupt any time; the same command resumes.",
     )
     s.add_argument("--task", required=True, type=_task_arg, help="task name (see `mgpp tasks`)")
-    s.add_argument("--episodes", type=int, required=True, help="number of successful demos to keep")
+    s.add_argument("--episodes", type=_positive_int, required=True, help="number of successful demos to keep")
     s.add_argument("--out", required=True, help="dataset folder (created; reused to resume)")
     s.add_argument("--seed", type=int, default=0, help="seed of the first attempt (default 0)")
     s.add_argument("--resolution", type=int, default=128, help="square image size, 8..256 (default 128)")
@@ -350,8 +361,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="JSON",
         help="agent config file (a run's config.json works); replaces --method/--preset",
     )
-    s.add_argument("--steps", type=int, default=1000, help="total optimizer steps (default 1000)")
-    s.add_argument("--batch-size", type=int, default=1, help="samples per process and step (default 1)")
+    s.add_argument("--steps", type=_positive_int, default=1000, help="total optimizer steps (default 1000)")
+    s.add_argument(
+        "--batch-size", type=_positive_int, default=1, help="samples per process and step (default 1)"
+    )
     s.add_argument(
         "--optimizer", default="adamw", choices=["adamw", "lamb"], help="adamw (default) or lamb (upstream)"
     )
@@ -387,6 +400,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--save-every", type=int, default=500, help="steps between checkpoints (default 500)")
     s.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
     s.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
+    s.add_argument(
+        "--allow-new-data",
+        action="store_true",
+        help="with --resume: continue on other --data folders than the run's (refused otherwise)",
+    )
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument(
         "--val-data", nargs="+", metavar="DIR", help="held-out dataset folders for open-loop validation"
@@ -424,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--voxel-size", type=int, default=50, help="grid side for --discretize (default 50, cpu preset)"
     )
-    s.add_argument("--episodes", type=int, help="first N episodes per folder (default: all)")
+    s.add_argument("--episodes", type=_positive_int, help="first N episodes per folder (default: all)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_replay)
 
@@ -441,7 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
     s.add_argument("--data", nargs="+", required=True, metavar="DIR", help="dataset folders (held-out demos)")
     s.add_argument("--out", required=True, help="JSON file to write")
-    s.add_argument("--max-samples", type=int, help="evenly spaced subset of the samples (default: all)")
+    s.add_argument(
+        "--max-samples", type=_positive_int, help="evenly spaced subset of the samples (default: all)"
+    )
     s.add_argument(
         "--render-cameras", nargs="*", default=["front", "overhead"], help="cameras for PSNR (none: skip)"
     )
@@ -469,13 +489,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--checkpoint", required=True, help="RUN or RUN/checkpoints/STEP (default: last)")
     s.add_argument("--task", required=True, action="append", type=_task_arg, help="task (repeat for several)")
-    s.add_argument("--episodes", type=int, default=25, help="episodes per task (default 25, RLBench2)")
+    s.add_argument(
+        "--episodes", type=_positive_int, default=25, help="episodes per task (default 25, RLBench2)"
+    )
     s.add_argument("--start-seed", type=int, default=1000, help="seed of episode 0 (default 1000)")
-    s.add_argument("--max-steps", type=int, default=25, help="keyframe steps per episode (default 25)")
+    s.add_argument(
+        "--max-steps", type=_positive_int, default=25, help="keyframe steps per episode (default 25)"
+    )
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
-    s.add_argument("--workers", type=int, default=1, help="parallel episode processes (default 1)")
+    s.add_argument("--workers", type=_positive_int, default=1, help="parallel episode processes (default 1)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_eval)
 
@@ -525,12 +549,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"
     )
-    s.add_argument("--demos", type=int, default=20, help="expert demos to collect (default 20)")
-    s.add_argument("--steps", type=int, default=1000, help="training steps (default 1000)")
-    s.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10)")
+    s.add_argument("--demos", type=_positive_int, default=20, help="expert demos to collect (default 20)")
+    s.add_argument("--steps", type=_positive_int, default=1000, help="training steps (default 1000)")
+    s.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
-    s.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")
+    s.add_argument("--workers", type=_positive_int, default=2, help="evaluation processes (default 2)")
     s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     s.set_defaults(func=_cmd_quickstart)
     return p

@@ -130,3 +130,47 @@ def test_unlisted_episode_is_adopted_and_strays_set_aside(tmp_path):
     assert first.stat().st_mtime_ns == stamp  # adopted, not collected again
     assert not stray.exists() and (tmp_path / "rejected" / stray.name).exists()
     assert validate_dataset(tmp_path) == []
+
+
+def test_foreign_task_episode_is_not_adopted(tmp_path):
+    other = tmp_path / "other"
+    collect(
+        CollectConfig("bimanual_handover_item_easy", 1, other, resolution=RES, cameras=CAMS, progress=False)
+    )
+    out = tmp_path / "ds"
+    (out / "episodes").mkdir(parents=True)
+    foreign = out / "episodes" / "episode_000000.h5"  # the next index: would be adopted if it belonged
+    foreign.write_bytes((other / "episodes" / "episode_000000.h5").read_bytes())
+    collect(CollectConfig("bimanual_push_box", 1, out, resolution=RES, cameras=CAMS, progress=False))
+    assert (out / "rejected" / "episode_000000.h5").exists()
+    manifest = load_manifest(out)
+    assert read_episode(out / manifest["episodes"][0]["file"], load_images=False).task == "bimanual_push_box"
+    assert [a["seed"] for a in manifest["attempts"]] == [0] and validate_dataset(out) == []
+
+
+def test_second_collection_on_one_folder_exits_at_once(tmp_path):
+    out, n = tmp_path / "ds", 2
+    first = subprocess.Popen(_collect_cmd(out, n), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lock = out / ".collect.lock"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (lock.exists() and lock.read_text().strip()):
+        time.sleep(0.05)
+    t0 = time.time()
+    second = subprocess.run(_collect_cmd(out, n), capture_output=True, text=True)
+    waited = time.time() - t0
+    assert first.wait(timeout=300) == 0
+    assert second.returncode == 2, second.stderr
+    assert f"is being written by another mgpp collect (pid {first.pid})" in second.stderr
+    assert len(second.stderr.strip().splitlines()) == 1 and waited < 30  # no simulation started
+    manifest = load_manifest(out)
+    seeds = [a["seed"] for a in manifest["attempts"]]
+    assert len(manifest["episodes"]) == n and len(seeds) == len(set(seeds))
+    assert validate_dataset(out) == []
+    # the lock dies with its holder: a killed writer never blocks the next run
+    killed = subprocess.Popen(_collect_cmd(out, n + 1), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while lock.read_text().strip() != str(killed.pid) and killed.poll() is None:
+        time.sleep(0.05)
+    os.kill(killed.pid, signal.SIGKILL)
+    killed.wait()
+    subprocess.run(_collect_cmd(out, n + 1), check=True, capture_output=True)
+    assert len(load_manifest(out)["episodes"]) == n + 1

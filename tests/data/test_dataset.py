@@ -131,3 +131,53 @@ def test_missing_manifest_is_reported(dataset):
     problems = validate_dataset(dataset)
     assert problems[0].startswith(f"{dataset / 'manifest.json'}: cannot load manifest")
     assert len(problems) == 4  # plus the three episode files that no manifest lists
+
+
+@pytest.mark.parametrize("payload", ["null", "[]", '"text"', "3"])
+def test_manifest_of_any_json_type_is_one_line(dataset, payload):
+    (dataset / "manifest.json").write_text(payload)
+    with pytest.raises(ValueError, match="expected a JSON object") as info:
+        load_manifest(dataset)
+    assert "\n" not in str(info.value)
+    (problem,) = validate_dataset(dataset)[:1]
+    assert "expected a JSON object" in problem
+
+
+def _edit_entry(dataset, i: int, **changes) -> None:
+    m = load_manifest(dataset)
+    m["episodes"][i].update(changes)
+    for k in [k for k, v in changes.items() if v is None]:
+        del m["episodes"][i][k]
+    (dataset / "manifest.json").write_text(json.dumps(m))
+
+
+def test_entry_without_file_or_outside_the_folder_is_named(dataset, tmp_path_factory):
+    from mgpp.data.samples import build_samples
+
+    _edit_entry(dataset, 1, file=None)
+    assert any('episode entry 1 has no "file" path' in p for p in validate_dataset(dataset))
+    with pytest.raises(ValueError, match='entry 1 has no "file"'):
+        build_samples(dataset)
+    outside = tmp_path_factory.mktemp("elsewhere") / "episode_000001.h5"
+    outside.write_bytes(episode_path(dataset, 1).read_bytes())
+    _edit_entry(dataset, 1, file=f"../{outside.parent.name}/{outside.name}")
+    problems = validate_dataset(dataset)
+    assert any("entry 1 points outside the dataset folder" in p for p in problems), problems
+    assert not any("listed twice" in p for p in problems)
+    with pytest.raises(ValueError, match="points outside the dataset folder"):
+        build_samples(dataset)
+
+
+def test_foreign_episode_in_the_manifest_stops_the_sample_index(dataset, make_record):
+    from mgpp.data.episode import EpisodeError
+    from mgpp.data.samples import build_samples
+
+    rec = make_record(seed=1)
+    rec.task = "bimanual_push_box"
+    write_episode(episode_path(dataset, 1), rec)
+    with pytest.raises(
+        EpisodeError, match="task 'bimanual_push_box', but its dataset's manifest says"
+    ) as info:
+        build_samples(dataset)
+    assert info.value.path == episode_path(dataset, 1).resolve()
+    assert any("task" in p for p in validate_dataset(dataset))

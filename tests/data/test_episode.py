@@ -188,9 +188,10 @@ def test_killed_write_leaves_only_a_tmp_file(tmp_path):
         [sys.executable, "-c", KILL_SCRIPT, str(path)], env=env, capture_output=True, timeout=60
     )
     assert proc.returncode == 9, proc.stderr.decode()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000000.h5.tmp"]
+    (left,) = tmp_path.iterdir()  # episode_000000.h5.<pid>.tmp: unique per writing process
+    assert left.name.startswith("episode_000000.h5.") and left.suffix == ".tmp"
     with pytest.raises(EpisodeError):  # the leftover itself is never mistaken for a finished episode
-        validate_episode(tmp_path / "episode_000000.h5.tmp")
+        validate_episode(left)
 
 
 def one_line_error(path: Path, match: str) -> str:
@@ -283,6 +284,14 @@ def test_nan_in_dense_is_detected(tmp_path, record, field):
     write_episode(path, record)
     one_line_error(path, f"dense/{field} has NaN")
     one_line_error(path, "step 12")
+
+
+def test_nan_depth_is_reported_with_file_and_camera(tmp_path, record):
+    cam = record.cameras[0]
+    record.frames[cam]["depth"][1, 2, 3] = np.nan
+    path = tmp_path / "e.h5"
+    write_episode(path, record)
+    one_line_error(path, f"frames/{cam}/depth: 1 non-finite values")
 
 
 def test_missing_camera_request_names_file_and_camera(tmp_path, record):

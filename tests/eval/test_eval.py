@@ -143,3 +143,15 @@ def test_learning_curves_plot_val_logs_and_name_a_run_without_one(tmp_path):
     (tmp_path / "bare").mkdir()
     with pytest.raises(FileNotFoundError, match="no validation log"):
         learning_curves([tmp_path / "bare"], tmp_path / "x.png")
+
+
+def test_torn_last_line_of_the_episode_log_is_dropped(tmp_path):
+    from mgpp.eval.rollout import EpisodeResult, _done_episodes
+
+    ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0, 0, 0)
+    record = {**ok.__dict__, "checkpoint": "C", "max_steps": 25}
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps(record) + "\n" + json.dumps({**record, "seed": 1001})[:40])  # killed mid-write
+    done = _done_episodes(log, "C", 25)
+    assert list(done) == [(TASK, 1000)]  # the torn episode is redone
+    assert log.read_text() == json.dumps(record) + "\n"  # the next record starts on its own line

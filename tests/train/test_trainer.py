@@ -161,3 +161,88 @@ def test_unknown_optimizer_or_schedule_is_refused(tiny_config):
         make_optimizer(agent, TrainConfig(optimizer="sgd"))
     with pytest.raises(TrainingError, match="unknown schedule 'step'"):
         make_optimizer(agent, TrainConfig(schedule="step"))
+
+
+def test_bad_arguments_are_refused_before_the_model_is_built(tmp_path, tiny_config, tiny_dataset):
+    for steps in (0, -5):
+        with pytest.raises(ValueError, match="--steps must be >= 1"):
+            Trainer(
+                tiny_config("mgpp"),
+                TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r"), steps=steps),
+            )
+    file = tmp_path / "afile"
+    file.write_text("x")
+    with pytest.raises(ValueError, match="is a file, not a run folder"):
+        Trainer(tiny_config("mgpp"), TrainConfig(data=[str(tiny_dataset)], out=str(file), steps=2))
+    res = subprocess.run([*MGPP, "train", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"), "--steps", "0"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert res.returncode == 2 and "--steps: must be >= 1, got 0" in res.stderr
+
+
+def _copy_dataset(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_resume_refuses_other_data_and_saves_absolute_paths(tmp_path, config_file, tiny_dataset):
+    data = _copy_dataset(tiny_dataset, tmp_path / "data")
+    run = tmp_path / "run"
+    args = _train_args(config_file, Path("data"), Path("run"), 2, "--workers", "0")
+    subprocess.run([*MGPP, *args], cwd=tmp_path, check=True, capture_output=True, timeout=300)
+    saved = json.loads((resolve_checkpoint(run) / "config.json").read_text())
+    assert saved["train"]["data"] == [str(data.resolve())]
+    other = _copy_dataset(tiny_dataset, tmp_path / "other")
+    longer = _train_args(config_file, other, run, 4, "--workers", "0", "--resume")
+    refused = subprocess.run([*MGPP, *longer], capture_output=True, text=True, timeout=300)
+    assert (
+        refused.returncode == 2
+        and "was trained on" in refused.stderr
+        and "--allow-new-data" in refused.stderr
+    )
+    assert len(refused.stderr.strip().splitlines()) == 1
+    # from another directory, with the same folder named absolutely: resumes
+    same = _train_args(config_file, data.resolve(), run.resolve(), 4, "--workers", "0", "--resume")
+    subprocess.run([*MGPP, *same], cwd=tmp_path / "other", check=True, capture_output=True, timeout=300)
+    allowed = subprocess.run([*MGPP, *_train_args(config_file, other, run, 6, "--workers", "0", "--resume",
+                                                  "--allow-new-data")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert allowed.returncode == 0, allowed.stderr[-2000:]
+    assert json.loads((resolve_checkpoint(run) / "config.json").read_text())["train"]["data"] == [
+        str(other.resolve())
+    ]
+
+
+def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path, config_file, tiny_dataset):
+    import h5py
+
+    data = _copy_dataset(tiny_dataset, tmp_path / "data")
+    episode = data / "episodes" / "episode_000001.h5"
+    with h5py.File(episode, "r+") as h5:  # pre-flight: a dataset the samples need is gone
+        del h5["frames/front/depth"]
+    res = subprocess.run([*MGPP, *_train_args(config_file, data, tmp_path / "r1", 2)],
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert res.stderr.strip() == f"mgpp train: error: {episode.resolve()}: missing dataset frames/front/depth"
+    assert not (tmp_path / "r1" / "checkpoints").exists()
+    # a corrupt image chunk is only found when read, in a DataLoader worker: still one line, exit 2
+    _copy_dataset(tiny_dataset, tmp_path / "data2")
+    for ep in (tmp_path / "data2" / "episodes").glob("*.h5"):
+        with h5py.File(ep) as h5:
+            chunks = [
+                h5[f"frames/{c}/rgb"].id.get_chunk_info(i)
+                for c in h5["frames"]
+                for i in range(h5[f"frames/{c}/rgb"].id.get_num_chunks())
+            ]
+        with open(ep, "r+b") as f:
+            for info in chunks:
+                f.seek(info.byte_offset + 2)
+                f.write(b"\xff" * (info.size - 2))
+    res = subprocess.run([*MGPP, *_train_args(config_file, tmp_path / "data2", tmp_path / "r2", 2, "--workers", "2")],
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 2, res.stderr[-3000:]
+    lines = res.stderr.strip().splitlines()
+    assert (
+        len(lines) == 1 and lines[0].startswith("mgpp train: error: ") and ".h5: read failed" in lines[0]
+    ), lines
+    assert not (tmp_path / "r2" / "checkpoints").exists()

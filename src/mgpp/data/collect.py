@@ -21,11 +21,13 @@ from tqdm import tqdm
 
 from mgpp.data.dataset import (
     EPISODES,
+    check_belongs,
     episode_entry,
     episode_path,
     leftover_tmp_files,
     load_manifest,
     write_manifest,
+    writer_lock,
 )
 from mgpp.data.episode import (
     SCHEMA_VERSION,
@@ -149,6 +151,17 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
         )
 
 
+def _foreign(rec: EpisodeRecord, manifest: dict) -> str | None:
+    """Why an episode file does not belong to this dataset (None if it does)."""
+    try:
+        check_belongs(Path(), rec, manifest)
+    except EpisodeError as e:
+        return e.message
+    if any(e["seed"] == rec.seed for e in manifest["episodes"]):
+        return f"seed {rec.seed} is already an episode of the dataset"
+    return None
+
+
 def _adopt_orphans(out: Path, manifest: dict) -> None:
     """Enter episode files that were written but not yet listed (killed between rename and manifest)."""
     listed = {e["file"] for e in manifest["episodes"]}
@@ -160,7 +173,7 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
         try:
             validate_episode(path)
             rec = read_episode(path, load_images=False)
-            problem = (
+            problem = _foreign(rec, manifest) or (
                 None if path == episode_path(out, index) else f"expected {episode_path(out, index).name}"
             )
         except EpisodeError as e:
@@ -176,10 +189,20 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
 
 
 def collect(cfg: CollectConfig) -> dict:
-    """Collect until `cfg.episodes` episodes are stored; returns the manifest. Safe to rerun."""
+    """Collect until `cfg.episodes` episodes are stored; returns the manifest. Safe to rerun; a second
+    collection on the same folder raises DatasetBusy at once (one writer per folder)."""
+    if cfg.episodes < 1:
+        raise ValueError(f"collect: --episodes must be >= 1, got {cfg.episodes}")
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"collect: --out {out} is a file, not a dataset folder")
+    with writer_lock(out):
+        return _collect_locked(cfg, out)
+
+
+def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
     from mgpp.sim.env import BimanualEnv
 
-    out = Path(cfg.out)
     (out / EPISODES).mkdir(parents=True, exist_ok=True)
     for tmp in leftover_tmp_files(out):  # leftovers of a killed write: the episode is simply redone
         tmp.unlink(missing_ok=True)

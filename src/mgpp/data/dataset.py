@@ -6,8 +6,11 @@ truth, and ``validate_dataset`` checks the two agree.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +19,7 @@ from mgpp.data.episode import SCHEMA_VERSION, EpisodeError, EpisodeRecord, read_
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
+LOCK = ".collect.lock"  # held (flock) by the one `mgpp collect` writing the folder
 MANIFEST_FIELDS = (
     "schema_version",
     "task",
@@ -51,16 +55,56 @@ def episode_entry(index: int, rec: EpisodeRecord) -> dict:
 
 def load_manifest(dataset_dir: Path) -> dict:
     path = Path(dataset_dir) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no manifest (is {dataset_dir} a folder made by `mgpp collect`?)")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
     missing = [k for k in MANIFEST_FIELDS if k not in manifest]
     if missing:
         raise ValueError(f"{path}: missing fields {missing}")
     if manifest["schema_version"] != SCHEMA_VERSION:
         raise ValueError(f"{path}: schema_version {manifest['schema_version']}, expected {SCHEMA_VERSION}")
+    if not isinstance(manifest["episodes"], list):
+        raise ValueError(f"{path}: 'episodes' must be a list, got {type(manifest['episodes']).__name__}")
     return manifest
+
+
+def entry_path(dataset_dir: Path, entry: object) -> Path:
+    """The episode file a manifest entry names, resolved; a one-line ValueError if the entry is malformed or
+    its file lies outside the dataset folder (a manifest is data: it must not reach other folders)."""
+    d = Path(dataset_dir).resolve()
+    where = f"{d / MANIFEST}: episode entry"
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where} {entry!r:.60} is not a JSON object")
+    file = entry.get("file")
+    if not isinstance(file, str) or not file:
+        raise ValueError(f'{where} {entry.get("index", "?")} has no "file" path')
+    path = (d / file).resolve()
+    if not path.is_relative_to(d):
+        raise ValueError(f"{where} {entry.get('index', '?')} points outside the dataset folder ({file})")
+    return path
+
+
+def check_belongs(path: Path, rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> None:
+    """EpisodeError (one line, naming the file) if an episode's task, resolution or cameras are not the
+    manifest's (a foreign episode would be trained on under the wrong task), or if its manifest ``entry``
+    disagrees with it (a run would record wrong demo seeds)."""
+    for key in ("task", "resolution", "cameras"):
+        if getattr(rec, key) != manifest[key]:
+            raise EpisodeError(
+                path, f"{key} {getattr(rec, key)!r}, but its dataset's manifest says {manifest[key]!r}"
+            )
+    if entry is not None:
+        actual = episode_entry(entry.get("index", -1), rec)
+        diffs = [
+            f"{k} {entry.get(k)!r} vs file {actual[k]!r}" for k in ENTRY_FIELDS if entry.get(k) != actual[k]
+        ]
+        if diffs:
+            raise EpisodeError(path, f"manifest entry disagrees with the file: {'; '.join(diffs)}")
 
 
 def write_manifest(dataset_dir: Path, manifest: dict) -> None:
@@ -69,12 +113,39 @@ def write_manifest(dataset_dir: Path, manifest: dict) -> None:
     if missing:
         raise ValueError(f"manifest: missing fields {missing}")
     path = Path(dataset_dir) / MANIFEST
-    tmp = path.with_suffix(".json.tmp")
+    tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
         json.dump(manifest, f, indent=1)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+class DatasetBusy(ValueError):
+    """Another process holds the dataset folder's writer lock."""
+
+
+@contextlib.contextmanager
+def writer_lock(dataset_dir: Path) -> Iterator[None]:
+    """Hold the folder's exclusive writer lock for the ``with`` body, or raise DatasetBusy at once.
+
+    An OS file lock (flock): the kernel drops it when the holder exits, killed or not, so a crashed
+    collection never blocks the next one. The holder's pid is written into the lock file for the message.
+    """
+    d = Path(dataset_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    fd = os.open(d / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise DatasetBusy(f"{d} is being written by another mgpp collect (pid {pid})") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _disk_bytes(dataset_dir: Path) -> int:
@@ -154,11 +225,15 @@ def validate_dataset(dataset_dir: Path) -> list[str]:
     files = {p.name: p for p in sorted((d / EPISODES).glob("*.h5"))}
     listed: set[str] = set()
     for entry in manifest["episodes"] if manifest else []:
-        path = d / entry.get("file", "")
+        try:
+            path = entry_path(d, entry)
+        except ValueError as e:
+            problems.append(str(e))
+            continue
         if path.name in listed:
             problems.append(f"{path}: listed twice in manifest")
         listed.add(path.name)
-        if path != episode_path(d, entry.get("index", -1)):
+        if path != episode_path(d, entry.get("index", -1)).resolve():
             problems.append(f"{path}: manifest index {entry.get('index')} does not match the file name")
         if not path.is_file():
             problems.append(f"{path}: in manifest but file missing")

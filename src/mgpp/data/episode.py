@@ -11,10 +11,13 @@ Layout (SCHEMA_VERSION 1), arm axis in ``ARMS`` order (right, left):
 
 from __future__ import annotations
 
+import functools
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import h5py
 import numpy as np
@@ -173,8 +176,9 @@ def _create(group: h5py.Group, name: str, data: np.ndarray, dtype: type, per_row
         return
     comp, opts = _COMPRESSION.get(name, ("lzf", None))
     chunks = (1, *data.shape[1:]) if per_row else True
+    # fletcher32: a checksum per chunk, so a flipped byte in the data is a read error, never a changed value
     group.create_dataset(
-        name, data=data, chunks=chunks, compression=comp, compression_opts=opts, shuffle=True
+        name, data=data, chunks=chunks, compression=comp, compression_opts=opts, shuffle=True, fletcher32=True
     )
 
 
@@ -186,12 +190,14 @@ def _write_frames(h5: h5py.File, rec: EpisodeRecord) -> None:
 
 
 def write_episode(path: Path, rec: EpisodeRecord) -> None:
-    """Write ``rec`` to ``path`` atomically; a crash leaves at most ``<name>.h5.tmp``, never a partial .h5."""
+    """Write ``rec`` to ``path`` atomically; a crash leaves at most ``<name>.h5.<pid>.tmp``, never a partial
+    .h5 (the temporary name is unique per process, so two writers never share one)."""
     _validate_record(rec)
     path = Path(path)
-    tmp = path.with_suffix(".h5.tmp")
+    tmp = path.with_suffix(f".h5.{os.getpid()}.tmp")
     try:
-        with h5py.File(tmp, "w") as h5:
+        # libver latest: checksummed superblock, object headers and indices (metadata damage is an error too)
+        with h5py.File(tmp, "w", libver="latest") as h5:
             a = h5.attrs
             a["schema_version"] = SCHEMA_VERSION
             a["task"], a["instruction"] = rec.task, rec.instruction
@@ -204,12 +210,12 @@ def write_episode(path: Path, rec: EpisodeRecord) -> None:
             dense = h5.create_group("dense")
             for k, (_, dtype) in DENSE_FIELDS.items():
                 _create(dense, k, rec.dense[k], dtype)
-            h5.create_dataset("keyframes", data=np.asarray(rec.keyframes, dtype=np.int64))
-            h5.create_dataset("frame_index", data=np.asarray(rec.frame_index, dtype=np.int64))
+            _create(h5, "keyframes", rec.keyframes, np.int64)
+            _create(h5, "frame_index", rec.frame_index, np.int64)
             _write_frames(h5, rec)
             wp = h5.create_group("waypoints")
             for k, (_, dtype) in WAYPOINT_FIELDS.items():
-                wp.create_dataset(k, data=np.asarray(rec.waypoints[k], dtype=dtype))
+                _create(wp, k, rec.waypoints[k], dtype)
             a["complete"] = True  # last, so a file without it was never finished
         fsync_file(tmp)
         os.replace(tmp, path)
@@ -241,6 +247,27 @@ def _open(path: Path) -> h5py.File:
     return h5
 
 
+# What h5py (and the attribute parsing) raise on a damaged file: a failed checksum is a RuntimeError in some
+# calls and an OSError in others; garbled attributes give ValueError/TypeError/UnicodeDecodeError.
+READ_ERRORS = (OSError, KeyError, IndexError, RuntimeError, TypeError, ValueError, UnicodeDecodeError)
+_F = TypeVar("_F", bound=Callable)
+
+
+def _episode_errors(fn: _F) -> _F:
+    """Turn any READ_ERRORS raised while reading the file (first argument) into a one-line EpisodeError."""
+
+    @functools.wraps(fn)
+    def wrapper(path, *args, **kwargs):
+        try:
+            return fn(path, *args, **kwargs)
+        except EpisodeError:
+            raise
+        except READ_ERRORS as e:
+            raise EpisodeError(path, f"damaged file ({type(e).__name__}: {e})") from e
+
+    return wrapper  # type: ignore[return-value]
+
+
 def _str(value: str | bytes) -> str:
     return value.decode() if isinstance(value, bytes) else str(value)
 
@@ -256,6 +283,7 @@ def _take(ds: h5py.Dataset, pos: np.ndarray | None) -> np.ndarray:
     return ds[uniq.tolist()][inverse]
 
 
+@_episode_errors
 def read_episode(
     path: Path, cameras: list[str] | None = None, frames: list[int] | None = None, load_images: bool = True
 ) -> EpisodeRecord:
@@ -272,9 +300,15 @@ def read_episode(
             file_cameras = json.loads(_str(a["cameras"]))
             cameras = file_cameras if cameras is None else list(cameras)
             for cam in cameras:
-                if cam not in file_cameras or f"frames/{cam}" not in h5:
+                if cam not in file_cameras:
                     raise EpisodeError(path, f"camera {cam!r} not in file (has {file_cameras})")
+                if f"frames/{cam}" not in h5:
+                    raise EpisodeError(
+                        path, f"camera {cam!r} is listed but its frames/{cam} group is missing"
+                    )
             frame_index = h5["frame_index"][()]
+            if not load_images:  # the images are not read now: check at least that they are there
+                _check_frame_shapes(path, h5, cameras, len(frame_index), int(a["resolution"]))
             pos = np.arange(len(frame_index)) if frames is None else np.asarray(frames, dtype=np.int64)
             if pos.size and (pos.min() < 0 or pos.max() >= len(frame_index)):
                 raise EpisodeError(
@@ -303,6 +337,24 @@ def read_episode(
             raise EpisodeError(path, f"read failed ({e})") from e
 
 
+def _check_frame_shapes(path: Path, h5: h5py.File, cameras: list[str], frames: int, res: int) -> None:
+    """EpisodeError unless every frame dataset of ``cameras`` exists with ``frames`` rows of the stored
+    shape and dtype: a cheap check (no image is read) so a training run stops before its first step."""
+    for cam in cameras:
+        for k, (shape, dtype) in FRAME_FIELDS.items():
+            name = f"frames/{cam}/{k}"
+            if name not in h5:
+                raise EpisodeError(path, f"missing dataset {name}")
+            want = (frames, *(res if n is None else n for n in shape))
+            ds = h5[name]
+            if ds.ndim and ds.shape[0] != frames:
+                raise EpisodeError(path, f"{name}: {ds.shape[0]} rows but frame_index has {frames}")
+            if ds.shape != want or ds.dtype != dtype:
+                raise EpisodeError(
+                    path, f"{name}: {ds.dtype} {list(ds.shape)}, expected {np.dtype(dtype)} {list(want)}"
+                )
+
+
 def frame_observation(rec: EpisodeRecord, i: int) -> Observation:
     """Observation of stored frame ``i`` (a position in ``rec.frame_index``); no cameras without images."""
     step = int(rec.frame_index[i])
@@ -326,18 +378,21 @@ def frame_observation(rec: EpisodeRecord, i: int) -> Observation:
     return Observation(arms=arms, cameras=cams, step=step)
 
 
-def _read_all(path: Path, ds: h5py.Dataset, block: int = 16) -> None:
-    """Read a dataset fully, in blocks along axis 0 so big image stacks need little memory."""
+def _read_all(path: Path, ds: h5py.Dataset, block: int = 16) -> int:
+    """Read a dataset fully, in blocks along axis 0 so big image stacks need little memory; returns the
+    number of non-finite values (0 for integer data)."""
+    floating = np.issubdtype(ds.dtype, np.floating)
     try:
         if ds.ndim == 0 or ds.size == 0:
-            ds[()]
+            blocks = [ds[()]]
         else:
-            for s in range(0, ds.shape[0], block):
-                ds[s : s + block]
+            blocks = (ds[s : s + block] for s in range(0, ds.shape[0], block))
+        return sum(int((~np.isfinite(b)).sum()) if floating else 0 for b in blocks)
     except OSError as e:
         raise EpisodeError(path, f"{ds.name}: unreadable data ({e})") from e
 
 
+@_episode_errors
 def validate_episode(path: Path) -> None:
     """Raise EpisodeError for anything wrong with the file; reads every byte of data to find bad chunks."""
     path = Path(path)
@@ -363,7 +418,10 @@ def validate_episode(path: Path) -> None:
                 raise EpisodeError(path, f"missing dataset {name}")
             if h5[name].dtype != dtype:
                 raise EpisodeError(path, f"{name}: dtype {h5[name].dtype}, expected {np.dtype(dtype)}")
-            _read_all(path, h5[name])
+            bad = _read_all(path, h5[name])
+            if bad and name.startswith("frames/"):  # NaN depth: training drops those points with a
+                # warning; a dataset check says which file and camera (dense NaNs are checked below)
+                raise EpisodeError(path, f"{name}: {bad} non-finite values")
         # lengths and shapes, via the same checks write_episode applies
         t = int(h5.attrs["num_control_steps"])
         if len(h5["dense/joint_pos"]) != t:

@@ -8,6 +8,7 @@ simulation step (upstream mixes the two).
 
 from __future__ import annotations
 
+import logging
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -19,12 +20,14 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler, get_worker_info
 
-from mgpp.data.dataset import load_manifest
-from mgpp.data.episode import IMAGE_FIELDS, EpisodeError, EpisodeRecord, read_episode
+from mgpp.data.dataset import check_belongs, entry_path, load_manifest
+from mgpp.data.episode import IMAGE_FIELDS, READ_ERRORS, EpisodeError, EpisodeRecord, read_episode
 from mgpp.data.labels import DEFAULT_CLASSES, instance_labels
 from mgpp.geometry.discretize import ROTATION_RESOLUTION, discretize_arm
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds
 from mgpp.sim.types import ARMS, ArmAction
+
+log = logging.getLogger(__name__)
 
 MAX_OPEN_FILES = 64  # per worker; episodes beyond that are reopened (LRU)
 TIME_HORIZON = 25  # keyframe steps per episode in PerAct2's time feature (its evaluation step budget)
@@ -140,9 +143,11 @@ def build_samples(
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
     for d in map(Path, dirs):
-        for entry in load_manifest(d)["episodes"]:
-            path = (d / entry["file"]).resolve()
+        manifest = load_manifest(d)
+        for entry in manifest["episodes"]:
+            path = entry_path(d, entry)
             rec = read_episode(path, load_images=False)
+            check_belongs(path, rec, manifest, entry)
             for cam in cameras or ():
                 if cam not in rec.cameras:
                     raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
@@ -235,8 +240,14 @@ class SampleDataset(Dataset):
                     self._files[s.file] = h5py.File(s.file, "r")
                 self._files.move_to_end(s.file)
                 images = self._images(self._files[s.file], pos)
-        except (OSError, KeyError) as e:
+        except READ_ERRORS as e:
             raise EpisodeError(s.file, f"read failed ({e})") from e
+        for cam, im in images.items():  # build_inputs drops them; say where they come from
+            bad = int((~np.isfinite(im["depth"])).sum())
+            if bad:
+                log.warning(
+                    "%s: camera %s: %d non-finite depth values in stored frames %s", s.file, cam, bad, pos
+                )
         frames = {
             cam: {**images[cam], **{k: meta.frames[cam][k][pos] for k in ("intrinsics", "extrinsics")}}
             for cam in self.cameras

@@ -107,14 +107,14 @@ def replay_episode(env: Any, rec: Any, cfg: ReplayConfig) -> ReplayEpisode:
 
 def replay(cfg: ReplayConfig, progress: bool = True) -> dict[str, Any]:
     """Replay every episode of the folders; writes OUT/replay_info.json and returns its content."""
-    from mgpp.data.dataset import load_manifest
+    from mgpp.data.dataset import entry_path, load_manifest
     from mgpp.data.episode import read_episode
     from mgpp.sim.env import BimanualEnv
 
     jobs = []
     for d in map(Path, cfg.data):
         entries = load_manifest(d)["episodes"]
-        jobs += [(d / e["file"]).resolve() for e in entries[: cfg.episodes]]
+        jobs += [entry_path(d, e) for e in entries[: cfg.episodes]]
     if not jobs:
         raise ValueError(f"replay: no episodes in {cfg.data}")
     bar = None

@@ -66,7 +66,11 @@ def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, 
 
     path = resolve_checkpoint(Path(checkpoint))
     full = read_config(path)
-    agent = MGPPAgent(AgentConfig.from_dict(full["agent"]))
+    try:
+        cfg = AgentConfig.from_dict(full["agent"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path / 'config.json'}: {e}") from None
+    agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
 
@@ -225,10 +229,20 @@ def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
         return EpisodeResult(task, index, seed, False, 0, f"crash: {type(e).__name__}: {e}", 0.0, 0, 0, 0)
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a partial last line (a kill mid-write) so the next appended record starts on its own line; that
+    episode is redone."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as f:
+            f.truncate(data.rfind(b"\n") + 1)
+
+
 def _done_episodes(path: Path, checkpoint: str, max_steps: int) -> dict[tuple[str, int], EpisodeResult]:
     done = {}
     if not path.exists():
         return done
+    _drop_torn_tail(path)
     for line in path.read_text().splitlines():
         if not line.strip():
             continue
@@ -251,6 +265,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         raise ValueError(f"unknown task(s) {unknown}; `mgpp tasks` lists them")
     if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.workers < 1:
         raise ValueError("episodes, max_steps and workers must all be >= 1")
+    if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise ValueError(f"--out {cfg.out} is a file, not a folder")
     agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)

@@ -78,6 +78,9 @@ class LanguageEncoder:
         device: str | torch.device = "cpu",
     ) -> None:
         from transformers import AutoModel, AutoTokenizer  # deferred: transformers takes seconds to import
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()  # its "Loading weights" bar is noise on every command's stderr
 
         if max_tokens < 2:
             raise ValueError(
@@ -98,7 +101,7 @@ class LanguageEncoder:
         try:
             # float32 whatever the folder stores: the outputs are float32 and half ops are slow on CPU
             model = AutoModel.from_pretrained(str(path), local_files_only=True, dtype=torch.float32)
-        except (OSError, ValueError, KeyError) as e:
+        except Exception as e:  # any failure (torn safetensors, shape mismatch, ...) is the folder's fault
             raise FileNotFoundError(
                 f"language: cannot load model weights from {path}: {_first_line(e)}"
             ) from e

@@ -17,7 +17,8 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ from torch.utils.data import DataLoader
 
 from mgpp.data.augment import SampleAugmentation
 from mgpp.data.dataset import load_manifest
+from mgpp.data.episode import EpisodeError
 from mgpp.data.samples import SampleDataset, build_samples, collate, task_uniform_weights
 from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
@@ -78,6 +80,12 @@ class TrainConfig:
     val_samples: int = 48  # evenly spaced held-out samples per validation
 
 
+def _absolute(dirs: list[str]) -> list[str]:
+    """Dataset folders as absolute paths (a relative one, e.g. saved by an older run, is taken from the
+    current directory)."""
+    return [str(Path(d).resolve()) for d in dirs]
+
+
 def cameras_needed(cfg: AgentConfig) -> list[str]:
     return list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera, *cfg.render.cameras)))
 
@@ -93,29 +101,76 @@ def _metrics_truncate(path: Path, before_step: int) -> list[dict]:
     return keep
 
 
+def _batches(loader: DataLoader) -> Iterator[dict]:
+    """The loader's batches; a bad episode found by a worker process reaches the user as its own one-line
+    EpisodeError message, not as the worker's traceback (PyTorch re-raises it as a RuntimeError)."""
+    it = iter(loader)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except RuntimeError as e:
+            text = str(e)
+            if not text.startswith("Caught EpisodeError"):
+                raise
+            last = [ln for ln in text.splitlines() if ln.strip()][-1]  # "mgpp...EpisodeError: <path>: <what>"
+            parts = last.split(": ", 2)
+            if len(parts) < 3:
+                raise ValueError(f"DataLoader worker: {last}") from None
+            raise EpisodeError(parts[1], parts[2]) from None
+        yield batch
+
+
 class Trainer:
-    def __init__(self, agent_cfg: AgentConfig, train_cfg: TrainConfig, resume: bool = False) -> None:
+    def __init__(
+        self,
+        agent_cfg: AgentConfig,
+        train_cfg: TrainConfig,
+        resume: bool = False,
+        allow_new_data: bool = False,  # --resume on other --data folders than the run's (no exact resume)
+    ) -> None:
         self.cfg, self.tc = agent_cfg, train_cfg
         self.run = Path(train_cfg.out)
         self.start_step = 0
         self.world_size = 1  # processes of the current launch (set in fit)
         self.dataset_info: dict[str, Any] = {}
         self._resume_from: Path | None = None
+        if self.run.exists() and not self.run.is_dir():
+            raise ValueError(f"--out {self.run} is a file, not a run folder")
+        if train_cfg.steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {train_cfg.steps}")
+        # absolute, so config.json says which folders these were and a resume from elsewhere finds them
+        data, val_data = _absolute(train_cfg.data), _absolute(train_cfg.val_data)
         if resume:
             if not list_checkpoints(self.run):
                 raise TrainingError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
             self._resume_from = resolve_checkpoint(self.run)
-            saved = read_config(self._resume_from)
-            self.cfg = AgentConfig.from_dict(
-                saved["agent"]
-            )  # the network is the checkpoint's, whatever was asked
+            saved, where = read_config(self._resume_from), self._resume_from / "config.json"
+            try:  # the network is the checkpoint's, whatever was asked
+                self.cfg = AgentConfig.from_dict(saved["agent"])
+            except (KeyError, TypeError, ValueError) as e:
+                raise ValueError(f"{where}: {e}") from None
+            unknown = sorted(set(saved.get("train", {})) - {f.name for f in fields(TrainConfig)})
+            if unknown:
+                raise ValueError(f"{where}: unknown train config keys {unknown}")
             saved_train = {**saved["train"], "steps": train_cfg.steps, "progress": train_cfg.progress}
             saved_train.update(device=train_cfg.device, num_workers=train_cfg.num_workers)
+            before = _absolute(saved_train["data"])
+            if data and data != before and not allow_new_data:
+                raise ValueError(
+                    f"--resume: {self.run} was trained on {' '.join(before)}, not {' '.join(data)}; "
+                    "pass the same --data, or add --allow-new-data to continue on the new folders"
+                )
+            saved_train["data"] = data if allow_new_data and data else before
+            saved_train["val_data"] = _absolute(saved_train.get("val_data", []))
             self.tc = TrainConfig(**saved_train)
         elif list_checkpoints(self.run):
             raise TrainingError(
                 f"{self.run} already holds checkpoints; pass --resume to continue it or choose another --out"
             )
+        else:
+            self.tc = replace(train_cfg, data=data, val_data=val_data)
         if not self.tc.data:
             raise TrainingError("no dataset folders given (--data DIR [DIR ...])")
 
@@ -202,7 +257,7 @@ class Trainer:
         bar = _progress(self.start_step, tc.steps, main and tc.progress)
         t0, last_info, step = time.perf_counter(), {}, self.start_step
         self.model.train()
-        for step, batch in enumerate(self.loader, start=self.start_step):
+        for step, batch in enumerate(_batches(self.loader), start=self.start_step):
             inputs = build_inputs(batch, self.cfg.inputs, self.language, dist.device)
             loss, info = self.model(inputs, step)
             if not math.isfinite(float(loss.detach())):

@@ -1,0 +1,76 @@
+"""User mistakes at the command line: each is one line on stderr and exit 2 (never a traceback)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+MGPP = [sys.executable, "-m", "mgpp.cli"]
+
+
+def _run(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([*MGPP, *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+def _error_line(res: subprocess.CompletedProcess, command: str) -> str:
+    assert res.returncode == 2, res.stderr[-2000:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in res.stderr and len(lines) == 1, res.stderr[-2000:]
+    assert lines[0].startswith(f"mgpp {command}: error: "), lines[0]
+    return lines[0]
+
+
+@pytest.fixture
+def a_file(tmp_path):
+    path = tmp_path / "not_a_folder"
+    path.write_text("x")
+    return path
+
+
+def test_out_naming_a_file(tmp_path, a_file):
+    line = _error_line(
+        _run("collect", "--task", "bimanual_push_box", "--episodes", "1", "--out", str(a_file)), "collect"
+    )
+    assert "is a file" in line
+    line = _error_line(_run("eval", "--checkpoint", str(tmp_path / "none"), "--task", "bimanual_push_box",
+                            "--out", str(a_file)), "eval")  # fmt: skip
+    assert "is a file" in line
+
+
+@pytest.mark.parametrize("payload", ["null", "[1, 2]", "{}"])
+def test_malformed_manifest(tmp_path, payload):
+    d = tmp_path / "ds"
+    d.mkdir()
+    (d / "manifest.json").write_text(payload)
+    assert "manifest.json" in _error_line(_run("dataset", "inspect", str(d)), "dataset")
+    line = _error_line(
+        _run("train", "--data", str(d), "--out", str(tmp_path / "run"), "--steps", "1"), "train"
+    )
+    assert "manifest.json" in line and not (tmp_path / "run" / "checkpoints").exists()
+    bad = _run("dataset", "validate", str(d))
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr and "manifest.json" in bad.stderr
+
+
+@pytest.mark.parametrize("args", [("collect", "--task", "bimanual_push_box", "--episodes", "0"),
+                                  ("collect", "--task", "bimanual_push_box", "--episodes", "-3"),
+                                  ("train", "--data", "d", "--steps", "-5"),
+                                  ("eval", "--checkpoint", "c", "--task", "bimanual_push_box", "--episodes", "0")])  # fmt: skip
+def test_non_positive_counts(tmp_path, args):
+    res = _run(*args, "--out", str(tmp_path / "o"))
+    assert res.returncode == 2 and "must be >= 1" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_key_in_a_checkpoint_config_names_file_and_key(tmp_path, tiny_config):
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.train.checkpoint import save_checkpoint
+
+    cfg = tiny_config("peract2")
+    agent = cfg.to_dict()
+    agent["policy"]["no_such_knob"] = 1
+    ckpt = save_checkpoint(tmp_path / "run", 2, MGPPAgent(cfg), None, {"agent": agent, "train": {}})
+    line = _error_line(_run("eval", "--checkpoint", str(tmp_path / "run"), "--task", "bimanual_push_box", "--out",
+                            str(tmp_path / "ev")), "eval")  # fmt: skip
+    assert str(ckpt / "config.json") in line and "no_such_knob" in line
