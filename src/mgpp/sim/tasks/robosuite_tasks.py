@@ -21,9 +21,9 @@ LIFT_RAISE_DZ = 0.15  # lift height; success needs the pot bottom 0.10 above the
 
 # --- TwoArmHandover expert: robot 0 (right, y=-0.6) picks the hammer, robot 1 (left, y=+0.6) takes it ----
 HAND_HEAD_INSET = 0.022  # grasp this far from the head along the handle: finger bodies (1.4 cm) clear it
-HAND_END_INSET = 0.015  # ... and this far from the free end: the pads (1.6 cm wide) stay on the handle
+HAND_END_INSET = 0.022  # ... and this far from the free end: the pads (1.6 cm wide) stay on the handle
 HAND_PREGRASP_DZ = 0.08  # metres above the handle before descending
-HAND_GRASP_DZ = -0.004  # grip site slightly below the handle axis: the pads cover its whole height
+HAND_GRASP_DZ = -0.008  # grip site below the handle axis: the pads cover its whole height
 HAND_LIFT_DZ = 0.10  # straight up before turning, so the hammer clears the table
 HAND_POINT = np.array((-0.12, 0.0, 1.0))  # the two grasps straddle this point, handle along y
 HAND_MIN_GAP = 0.08  # grasp spacing below which two top-down hands (6.5 cm thick) would touch ...
