@@ -283,3 +283,25 @@ def test_runs_of_near_duplicate_keyframes_become_one_action_step(make_record):
     d["gripper_open"][:] = 1.0
     d["eef_pos"][8], d["eef_pos"][12], d["eef_pos"][16] = [0, 0, 0], [0.007, 0, 0], [0.014, 0, 0]
     assert action_keyframes(rec).tolist() == [12, 16]
+
+
+def test_nan_depth_warns_once_naming_file_and_camera(datasets, tmp_path, caplog):
+    import shutil
+
+    import h5py
+
+    d = tmp_path / "nan"
+    shutil.copytree(datasets[0], d)
+    path = d / "episodes" / "episode_000000.h5"
+    with h5py.File(path, "r+") as h5:  # rewrite the depth stack with one NaN in every stored frame
+        depth = h5["frames/front/depth"][()]
+        depth[:, 3, 4] = np.nan
+        del h5["frames/front/depth"]
+        h5["frames/front/depth"] = depth
+    index = build_samples(d, CAMS)
+    ds = SampleDataset(index, CAMS)
+    with caplog.at_level("WARNING", logger="mgpp.data.samples"):
+        for i in range(min(3, len(index))):
+            ds[i]
+    lines = [r.getMessage() for r in caplog.records if "non-finite depth" in r.getMessage()]
+    assert len(lines) == 1 and str(path.resolve()) in lines[0] and "camera front" in lines[0]

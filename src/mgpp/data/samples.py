@@ -196,6 +196,7 @@ class SampleDataset(Dataset):
         self.transform = transform
         self._meta: dict[str, EpisodeRecord] = {}  # file -> everything but images (small), per process
         self._files: OrderedDict[str, h5py.File] = OrderedDict()  # open files, in worker processes only
+        self._warned: set[tuple[str, str]] = set()  # (file, camera) pairs already reported for NaN depth
 
     def __getstate__(self) -> dict:  # spawned workers start with no handles
         return {**self.__dict__, "_files": OrderedDict()}
@@ -244,7 +245,8 @@ class SampleDataset(Dataset):
             raise EpisodeError(s.file, f"read failed ({e})") from e
         for cam, im in images.items():  # build_inputs drops them; say where they come from
             bad = int((~np.isfinite(im["depth"])).sum())
-            if bad:
+            if bad and (s.file, cam) not in self._warned:  # once per file and camera, not every step
+                self._warned.add((s.file, cam))
                 log.warning(
                     "%s: camera %s: %d non-finite depth values in stored frames %s", s.file, cam, bad, pos
                 )
