@@ -208,9 +208,17 @@ def test_resume_refuses_other_data_and_saves_absolute_paths(tmp_path, config_fil
     allowed = subprocess.run([*MGPP, *_train_args(config_file, other, run, 6, "--workers", "0", "--resume",
                                                   "--allow-new-data")], capture_output=True, text=True, timeout=300)  # fmt: skip
     assert allowed.returncode == 0, allowed.stderr[-2000:]
-    assert json.loads((resolve_checkpoint(run) / "config.json").read_text())["train"]["data"] == [
-        str(other.resolve())
-    ]
+    config = resolve_checkpoint(run) / "config.json"
+    saved = json.loads(config.read_text())
+    assert saved["train"]["data"] == [str(other.resolve())]
+    for section, key in (("agent", "no_such_knob"), ("train", "no_such_flag")):  # a hand-edited config
+        edited = json.loads(json.dumps(saved))
+        edited[section][key] = 1
+        config.write_text(json.dumps(edited))
+        bad = subprocess.run([*MGPP, *_train_args(config_file, other, run, 8, "--workers", "0", "--resume")],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert bad.returncode == 2 and str(config.resolve()) in bad.stderr and key in bad.stderr, bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1
 
 
 def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path, config_file, tiny_dataset):
