@@ -101,7 +101,7 @@ def render_episode(
 ) -> list[Path]:
     """PNG grids (every camera: truth | render | instances | leader | follower | next truth) for the
     samples of one stored episode, from the checkpoint's agent. Returns the files written."""
-    from mgpp.data.dataset import episode_path
+    from mgpp.data.dataset import check_belongs, entry_path, load_manifest
     from mgpp.data.episode import read_episode
     from mgpp.data.samples import SampleDataset, SampleIndex, collate, episode_samples
     from mgpp.eval.rollout import load_agent
@@ -112,8 +112,16 @@ def render_episode(
     agent, _, ckpt, step = load_agent(checkpoint)
     if agent.regressor is None:
         raise ValueError(f"{ckpt}: method {agent.cfg.method!r} has no Gaussian branch to render")
-    path = episode_path(Path(data), episode)
-    samples = episode_samples(path, read_episode(path, load_images=False))
+    manifest = load_manifest(Path(data))
+    entry = next((e for e in manifest["episodes"] if isinstance(e, dict) and e.get("index") == episode), None)
+    if entry is None:
+        raise ValueError(
+            f"{Path(data) / 'manifest.json'}: no episode {episode} ({len(manifest['episodes'])} listed)"
+        )
+    path = entry_path(Path(data), entry)
+    rec = read_episode(path, load_images=False)
+    check_belongs(path, rec, manifest, entry)  # the same checks as the training index
+    samples = episode_samples(path, rec)
     if frames is not None:
         wanted = set(frames)
         samples = [s for s in samples if s.start_pos in wanted]
