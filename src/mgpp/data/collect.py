@@ -21,11 +21,11 @@ from tqdm import tqdm
 
 from mgpp.data.dataset import (
     EPISODES,
-    check_belongs,
     episode_entry,
     episode_path,
     leftover_tmp_files,
     load_manifest,
+    manifest_disagreements,
     write_manifest,
     writer_lock,
 )
@@ -153,10 +153,9 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
 
 def _foreign(rec: EpisodeRecord, manifest: dict) -> str | None:
     """Why an episode file does not belong to this dataset (None if it does)."""
-    try:
-        check_belongs(Path(), rec, manifest)
-    except EpisodeError as e:
-        return e.message
+    diffs = manifest_disagreements(rec, manifest)
+    if diffs:
+        return "; ".join(diffs)
     if any(e["seed"] == rec.seed for e in manifest["episodes"]):
         return f"seed {rec.seed} is already an episode of the dataset"
     return None

@@ -89,22 +89,27 @@ def entry_path(dataset_dir: Path, entry: object) -> Path:
     return path
 
 
-def check_belongs(path: Path, rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> None:
-    """EpisodeError (one line, naming the file) if an episode's task, resolution or cameras are not the
-    manifest's (a foreign episode would be trained on under the wrong task), or if its manifest ``entry``
-    disagrees with it (a run would record wrong demo seeds)."""
-    for key in ("task", "resolution", "cameras"):
-        if getattr(rec, key) != manifest[key]:
-            raise EpisodeError(
-                path, f"{key} {getattr(rec, key)!r}, but its dataset's manifest says {manifest[key]!r}"
-            )
+def manifest_disagreements(rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> list[str]:
+    """What an episode file says differently from its dataset's manifest: task, resolution or cameras (a
+    foreign episode), and every field of its manifest ``entry`` (e.g. a seed a run would record wrongly)."""
+    out = [
+        f"{k} {getattr(rec, k)!r}, but its dataset's manifest says {manifest[k]!r}"
+        for k in ("task", "resolution", "cameras")
+        if getattr(rec, k) != manifest[k]
+    ]
     if entry is not None:
         actual = episode_entry(entry.get("index", -1), rec)
-        diffs = [
+        out += [
             f"{k} {entry.get(k)!r} vs file {actual[k]!r}" for k in ENTRY_FIELDS if entry.get(k) != actual[k]
         ]
-        if diffs:
-            raise EpisodeError(path, f"manifest entry disagrees with the file: {'; '.join(diffs)}")
+    return out
+
+
+def check_belongs(path: Path, rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> None:
+    """EpisodeError (one line, naming the file) for any of `manifest_disagreements`."""
+    diffs = manifest_disagreements(rec, manifest, entry)
+    if diffs:
+        raise EpisodeError(path, f"manifest disagrees with file: {'; '.join(diffs)}")
 
 
 def write_manifest(dataset_dir: Path, manifest: dict) -> None:
@@ -244,15 +249,10 @@ def validate_dataset(dataset_dir: Path) -> list[str]:
         except EpisodeError as e:
             problems.append(str(e))
             continue
-        actual = episode_entry(entry.get("index", -1), rec)
-        diffs = [
-            f"{k} {entry.get(k)!r} vs file {actual[k]!r}" for k in ENTRY_FIELDS if entry.get(k) != actual[k]
-        ]
-        for k in ("task", "resolution", "cameras"):
-            if getattr(rec, k) != manifest[k]:
-                diffs.append(f"{k} {manifest[k]!r} vs file {getattr(rec, k)!r}")
-        if diffs:
-            problems.append(f"{path}: manifest disagrees with file: {'; '.join(diffs)}")
+        try:
+            check_belongs(path, rec, manifest, entry)
+        except EpisodeError as e:
+            problems.append(str(e))
     for name, path in files.items():
         if name not in listed:
             try:
