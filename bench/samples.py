@@ -1,4 +1,5 @@
-"""Training-sample loader speed: samples per second of make_loader at num_workers 0 and 2, on a small
+"""Training-sample loader speed: samples per second of the trainer's loader (`step_loader`: StepSampler
+batches, task-uniform draws) at num_workers 0 and 2, on a small
 dataset collected into a temporary folder (one per task); then the time `build_inputs` takes to turn one
 collated batch into model inputs (six-camera voxel grid at the CPU preset and at 100^3, anchors, cached
 language tokens).
@@ -14,11 +15,12 @@ from pathlib import Path
 
 from _machine import machine
 from mgpp.data.collect import CollectConfig, collect
-from mgpp.data.samples import SampleDataset, build_samples, make_loader
+from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE
 from mgpp.models.inputs import InputConfig, build_inputs
 from mgpp.models.language import LanguageEncoder
 from mgpp.sim.types import CAMERAS
+from mgpp.train.sampler import step_loader
 
 
 def main() -> None:
@@ -48,8 +50,8 @@ def main() -> None:
         ds = SampleDataset(index, args.cameras)
         warm = 2
         for workers in args.workers:
-            n = (args.batches + warm) * args.batch_size
-            loader = make_loader(ds, batch_size=args.batch_size, num_workers=workers, num_samples=n)
+            weights = task_uniform_weights(index)
+            loader = step_loader(ds, weights, args.batch_size, 0, workers, total_steps=args.batches + warm)
             it = iter(loader)
             for _ in range(warm):  # worker start-up and first file opens are not the steady rate
                 next(it)
@@ -61,7 +63,7 @@ def main() -> None:
                 f"({count} samples in {dt:.2f} s)"
             )
             del it, loader
-        batch = next(iter(make_loader(ds, batch_size=args.batch_size, num_workers=0)))
+        batch = next(iter(step_loader(ds, task_uniform_weights(index), args.batch_size, 0, num_workers=0)))
         language = LanguageEncoder()
         for size in (CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE):
             cfg = InputConfig(cameras=tuple(args.cameras), voxel_size=size)

@@ -1,11 +1,12 @@
 """Training-step speed and peak memory per method and preset, on real samples (six cameras at 128x128).
 
-A step = build_inputs (back-projection, voxel grid, cached language) + forward + backward + LAMB step, batch
-1 (upstream's per-GPU batch), with every loss on (warm-ups set to 0). Each (method, preset) runs in its own
+A step = build_inputs (back-projection, voxel grid, cached language) + forward + backward + the optimizer
+step the trainer makes (`mgpp.train.trainer.make_optimizer`: AdamW with its parameter groups by default,
+--optimizer lamb for upstream's), batch 1 (upstream's per-GPU batch), with every loss on (warm-ups set to 0). Each (method, preset) runs in its own
 process so the peak resident memory is that configuration's alone. Data loading is measured separately
 by bench/samples.py (workers overlap it with the step).
 
-.venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5]
+.venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5] [--optimizer lamb]
 """
 
 from __future__ import annotations
@@ -23,9 +24,8 @@ from pathlib import Path
 from _machine import machine
 
 
-def one(data: str, method: str, preset: str, steps: int, warmup: int) -> dict:
+def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer: str) -> dict:
     import torch
-    from pytorch_optimizer import Lamb
 
     from mgpp.data.augment import SampleAugmentation
     from mgpp.data.samples import SampleDataset, build_samples, collate
@@ -34,6 +34,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int) -> dict:
     from mgpp.models.language import LanguageEncoder
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.sim.types import CAMERAS
+    from mgpp.train.trainer import TrainConfig, make_optimizer
 
     cfg = make_config(method, preset)
     cfg.loss.pred_warmup_steps = cfg.loss.task_warmup_steps = 0
@@ -42,7 +43,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int) -> dict:
     )
     language = LanguageEncoder()
     agent = MGPPAgent(cfg)
-    opt = Lamb(agent.parameters(), lr=5e-4, weight_decay=1e-6)
+    opt = make_optimizer(agent, TrainConfig(optimizer=optimizer))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times = []
     for step in range(warmup + steps):
@@ -65,6 +66,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int) -> dict:
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
         "rss_before_gb": rss0 / 1e6,
         "threads": torch.get_num_threads(),
+        "optimizer": optimizer,
     }
 
 
@@ -77,15 +79,18 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=5, help="timed steps at the cpu preset (after 2 warm-up)")
     ap.add_argument("--paper-steps", type=int, default=1, help="timed steps at the paper preset (after 1)")
     ap.add_argument("--task", default="bimanual_lift_tray")
+    ap.add_argument(
+        "--optimizer", default="adamw", choices=["adamw", "lamb"], help="as `mgpp train` (default adamw)"
+    )
     ap.add_argument("--_one", nargs=5, help=argparse.SUPPRESS)  # child: data method preset steps warmup
     args = ap.parse_args()
     if args._one:
         data, method, preset, steps, warmup = args._one
-        print(json.dumps(one(data, method, preset, int(steps), int(warmup))))
+        print(json.dumps(one(data, method, preset, int(steps), int(warmup), args.optimizer)))
         return
     from mgpp.data.collect import CollectConfig, collect  # also selects the GL backend (MUJOCO_GL)
 
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; optimizer: {args.optimizer} (the trainer's make_optimizer)")
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / args.task
@@ -94,7 +99,8 @@ def main() -> None:
         runs += [(m, "paper", args.paper_steps, 1) for m in args.paper_methods]
         print("method        preset  params   s/step (median, min)   peak RSS")
         for method, preset, steps, warmup in runs:
-            cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup)]
+            cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup),
+                   "--optimizer", args.optimizer]  # fmt: skip
             res = subprocess.run(cmd, capture_output=True, text=True)
             if res.returncode:
                 print(f"{method:13s} {preset:6s}  failed: {res.stderr.strip().splitlines()[-1]}")

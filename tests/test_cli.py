@@ -74,3 +74,37 @@ def test_unknown_key_in_a_checkpoint_config_names_file_and_key(tmp_path, tiny_co
     line = _error_line(_run("eval", "--checkpoint", str(tmp_path / "run"), "--task", "bimanual_push_box", "--out",
                             str(tmp_path / "ev")), "eval")  # fmt: skip
     assert str(ckpt / "config.json") in line and "no_such_knob" in line
+
+
+def test_only_a_user_error_is_one_line_anything_else_keeps_its_traceback(monkeypatch, capsys):
+    from mgpp import cli
+    from mgpp.errors import UserError
+
+    def mistake(args):
+        raise UserError("data/x/manifest.json: no episode 7 (3 listed)")
+
+    def bug(args):
+        return [][1]  # an IndexError deep inside a command: ours to fix, not the user's
+
+    def internal_value_error(args):
+        raise ValueError("quat_multiply: a and b must be [..., 4]")  # a plain ValueError is a bug too
+
+    monkeypatch.setattr(cli, "_cmd_tasks", mistake)
+    assert cli.main(["tasks"]) == 2
+    err = capsys.readouterr().err
+    assert err == "mgpp tasks: error: data/x/manifest.json: no episode 7 (3 listed)\n"
+    for broken, name in ((bug, "IndexError"), (internal_value_error, "ValueError")):
+        monkeypatch.setattr(cli, "_cmd_tasks", broken)
+        assert cli.main(["tasks"]) == 1
+        err = capsys.readouterr().err
+        assert "Traceback" in err and f"{name}:" in err
+        assert err.strip().splitlines()[-1].startswith("mgpp tasks: internal error (a bug in mgpp")
+
+
+@pytest.mark.skipif(
+    __import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA"
+)
+def test_eval_on_a_device_that_is_absent(tmp_path):
+    line = _error_line(_run("eval", "--checkpoint", str(tmp_path / "none"), "--task", "bimanual_push_box",
+                            "--device", "cuda", "--out", str(tmp_path / "ev")), "eval")  # fmt: skip
+    assert "'cuda' requested but CUDA is not available" in line

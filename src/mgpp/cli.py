@@ -6,11 +6,11 @@ import argparse
 import sys
 import textwrap
 import time
+import traceback
 from pathlib import Path
 
 from mgpp import __version__
-
-QUICKSTART_TASK = "bimanual_handover_item_easy"
+from mgpp.errors import UserError
 
 
 def _positive_int(text: str) -> int:
@@ -92,33 +92,29 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+# `mgpp train` flag dest -> TrainConfig field (flags default to None so that --resume knows which were given)
+_TRAIN_FIELDS = {
+    "steps": "steps", "batch_size": "batch_size", "optimizer": "optimizer", "lr": "lr", "warmup": "warmup_steps",
+    "schedule": "schedule", "workers": "num_workers", "gripper_change_weight": "gripper_change_weight",
+    "merge_keyframes": "merge_keyframes_m", "seed": "seed", "log_every": "log_every",
+    "image_every": "image_every", "save_every": "save_every", "device": "device", "val_every": "val_every",
+    "val_samples": "val_samples", "val_data": "val_data",
+}  # fmt: skip
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from mgpp.models.configuration_mgpp import make_config
     from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
 
-    tc = TrainConfig(
-        data=list(args.data),
-        out=args.out,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        optimizer=args.optimizer,
-        lr=args.lr,
-        warmup_steps=args.warmup,
-        schedule=args.schedule,
-        num_workers=args.workers,
-        augment=not args.no_augment,
-        gripper_change_weight=args.gripper_change_weight,
-        merge_keyframes_m=args.merge_keyframes,
-        seed=args.seed,
-        log_every=args.log_every,
-        image_every=args.image_every,
-        save_every=args.save_every,
-        device=args.device,
-        progress=not args.no_progress,
-        val_data=list(args.val_data or []),
-        val_every=args.val_every,
-        val_samples=args.val_samples,
-    )
+    chosen = {
+        field: getattr(args, dest) for dest, field in _TRAIN_FIELDS.items() if getattr(args, dest) is not None
+    }
+    if args.no_augment:
+        chosen["augment"] = False
+    if args.val_data is not None:
+        chosen["val_data"] = list(args.val_data)
+    tc = TrainConfig(data=list(args.data), out=args.out, progress=not args.no_progress, **chosen)
+    given = set(chosen) | {k for k in ("method", "preset", "config") if getattr(args, k) is not None}
     if args.config:
         import json
 
@@ -127,12 +123,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         try:
             raw = json.loads(Path(args.config).read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"--config {args.config}: cannot read JSON ({e})") from None
+            raise UserError(f"--config {args.config}: cannot read JSON ({e})") from None
         cfg = AgentConfig.from_dict(raw.get("agent", raw))  # a run's config.json or a bare agent config
     else:
-        cfg = make_config(args.method, args.preset, seed=args.seed)
+        cfg = make_config(args.method or "mgpp", args.preset or "cpu", seed=tc.seed)
     try:
-        summary = Trainer(cfg, tc, resume=args.resume, allow_new_data=args.allow_new_data).fit()
+        summary = Trainer(cfg, tc, resume=args.resume, allow_new_data=args.allow_new_data, given=given).fit()
     except KeyboardInterrupt:
         print("\ninterrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
         return 130
@@ -144,6 +140,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if summary["checkpoint"] is not None:  # rank 0 (other ranks return without writing)
         print(f"trained {summary['steps']} steps in {summary['seconds']:.0f} s ({shown})")
         print(f"checkpoint: {summary['checkpoint']}")
+        fell_back, drawn = summary["augment_fallback"]
+        if drawn:
+            print(
+                f"augmentation: {fell_back} of {drawn} samples ({100 * fell_back / drawn:.1f}%) kept untransformed "
+                "(no draw kept both targets inside the grid; aug_fallback in metrics.jsonl)"
+            )
         print(
             f"logs: {Path(args.out) / 'metrics.jsonl'}, tensorboard --logdir {Path(args.out) / 'tensorboard'}"
         )
@@ -163,6 +165,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         video=args.video,
         video_cameras=tuple(args.video_cameras),
         workers=args.workers,
+        device=args.device,
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -170,8 +173,16 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print("\ninterrupted; finished episodes are kept. Rerun the same command to go on.", file=sys.stderr)
         return 130
     for task, agg in info["per_task"].items():
+        crashed = f", {agg['crashed']} crashed (not counted)" if agg["crashed"] else ""
         print(
-            f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}), mean steps {agg['mean_steps']:.1f}"
+            f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}), "
+            f"mean steps {agg['mean_steps']:.1f}{crashed}"
+        )
+    if info["aggregated"]["crashed"]:
+        print(
+            f"warning: {info['aggregated']['crashed']} episode(s) crashed inside mgpp (a bug: tracebacks above); "
+            "rerun the same command to retry them",
+            file=sys.stderr,
         )
     print(f"-> {Path(args.out) / 'eval_info.json'}")
     return 0
@@ -271,7 +282,8 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
     print(
         f"  demos {Path(cfg.out) / 'demos'}, run {Path(cfg.out) / 'train'}, evaluation {Path(cfg.out) / 'eval'},"
     )
-    print(f"  renders {Path(cfg.out) / 'renders'}, videos {Path(cfg.out) / 'eval' / 'videos'}")
+    renders = Path(cfg.out) / "renders"
+    print(f"  {f'renders {renders}, ' if renders.is_dir() else ''}videos {Path(cfg.out) / 'eval' / 'videos'}")
     return 0
 
 
@@ -354,52 +366,60 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", nargs="+", required=True, metavar="DIR", help="dataset folders from `mgpp collect`"
     )
     s.add_argument("--out", required=True, metavar="RUN", help="run folder (created; reused by --resume)")
-    s.add_argument("--method", default="mgpp", choices=_methods(), help="ablation method (default mgpp)")
-    s.add_argument("--preset", default="cpu", choices=["cpu", "paper"], help="network sizes (default cpu)")
+    s.add_argument("--method", choices=_methods(), help="ablation method (default mgpp)")
+    s.add_argument("--preset", choices=["cpu", "paper"], help="network sizes (default cpu)")
     s.add_argument(
         "--config",
         metavar="JSON",
         help="agent config file (a run's config.json works); replaces --method/--preset",
     )
-    s.add_argument("--steps", type=_positive_int, default=1000, help="total optimizer steps (default 1000)")
+    s.add_argument("--steps", type=_positive_int, default=None, help="total optimizer steps (default 1000)")
     s.add_argument(
-        "--batch-size", type=_positive_int, default=1, help="samples per process and step (default 1)"
+        "--batch-size", type=_positive_int, default=None, help="samples per process and step (default 1)"
     )
     s.add_argument(
-        "--optimizer", default="adamw", choices=["adamw", "lamb"], help="adamw (default) or lamb (upstream)"
+        "--optimizer", default=None, choices=["adamw", "lamb"], help="adamw (default) or lamb (upstream)"
     )
     s.add_argument(
-        "--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3; upstream LAMB 5e-4)"
+        "--lr", type=float, default=None, help="peak learning rate (default 1e-3; upstream LAMB 5e-4)"
     )
-    s.add_argument("--warmup", type=int, default=200, help="linear warm-up steps (default 200)")
+    s.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default 200)")
     s.add_argument(
-        "--schedule", default="cosine", choices=["cosine", "constant"], help="after warm-up (default cosine)"
+        "--schedule", default=None, choices=["cosine", "constant"], help="after warm-up (default cosine)"
     )
-    s.add_argument("--workers", type=int, default=2, help="DataLoader worker processes (default 2)")
+    s.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default 2)")
     s.add_argument(
-        "--seed", type=int, default=0, help="seed of data order, augmentation and init (default 0)"
+        "--seed", type=int, default=None, help="seed of data order, augmentation and init (default 0)"
     )
     s.add_argument("--no-augment", action="store_true", help="switch SE(3) augmentation off")
     s.add_argument(
         "--gripper-change-weight",
         type=float,
-        default=4.0,
+        default=None,
         help="draw samples whose target opens or closes a gripper this many times as often (default 4; 1 = off)",
     )
     s.add_argument(
         "--merge-keyframes",
         type=float,
-        default=0.01,
+        default=None,
         metavar="M",
         help="one action step per run of keyframes within M metres, no gripper change (default 0.01; 0 = PerAct2's)",
     )
-    s.add_argument("--log-every", type=int, default=10, help="steps between metric lines (default 10)")
+    s.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
     s.add_argument(
-        "--image-every", type=int, default=200, help="steps between TensorBoard image grids (0: off)"
+        "--image-every",
+        type=int,
+        default=None,
+        help="steps between TensorBoard image grids (default 200; 0: off)",
     )
-    s.add_argument("--save-every", type=int, default=500, help="steps between checkpoints (default 500)")
-    s.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
-    s.add_argument("--resume", action="store_true", help="continue RUN from its last checkpoint")
+    s.add_argument("--save-every", type=int, default=None, help="steps between checkpoints (default 500)")
+    s.add_argument("--device", default=None, help="auto (cuda if available), cpu, cuda, cuda:N")
+    s.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue RUN from its last checkpoint with its recipe: a flag given that differs from the run's is "
+        "refused, except --steps, --device, --workers and logging flags",
+    )
     s.add_argument(
         "--allow-new-data",
         action="store_true",
@@ -410,9 +430,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--val-data", nargs="+", metavar="DIR", help="held-out dataset folders for open-loop validation"
     )
     s.add_argument(
-        "--val-every", type=int, default=0, help="steps between validations -> RUN/val.jsonl (0: off)"
+        "--val-every", type=int, default=None, help="steps between validations -> RUN/val.jsonl (0: off)"
     )
-    s.add_argument("--val-samples", type=int, default=48, help="held-out samples per validation (default 48)")
+    s.add_argument(
+        "--val-samples", type=int, default=None, help="held-out samples per validation (default 48)"
+    )
     s.set_defaults(func=_cmd_train)
 
     s = sub.add_parser(
@@ -500,6 +522,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
     s.add_argument("--workers", type=_positive_int, default=1, help="parallel episode processes (default 1)")
+    s.add_argument(
+        "--device",
+        default="cpu",
+        help="where the policy runs: cpu (default), cuda, cuda:N, auto (cuda if available)",
+    )
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_eval)
 
@@ -568,10 +595,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError, RuntimeError, FileNotFoundError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"mgpp {args.command}: error: {msg}", file=sys.stderr)
+    except UserError as e:  # a mistake in what was given: one line, no traceback
+        print(f"mgpp {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Exception:  # anything else is ours to fix: keep the traceback
+        traceback.print_exc()
+        print(
+            f"mgpp {args.command}: internal error (a bug in mgpp {__version__}, not in your input); "
+            "please report it with the traceback above",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

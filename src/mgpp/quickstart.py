@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from mgpp.errors import UserError
+
 EXPECTED_MINUTES = 15  # default run measured on the 2-core development machine (14.1 min), rounded up
 
 
@@ -39,8 +41,8 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.eval.report import comparison, markdown_table, training_curves
     from mgpp.eval.rollout import EvalConfig, evaluate
     from mgpp.models.configuration_mgpp import make_config
-    from mgpp.train.checkpoint import list_checkpoints
-    from mgpp.train.trainer import TrainConfig, Trainer
+    from mgpp.train.checkpoint import list_checkpoints, read_config, resolve_checkpoint
+    from mgpp.train.trainer import TrainConfig, Trainer, resume_conflicts
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -55,11 +57,20 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     log(f"[2/4] training {cfg.method} (cpu preset) for {cfg.steps} steps -> {run_dir}")
     t = time.perf_counter()
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
+    agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
+    tc = TrainConfig(data=[str(demos)], out=str(run_dir), steps=cfg.steps, lr=cfg.lr, seed=cfg.seed,
+                     augment=cfg.augment,
+                     save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
+    if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
+        chosen = ("method", "preset", "lr", "seed", "augment")
+        conflicts = resume_conflicts(read_config(resolve_checkpoint(run_dir)), agent_cfg, tc, chosen)
+        if conflicts:
+            raise UserError(
+                f"{run_dir} holds a run with other settings: {'; '.join(conflicts)}; "
+                "rerun with its settings to continue it, or pass another --out"
+            )
     if done < cfg.steps:
-        tc = TrainConfig(data=[str(demos)], out=str(run_dir), steps=cfg.steps, lr=cfg.lr, seed=cfg.seed,
-                         augment=cfg.augment,
-                         save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
-        Trainer(make_config(cfg.method, "cpu", seed=cfg.seed), tc, resume=done > 0).fit()
+        Trainer(agent_cfg, tc, resume=done > 0).fit()
     times["train"] = time.perf_counter() - t
 
     log(f"[3/4] evaluating {cfg.episodes} episodes (seeds 1000..{999 + cfg.episodes}) -> {eval_dir}")
@@ -78,9 +89,13 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     )
     times["eval"] = time.perf_counter() - t
 
-    log(f"[4/4] rendering demo episode 0 from every camera -> {renders}")
     t = time.perf_counter()
-    grids = render_episode(run_dir, demos, 0, renders)
+    if agent_cfg.spec.gaussians:
+        log(f"[4/4] rendering demo episode 0 from every camera -> {renders}")
+        grids = render_episode(run_dir, demos, 0, renders)
+    else:
+        log(f"[4/4] no renders: {cfg.method} has no Gaussian branch")
+        grids = []
     times["render"] = time.perf_counter() - t
 
     curves = training_curves(run_dir / "metrics.jsonl", out / "training_curves.png")
@@ -114,7 +129,6 @@ def _report(cfg, info, dataset_summary, grids, curves, times, table) -> str:  # 
         + " |"
         for e in info["per_episode"]
     )
-    grid = grids[min(len(grids) - 1, len(grids) // 2)] if grids else None
     total = sum(times.values())
     return f"""# mgpp quickstart report
 
@@ -148,15 +162,27 @@ Per episode on average: policy inference {agg["mean_inference_s"]:.1f} s, simula
 
 ## What the world model sees and predicts
 
-Rows: the six cameras (front, overhead, over-shoulder left/right, wrist left/right); the model's input
+{_render_section(cfg, grids, rel)}
+
+Full results: `eval/eval_info.json`.
+"""
+
+
+def _render_section(cfg, grids, rel) -> str:  # noqa: ANN001
+    if not grids:
+        return (
+            f"No renders: `{cfg.method}` has no Gaussian branch (it learns from L_BC alone), so there is no "
+            "scene to render; the `mgpp` and ablation methods with Gaussians get a render grid here."
+        )
+    grid = grids[min(len(grids) - 1, len(grids) // 2)]
+    return f"""Rows: the six cameras (front, overhead, over-shoulder left/right, wrist left/right); the model's input
 grid merges them all, and every panel is rendered from that camera's real pose. Columns: ground truth |
 current render | rendered instance map | leader's prediction (stabilizing arm's move) | follower's
 prediction (both arms) | true next keyframe.
 
-![render grid]({rel(grid) if grid else ""})
+![render grid]({rel(grid)})
 
-All grids of demo episode 0: `renders/`. Full results: `eval/eval_info.json`.
-"""
+All grids of demo episode 0: `renders/`."""
 
 
 def _last_metrics(path: Path) -> dict[str, float]:

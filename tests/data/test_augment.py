@@ -270,13 +270,13 @@ def test_within_bounds_redraws_and_falls_back_to_identity():
     for s in range(40):
         res = augment_within_bounds(np.random.default_rng(s), poses=poses, max_tries=10)
         p = res.poses["target"].pos
-        assert res.in_bounds and ((p >= LO) & (p <= HI)).all()
+        assert res.in_bounds and not res.fell_back and ((p >= LO) & (p <= HI)).all()
         tries.append(res.tries)
     assert max(tries) > 1
     # A pose that no draw can bring inside: identity after max_tries, reported out of bounds.
     far = {"target": (np.array([5.0, 0.0, 1.1]), np.array([0.0, 0.0, 0.0, 1.0])), "ok": poses["target"]}
     res = augment_within_bounds(np.random.default_rng(0), poses=far, max_tries=3)
-    assert (res.tries, res.in_bounds) == (3, False)
+    assert (res.tries, res.in_bounds, res.fell_back) == (3, False, True)
     np.testing.assert_array_equal(res.transform, np.eye(4))
     # Only the checked poses count.
     res = augment_within_bounds(np.random.default_rng(0), poses=far, check=["ok"], max_tries=50)

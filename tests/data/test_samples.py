@@ -17,11 +17,12 @@ from mgpp.data.samples import (
     build_samples,
     episode_samples,
     keyframe_runs,
-    make_loader,
+    task_uniform_weights,
 )
 from mgpp.geometry.discretize import DiscreteArmAction, continuous_arm, euler_bins_to_degrees
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.sim.types import ARMS
+from mgpp.train.sampler import StepSampler, step_loader
 
 RES = 32
 CAMS = ("front", "wrist_left")
@@ -145,7 +146,7 @@ def test_labels_on_a_real_frame_follow_roles(index):
 
 def test_loader_with_workers_yields_batches(index):
     ds = SampleDataset(index, CAMS)
-    loader = make_loader(ds, batch_size=4, num_workers=2, num_samples=8)
+    loader = step_loader(ds, task_uniform_weights(index), batch_size=4, seed=0, num_workers=2, total_steps=2)
     batches = list(loader)
     assert len(batches) == 2
     b = batches[0]
@@ -164,7 +165,8 @@ def test_sampler_is_uniform_over_tasks():
     fake = SampleIndex(
         [Sample(f"{t}.h5", t, i, i, i + 1, i + 1) for t, n in counts.items() for i in range(n)]
     )
-    sampler = make_loader(SampleDataset(fake, []), num_workers=0, num_samples=30000).sampler
+    sampler = [key[0] for batch in StepSampler(task_uniform_weights(fake), 100, seed=0, total_steps=300)
+               for key in batch]  # fmt: skip
     drawn = Counter(fake.samples[i].task for i in sampler)
     for t in counts:
         assert abs(drawn[t] / 30000 - 1 / 3) < 0.02, drawn
@@ -220,13 +222,17 @@ def test_sample_augmentation_moves_actions_and_cameras_together(index):
             t["trans_index"][j], t["rot_bins"][j], t["gripper_open"][j], t["ignore_collisions"][j]
         )
         assert np.all(np.abs(continuous_arm(d, size=size).pos - b["action"]["pos"][j]) <= half + 1e-6)
+    assert b["augment_fallback"] == 0
+    # bounds no target fits in: every draw fails, the sample stays as it was and says so (the trainer counts it)
+    tight = SampleDataset(index, CAMS, transform=SampleAugmentation(bounds=(0, 0, 0, 0.01, 0.01, 0.01)))[k]
+    assert tight["augment_fallback"] == 1 and np.allclose(tight["augmentation"], np.eye(4))
     off = SampleDataset(index, CAMS, transform=SampleAugmentation(enabled=False))[k]
     assert np.allclose(off["augmentation"], np.eye(4))
     assert np.array_equal(off["target"]["trans_index"], a["target"]["trans_index"])
     again = SampleDataset(index, CAMS, transform=SampleAugmentation(seed=1))[k]
     assert np.array_equal(again["augmentation"], b["augmentation"])  # seeded
     # through worker processes: batches carry their transforms, and draws differ between samples
-    loader = make_loader(aug, batch_size=4, num_workers=2, num_samples=8)
+    loader = step_loader(aug, task_uniform_weights(index), batch_size=4, seed=0, num_workers=2, total_steps=2)
     batches = list(loader)
     transforms = np.concatenate([x["augmentation"].numpy() for x in batches])
     assert transforms.shape == (8, 4, 4)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from mgpp.errors import UserError
 from mgpp.eval.report import compare, comparison, markdown_table
 from mgpp.eval.rollout import EvalConfig, check_seeds, evaluate, load_agent, run_episode
 
@@ -124,7 +126,7 @@ def test_compare_two_synthetic_eval_infos(tmp_path):
     # two training seeds of one method: mean and sample std
     two = markdown_table(comparison([_info("mgpp", 0, {"lift": 40.0}), _info("mgpp", 1, {"lift": 60.0})]))
     assert "| `mgpp` | 50.0 ± 14.1 (n=2) | 50.0 |" in two
-    with pytest.raises(FileNotFoundError, match="no eval_info.json"):
+    with pytest.raises(UserError, match="no eval_info.json"):
         compare([tmp_path / "nothing"], tmp_path / "cmp")
 
 
@@ -141,7 +143,7 @@ def test_learning_curves_plot_val_logs_and_name_a_run_without_one(tmp_path):
     png = learning_curves([tmp_path / "mgpp", tmp_path / "peract2"], tmp_path / "out" / "curves.png")
     assert iio.imread(png).ndim == 3
     (tmp_path / "bare").mkdir()
-    with pytest.raises(FileNotFoundError, match="no validation log"):
+    with pytest.raises(UserError, match="no validation log"):
         learning_curves([tmp_path / "bare"], tmp_path / "x.png")
 
 
@@ -155,3 +157,46 @@ def test_torn_last_line_of_the_episode_log_is_dropped(tmp_path):
     done = _done_episodes(log, "C", 25)
     assert list(done) == [(TASK, 1000)]  # the torn episode is redone
     assert log.read_text() == json.dumps(record) + "\n"  # the next record starts on its own line
+
+
+def test_a_crashed_episode_is_counted_apart_and_retried(tmp_path):
+    from mgpp.eval.rollout import EpisodeResult, _done_episodes, eval_info
+
+    ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0.1, 0.5, 0.2)
+    failed = EpisodeResult(TASK, 1, 1001, False, 2, "executor: unreachable", 1.0, 0.1, 0.5, 0.2)
+    crashed = EpisodeResult(TASK, 2, 1002, False, 0, "crash: IndexError: x", 0.0, 0, 0, 0, crashed=True)
+    cfg = EvalConfig("C", [TASK], str(tmp_path), episodes=3)
+    info = eval_info([ok, failed, crashed], cfg, {"agent": {"method": "mgpp"}}, "C", 7, 3.0)
+    agg = info["per_task"][TASK]
+    assert (agg["pc_success"], agg["n_episodes"], agg["successes"], agg["failures"], agg["crashed"]) == (
+        50.0, 2, 1, 1, 1)  # fmt: skip
+    assert info["aggregated"]["crashed"] == 1 and info["aggregated"]["pc_success"] == 50.0
+    log = tmp_path / "episodes.jsonl"
+    log.write_text("".join(json.dumps({**r.__dict__, "checkpoint": "C", "max_steps": 25}) + "\n"
+                           for r in (ok, failed, crashed)))  # fmt: skip
+    assert sorted(_done_episodes(log, "C", 25)) == [(TASK, 1000), (TASK, 1001)]  # the crash is rerun
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "eval_info.json").write_text(json.dumps(info))
+    md, _ = compare([tmp_path / "ev"], tmp_path / "cmp")
+    assert "2 episodes (+1 crashed, not in the rates)" in md.read_text()
+
+
+def test_peract2_quickstart_writes_its_report_and_a_rerun_with_another_method_is_refused(
+    quickstart, tmp_path
+):
+    out = tmp_path / "qs"
+    out.mkdir()
+    shutil.copytree(quickstart / "demos", out / "demos")  # the same demo: collection adopts it
+    args = ["quickstart", "--task", TASK, "--demos", "1", "--steps", "2", "--episodes", "1", "--resolution",
+            "32", "--workers", "1", "--out", str(out)]  # fmt: skip
+    res = subprocess.run([*MGPP, *args, "--method", "peract2"], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = (out / "report.md").read_text()
+    assert "| `peract2` |" in report and "No renders: `peract2` has no Gaussian branch" in report
+    assert "![render grid]" not in report and not (out / "renders").exists()
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    assert info["method"] == "peract2" and info["eval_config"]["device"] == "cpu"
+    again = subprocess.run([*MGPP, *args, "--method", "mgpp"], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2, again.stderr[-2000:]
+    (line,) = again.stderr.strip().splitlines()
+    assert "--method mgpp (run: peract2)" in line and "another --out" in line

@@ -165,6 +165,7 @@ def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
 
 def test_select_action_gives_executor_actions_from_a_live_observation(language, tiny_config):
     from mgpp.sim.env import BimanualEnv
+    from mgpp.sim.executor import check_action
 
     cfg = tiny_config("mgpp")
     agent = MGPPAgent(cfg).eval()
@@ -179,8 +180,10 @@ def test_select_action_gives_executor_actions_from_a_live_observation(language, 
             assert np.all(a.pos >= lo) and np.all(a.pos <= hi)
             assert abs(np.linalg.norm(a.quat) - 1) < 1e-6
             assert a.gripper_open in (0.0, 1.0) and a.ignore_collisions in (0.0, 1.0)
-        result = env.step(action)  # an untrained policy may aim anywhere: a failure is a result, not a crash
-        assert result.error is None or isinstance(result.error, str)
+        assert check_action(action) is None  # the executor's own acceptance check: shapes, finite, workspace
+        result = env.step(action)
+        # an untrained policy may aim at a pose no arm reaches; that is the only failure it may cause
+        assert result.error is None or result.error.startswith("unreachable: "), result.error
     finally:
         env.close()
 
@@ -220,3 +223,42 @@ def test_border_voxels_decode_inside_the_executor_workspace():
             assert (a.pos >= lo).all() and (a.pos <= hi).all()
     middle = decode_actions(out, cfg)[2].arms["right"].pos
     assert middle[2] == pytest.approx(WORKSPACE_BOUNDS[2])  # clipped up to the floor, x and y untouched
+
+
+def test_the_agents_decoder_round_trips_discretized_expert_actions():
+    """decode_actions (what select_action returns) on one-hot heads at an action's own bins gives back that
+    action to within half a voxel and the Euler bins' quantization: the decoder the agent really uses."""
+    from scipy.spatial.transform import Rotation
+
+    from mgpp.geometry.discretize import continuous_arm, discretize_arm
+    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.policy import PolicyOutput
+    from mgpp.sim.executor import WORKSPACE_BOUNDS
+    from mgpp.sim.types import ArmAction
+
+    cfg = make_config("mgpp", "cpu")
+    S, R, bounds = cfg.inputs.voxel_size, cfg.policy.rotation_bins, cfg.inputs.bounds
+    rng = np.random.default_rng(0)
+    lo, hi = np.array(WORKSPACE_BOUNDS[:3]), np.array(WORKSPACE_BOUNDS[3:])
+    B = 16
+    truth = [[ArmAction(rng.uniform(lo, hi), Rotation.random(random_state=rng.integers(1 << 30)).as_quat(),
+                        float(rng.integers(2)), float(rng.integers(2))) for _ in ARMS] for _ in range(B)]  # fmt: skip
+    trans, rot = torch.zeros(B, 2, S, S, S), torch.zeros(B, 2, 3, R)
+    grip, coll = torch.zeros(B, 2, 2), torch.zeros(B, 2, 2)
+    for b in range(B):
+        for j, a in enumerate(truth[b]):
+            d = discretize_arm(a, bounds, S)
+            trans[b, j, d.trans_index[0], d.trans_index[1], d.trans_index[2]] = 1
+            rot[b, j, torch.arange(3), torch.as_tensor(d.rot_bins)] = 1
+            grip[b, j, d.gripper_open] = 1
+            coll[b, j, d.ignore_collisions] = 1
+    half_voxel = (np.array(bounds[3:]) - np.array(bounds[:3])) / S / 2
+    for b, action in enumerate(decode_actions(PolicyOutput(trans, rot, grip, coll), cfg)):
+        for j, arm in enumerate(ARMS):
+            a, got = truth[b][j], action.arms[arm]
+            want = continuous_arm(discretize_arm(a, bounds, S), bounds, S)
+            assert np.allclose(got.pos, np.clip(want.pos, lo, hi)) and np.allclose(got.quat, want.quat)
+            assert np.all(np.abs(got.pos - a.pos) <= half_voxel + 1e-9)
+            angle = (Rotation.from_quat(got.quat).inv() * Rotation.from_quat(a.quat)).magnitude()
+            assert np.degrees(angle) <= 3 * 2.5 + 1e-6  # at most half a 5-degree bin on each Euler axis
+            assert (got.gripper_open, got.ignore_collisions) == (a.gripper_open, a.ignore_collisions)

@@ -201,3 +201,21 @@ def test_missing_compiler_falls_back_to_torch_with_one_warning(tmp_path):
     warning, explicit = res.stdout.strip().splitlines()[-2:]
     assert "cannot build the C++ CPU rasterizer" in warning and "falling back" in warning
     assert explicit.startswith("explicit: mgpp.render: cannot build")
+
+
+def test_cuda_without_gsplat_falls_back_to_torch_with_one_warning(monkeypatch):
+    import importlib
+    import warnings
+
+    from mgpp.render import gsplat_backend, resolve_backend
+
+    rasterize_module = importlib.import_module("mgpp.render.rasterize")  # the package exports the function
+
+    monkeypatch.setattr(gsplat_backend, "available", lambda: False)
+    monkeypatch.setattr(rasterize_module, "_warned_no_gsplat", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        picked = [resolve_backend("auto", torch.device("cuda")) for _ in range(3)]
+    assert picked == ["torch"] * 3
+    msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert len(msgs) == 1 and "gsplat is not installed" in msgs[0], msgs

@@ -7,15 +7,16 @@ import torch
 from mgpp.render import rasterize
 from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
 from mgpp.sim.env import BimanualEnv
+from mgpp.sim.types import CAMERAS
 
 
 @pytest.fixture(scope="module")
 def observation():
-    env = BimanualEnv("bimanual_lift_tray", resolution=128, cameras=["front", "overhead", "wrist_left"])
+    env = BimanualEnv("bimanual_lift_tray", resolution=128, cameras=list(CAMERAS))
     return env.reset(seed=3)
 
 
-@pytest.mark.parametrize("camera", ["front", "overhead", "wrist_left"])
+@pytest.mark.parametrize("camera", CAMERAS)  # all six, as the README says
 def test_rgbd_point_cloud_rerenders_its_view(observation, camera):
     frame = observation.cameras[camera]
     g = gaussians_from_rgbd(frame.rgb, frame.depth, frame.intrinsics, frame.extrinsics, pixel_scale=0.1)

@@ -75,7 +75,10 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path, config_file, ti
                 a[s][key],
                 b[s][key],
             )
-    assert "loss_pred" in a[steps - 1]  # the resumed part crossed the L_Pred / L_Task warm-ups
+    assert "loss_pred" in b[steps - 1]  # the resumed part crossed the L_Pred / L_Task warm-ups
+    assert all(
+        0.0 <= b[s]["aug_fallback"] <= 1.0 for s in b
+    )  # augmented by default: the fall-backs are counted
     assert (cut / "checkpoints" / "last").resolve().name == f"{steps:06d}"
 
 
@@ -113,6 +116,42 @@ def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, con
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert again.returncode == 1
     assert "already holds checkpoints; pass --resume" in again.stderr
+
+
+def test_resume_refuses_flags_that_differ_from_the_run_and_names_each(tmp_path, config_file, tiny_dataset):
+    run = tmp_path / "run"
+    base = _train_args(config_file, tiny_dataset, run, 2, "--workers", "0")
+    subprocess.run([*MGPP, *base], check=True, capture_output=True, timeout=300)
+    changed = ["--lr", "0.5", "--batch-size", "2", "--no-augment", "--seed", "0", "--method", "peract2"]
+    res = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 3, "--workers", "0", "--resume",
+                                              *changed)], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 2, res.stderr[-2000:]
+    (line,) = res.stderr.strip().splitlines()
+    for part in ("--lr 0.5 (run: 0.001)", "--batch-size 2 (run: 1)", "--no-augment (run: augment=True)",
+                 "another --out"):  # fmt: skip
+        assert part in line, line
+    assert "--seed" not in line  # given, but equal to the run's: fine
+    # --method is checked when it comes without --config (here --config names the run's own network)
+    bare = [
+        "train",
+        "--data",
+        str(tiny_dataset),
+        "--out",
+        str(run),
+        "--steps",
+        "3",
+        "--resume",
+        "--workers",
+        "0",
+    ]
+    res = subprocess.run([*MGPP, *bare, "--method", "peract2"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "--method peract2 (run: mgpp)" in res.stderr, res.stderr[-2000:]
+    assert [s for s, _ in list_checkpoints(run)] == [2]  # nothing was trained by the refused runs
+    # how long, where and what is logged may change
+    ok = subprocess.run([*MGPP, *bare, "--log-every", "1", "--save-every", "1", "--no-progress"],
+                        capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert [s for s, _ in list_checkpoints(run)][-1] == 3
 
 
 def _free_port() -> int:

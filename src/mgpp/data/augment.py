@@ -50,6 +50,7 @@ class Augmented:
     transform: np.ndarray  # [4, 4] float64 world-to-world transform that was applied
     in_bounds: bool  # every pose position lies inside the bounds (inclusive)
     tries: int = field(default=1)  # draws made by augment_within_bounds (1 for augment)
+    fell_back: bool = False  # augment_within_bounds found no draw that kept the checked poses inside
 
 
 def _split_bounds(bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +242,8 @@ def augment_within_bounds(
 
     `check` names the poses that must stay inside (default: all). If no draw succeeds the sample is
     returned un-augmented (identity): a target moved out of the grid cannot be discretized, and
-    clamping it would teach a border voxel the robot never visited. `tries` reports the draws made.
+    clamping it would teach a border voxel the robot never visited. `tries` reports the draws made and
+    `fell_back` that none succeeded (the trainer logs how often: `aug_fallback` in metrics.jsonl).
     """
     if max_tries < 1:
         raise ValueError(f"augment_within_bounds: max_tries must be >= 1, got {max_tries}")
@@ -265,7 +267,7 @@ def augment_within_bounds(
             res.tries = tries
             return res
     res = result(augment(rng, points, poses, cameras, bounds, enabled=False))
-    res.tries = max_tries
+    res.tries, res.fell_back = max_tries, True
     return res
 
 
@@ -319,6 +321,7 @@ class SampleAugmentation:
             check=[f"action{j}" for j in range(n_arms)],  # targets must stay in the grid; poses may not
         )
         out = {**sample, "action": dict(action), "augmentation": res.transform.astype(np.float32)}
+        out["augment_fallback"] = np.float32(res.fell_back)  # counted by the trainer
         out["action"]["pos"] = np.stack([res.poses[f"action{j}"].pos for j in range(n_arms)])
         out["action"]["quat"] = np.stack([res.poses[f"action{j}"].quat for j in range(n_arms)])
         if current is not None:

@@ -39,6 +39,7 @@ from mgpp.data.episode import (
     write_episode,
 )
 from mgpp.data.keyframes import discover_keyframes, stored_frame_indices
+from mgpp.errors import UserError
 from mgpp.sim.types import ARMS, CAMERAS
 
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
@@ -141,11 +142,11 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
     want = {"task": cfg.task, "resolution": cfg.resolution, "cameras": list(cfg.cameras)}
     for key, value in want.items():
         if manifest[key] != value:
-            raise ValueError(
+            raise UserError(
                 f"{out}: holds {key}={manifest[key]!r} but this collection asks for {value!r}; use another --out"
             )
     if manifest.get("first_seed", cfg.seed) != cfg.seed:
-        raise ValueError(
+        raise UserError(
             f"{out}: was collected from --seed {manifest['first_seed']}, not {cfg.seed}; "
             "resume with the same seed or use another --out"
         )
@@ -191,10 +192,10 @@ def collect(cfg: CollectConfig) -> dict:
     """Collect until `cfg.episodes` episodes are stored; returns the manifest. Safe to rerun; a second
     collection on the same folder raises DatasetBusy at once (one writer per folder)."""
     if cfg.episodes < 1:
-        raise ValueError(f"collect: --episodes must be >= 1, got {cfg.episodes}")
+        raise UserError(f"collect: --episodes must be >= 1, got {cfg.episodes}")
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"collect: --out {out} is a file, not a dataset folder")
+        raise UserError(f"collect: --out {out} is a file, not a dataset folder")
     with writer_lock(out):
         return _collect_locked(cfg, out)
 
@@ -225,7 +226,7 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
         while len(manifest["episodes"]) < cfg.episodes:
             tried = len(manifest["attempts"])
             if tried >= max_attempts:
-                raise RuntimeError(
+                raise UserError(
                     f"{cfg.task}: only {len(manifest['episodes'])} successful demos in {tried} attempts; "
                     "the expert fails too often"
                 )

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mgpp.data.episode import SCHEMA_VERSION, EpisodeError, EpisodeRecord, read_episode, validate_episode
+from mgpp.errors import UserError
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
@@ -56,20 +57,20 @@ def episode_entry(index: int, rec: EpisodeRecord) -> dict:
 def load_manifest(dataset_dir: Path) -> dict:
     path = Path(dataset_dir) / MANIFEST
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no manifest (is {dataset_dir} a folder made by `mgpp collect`?)")
+        raise UserError(f"{path}: no manifest (is {dataset_dir} a folder made by `mgpp collect`?)")
     try:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(manifest, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
+        raise UserError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
     missing = [k for k in MANIFEST_FIELDS if k not in manifest]
     if missing:
-        raise ValueError(f"{path}: missing fields {missing}")
+        raise UserError(f"{path}: missing fields {missing}")
     if manifest["schema_version"] != SCHEMA_VERSION:
-        raise ValueError(f"{path}: schema_version {manifest['schema_version']}, expected {SCHEMA_VERSION}")
+        raise UserError(f"{path}: schema_version {manifest['schema_version']}, expected {SCHEMA_VERSION}")
     if not isinstance(manifest["episodes"], list):
-        raise ValueError(f"{path}: 'episodes' must be a list, got {type(manifest['episodes']).__name__}")
+        raise UserError(f"{path}: 'episodes' must be a list, got {type(manifest['episodes']).__name__}")
     return manifest
 
 
@@ -79,13 +80,13 @@ def entry_path(dataset_dir: Path, entry: object) -> Path:
     d = Path(dataset_dir).resolve()
     where = f"{d / MANIFEST}: episode entry"
     if not isinstance(entry, dict):
-        raise ValueError(f"{where} {entry!r:.60} is not a JSON object")
+        raise UserError(f"{where} {entry!r:.60} is not a JSON object")
     file = entry.get("file")
     if not isinstance(file, str) or not file:
-        raise ValueError(f'{where} {entry.get("index", "?")} has no "file" path')
+        raise UserError(f'{where} {entry.get("index", "?")} has no "file" path')
     path = (d / file).resolve()
     if not path.is_relative_to(d):
-        raise ValueError(f"{where} {entry.get('index', '?')} points outside the dataset folder ({file})")
+        raise UserError(f"{where} {entry.get('index', '?')} points outside the dataset folder ({file})")
     return path
 
 
@@ -116,7 +117,7 @@ def write_manifest(dataset_dir: Path, manifest: dict) -> None:
     """Write atomically (tmp + fsync + os.replace), so readers never see a half-written manifest."""
     missing = [k for k in MANIFEST_FIELDS if k not in manifest]
     if missing:
-        raise ValueError(f"manifest: missing fields {missing}")
+        raise UserError(f"manifest: missing fields {missing}")
     path = Path(dataset_dir) / MANIFEST
     tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
@@ -126,7 +127,7 @@ def write_manifest(dataset_dir: Path, manifest: dict) -> None:
     os.replace(tmp, path)
 
 
-class DatasetBusy(ValueError):
+class DatasetBusy(UserError):
     """Another process holds the dataset folder's writer lock."""
 
 

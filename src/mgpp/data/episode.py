@@ -22,6 +22,7 @@ from typing import TypeVar
 import h5py
 import numpy as np
 
+from mgpp.errors import UserError
 from mgpp.fileio import fsync_dir, fsync_file
 from mgpp.sim.types import ARMS, ArmState, CameraFrame, Observation
 
@@ -61,7 +62,7 @@ ATTRS = (
 )
 
 
-class EpisodeError(ValueError):
+class EpisodeError(UserError):
     """A bad or unreadable episode file; ``str()`` is one line: ``<path>: <what is wrong>``."""
 
     def __init__(self, path: str | os.PathLike, message: str):

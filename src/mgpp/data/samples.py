@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
-from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler, get_worker_info
+from torch.utils.data import Dataset, get_worker_info
 
 from mgpp.data.dataset import check_belongs, entry_path, load_manifest
 from mgpp.data.episode import IMAGE_FIELDS, READ_ERRORS, EpisodeError, EpisodeRecord, read_episode
@@ -343,31 +343,4 @@ def task_uniform_weights(index: SampleIndex, gripper_change_weight: float = 1.0)
         totals[t] = totals.get(t, 0.0) + w
     return torch.tensor(
         [w / (len(totals) * totals[t]) for t, w in zip(tasks, raw, strict=True)], dtype=torch.float64
-    )
-
-
-def make_loader(
-    dataset: SampleDataset,
-    batch_size: int = 8,
-    num_workers: int = 2,
-    num_samples: int | None = None,
-    seed: int = 0,
-    **loader_kwargs,
-) -> DataLoader:
-    """Shuffled loader drawing tasks uniformly (with replacement), ``num_samples`` per epoch (default N)."""
-    generator = torch.Generator().manual_seed(seed)
-    sampler = WeightedRandomSampler(
-        task_uniform_weights(dataset.index),
-        num_samples or len(dataset),
-        replacement=True,
-        generator=generator,
-    )
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        sampler=sampler,
-        num_workers=num_workers,
-        collate_fn=collate,
-        persistent_workers=num_workers > 0,
-        **loader_kwargs,
     )

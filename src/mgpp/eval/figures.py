@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from mgpp.data.preview import INSTANCE_PALETTE
+from mgpp.errors import UserError
 from mgpp.models.modeling_mgpp import MGPPAgent, invert_rigid
 
 COLUMNS = ("truth", "render", "instances", "leader", "follower", "next truth")
@@ -111,11 +112,11 @@ def render_episode(
 
     agent, _, ckpt, step = load_agent(checkpoint)
     if agent.regressor is None:
-        raise ValueError(f"{ckpt}: method {agent.cfg.method!r} has no Gaussian branch to render")
+        raise UserError(f"{ckpt}: method {agent.cfg.method!r} has no Gaussian branch to render")
     manifest = load_manifest(Path(data))
     entry = next((e for e in manifest["episodes"] if isinstance(e, dict) and e.get("index") == episode), None)
     if entry is None:
-        raise ValueError(
+        raise UserError(
             f"{Path(data) / 'manifest.json'}: no episode {episode} ({len(manifest['episodes'])} listed)"
         )
     path = entry_path(Path(data), entry)
@@ -126,7 +127,7 @@ def render_episode(
         wanted = set(frames)
         samples = [s for s in samples if s.start_pos in wanted]
         if not samples:
-            raise ValueError(f"{path}: none of the frames {sorted(wanted)} starts a sample")
+            raise UserError(f"{path}: none of the frames {sorted(wanted)} starts a sample")
     ds = SampleDataset(SampleIndex(samples), CAMERAS, agent.cfg.inputs.voxel_size, agent.cfg.inputs.bounds,
                        classes=agent.cfg.classes)  # fmt: skip
     language = LanguageEncoder.from_config(agent.cfg.language)

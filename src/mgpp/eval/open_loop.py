@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from mgpp.errors import UserError
 from mgpp.sim.types import ARMS
 
 RENDER_CAMERAS = ("front", "overhead")  # the cameras the render metrics use by default
@@ -101,7 +102,7 @@ def open_loop(
     index = build_samples([str(d) for d in data], cams)
     n = len(index)
     if not n:
-        raise ValueError(f"open-loop: no samples in {[str(d) for d in data]}")
+        raise UserError(f"open-loop: no samples in {[str(d) for d in data]}")
     picks = list(range(n))
     if max_samples is not None and max_samples < n:
         picks = sorted({int(i) for i in np.linspace(0, n - 1, max_samples).round()})

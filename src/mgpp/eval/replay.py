@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from mgpp.errors import UserError
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
 
 
@@ -116,7 +117,7 @@ def replay(cfg: ReplayConfig, progress: bool = True) -> dict[str, Any]:
         entries = load_manifest(d)["episodes"]
         jobs += [entry_path(d, e) for e in entries[: cfg.episodes]]
     if not jobs:
-        raise ValueError(f"replay: no episodes in {cfg.data}")
+        raise UserError(f"replay: no episodes in {cfg.data}")
     bar = None
     if progress:
         from tqdm import tqdm

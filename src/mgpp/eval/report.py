@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from mgpp.errors import UserError
+
 METHOD_ORDER = ("peract2", "gs", "manigaussian", "task_gs", "mgpp")
 
 
@@ -23,12 +25,12 @@ def load_eval_info(path: str | Path) -> dict[str, Any]:
     try:
         info = json.loads(p.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{p}: no eval_info.json (run `mgpp eval` first)") from None
+        raise UserError(f"{p}: no eval_info.json (run `mgpp eval` first)") from None
     except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from None
+        raise UserError(f"{p}: not valid JSON ({e})") from None
     for key in ("method", "per_task"):
         if key not in info:
-            raise ValueError(f"{p}: not an eval_info.json (no {key!r})")
+            raise UserError(f"{p}: not an eval_info.json (no {key!r})")
     return info
 
 
@@ -100,7 +102,7 @@ def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
     png = bar_chart(comp, out / "comparison.png")
     runs = "\n".join(
         f"- `{info['method']}` (train seed {info.get('train_seed')}, step {info.get('step')}): "
-        f"{info['aggregated']['n_episodes']} episodes, checkpoint `{info['checkpoint']}`"
+        f"{info['aggregated']['n_episodes']} episodes{_crashed_note(info)}, checkpoint `{info['checkpoint']}`"
         for info in infos
     )
     md = out / "comparison.md"
@@ -110,6 +112,11 @@ def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
         + f"\n![success rates]({png.name})\n\nRuns:\n{runs}\n"
     )
     return md, png
+
+
+def _crashed_note(info: dict[str, Any]) -> str:
+    crashed = info["aggregated"].get("crashed", 0)  # files from before crashes were counted apart have none
+    return f" (+{crashed} crashed, not in the rates)" if crashed else ""
 
 
 def training_curves(metrics_file: str | Path, path: str | Path) -> Path | None:
@@ -178,7 +185,7 @@ def learning_curves(runs: Sequence[str | Path], path: str | Path) -> Path:
     for run in map(Path, runs):
         val = run / "val.jsonl"
         if not val.is_file():
-            raise FileNotFoundError(f"{val}: no validation log (train with --val-data DIR --val-every N)")
+            raise UserError(f"{val}: no validation log (train with --val-data DIR --val-every N)")
         rows = [json.loads(ln) for ln in val.read_text().splitlines() if ln.strip()]
         method = json.loads((run / "config.json").read_text())["agent"]["method"]
         for ax, (key, _) in zip(axes, LEARNING_PANELS, strict=True):

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mgpp.errors import UserError
+
 log = logging.getLogger(__name__)
 
 MAX_STEPS = 25  # keyframe steps per episode (RLBench2)
@@ -40,7 +42,7 @@ class EvalConfig:
     video_cameras: tuple[str, ...] = ("front",)  # cameras side by side in the video
     video_every: int = 2  # control steps between video frames
     workers: int = 1  # parallel episode processes
-    device: str = "cpu"  # where the policy runs
+    device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
 
 
 @dataclass
@@ -56,6 +58,9 @@ class EpisodeResult:
     simulation_s: float  # executor (physics and control)
     rendering_s: float  # camera images for the policy (and video frames)
     video: str | None = None
+    crashed: bool = (
+        False  # the episode raised (a bug, not a policy failure): not in pc_success; retried on rerun
+    )
 
 
 def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
@@ -69,7 +74,7 @@ def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, 
     try:
         cfg = AgentConfig.from_dict(full["agent"])
     except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{path / 'config.json'}: {e}") from None
+        raise UserError(f"{path / 'config.json'}: {e}") from None
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
@@ -85,7 +90,7 @@ def check_seeds(full_config: dict, tasks: Sequence[str], start_seed: int, episod
         used = seeds & set(trained.get(task, {}).get("seeds", []))
         if used:
             hi = max(trained[task]["seeds"])
-            raise ValueError(
+            raise UserError(
                 f"evaluation seeds {start_seed}..{start_seed + episodes - 1} of {task} overlap its "
                 f"{len(trained[task]['seeds'])} training demos' seeds ({len(used)} shared, e.g. {min(used)}); "
                 f"use --start-seed {hi + 1} or higher"
@@ -226,7 +231,8 @@ def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
         )  # fmt: skip
     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded, the evaluation goes on
         log.exception("episode %s/%d (seed %d) crashed", task, index, seed)
-        return EpisodeResult(task, index, seed, False, 0, f"crash: {type(e).__name__}: {e}", 0.0, 0, 0, 0)
+        failure = f"crash: {type(e).__name__}: {e}"
+        return EpisodeResult(task, index, seed, False, 0, failure, 0.0, 0, 0, 0, crashed=True)
 
 
 def _drop_torn_tail(path: Path) -> None:
@@ -252,7 +258,8 @@ def _done_episodes(path: Path, checkpoint: str, max_steps: int) -> dict[tuple[st
             continue
         if d.pop("checkpoint", None) == checkpoint and d.pop("max_steps", None) == max_steps:
             r = EpisodeResult(**d)
-            done[(r.task, r.seed)] = r
+            if not r.crashed:  # a crashed episode is run again
+                done[(r.task, r.seed)] = r
     return done
 
 
@@ -262,15 +269,19 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
 
     unknown = [t for t in cfg.tasks if t not in task_names()]
     if unknown:
-        raise ValueError(f"unknown task(s) {unknown}; `mgpp tasks` lists them")
+        raise UserError(f"unknown task(s) {unknown}; `mgpp tasks` lists them")
     if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.workers < 1:
-        raise ValueError("episodes, max_steps and workers must all be >= 1")
+        raise UserError("episodes, max_steps and workers must all be >= 1")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
-        raise ValueError(f"--out {cfg.out} is a file, not a folder")
+        raise UserError(f"--out {cfg.out} is a file, not a folder")
+    from mgpp.train.distributed import pick_device
+
+    device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
     agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)
-    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt)})  # workers load exactly this folder
+    # workers load exactly this folder, on the resolved device
+    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device})
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
@@ -303,9 +314,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
             )
             log_file.flush()
             if bar is not None:
-                n_ok = sum(x.success for x in results)
+                n_ok, n_crashed = sum(x.success for x in results), sum(x.crashed for x in results)
                 bar.update(1)
-                bar.set_postfix(success=f"{n_ok}/{len(results)}", refresh=False)
+                shown = {"success": f"{n_ok}/{len(results) - n_crashed}"}
+                if n_crashed:
+                    shown["crashed"] = n_crashed
+                bar.set_postfix(shown, refresh=False)
 
         if cfg.workers == 1:
             _worker_init(cfg, resolution, torch.get_num_threads())
@@ -333,19 +347,24 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
 def eval_info(
     results: list[EpisodeResult], cfg: EvalConfig, full: dict, checkpoint: str, step: int, seconds: float
 ) -> dict[str, Any]:
+    """LeRobot-style summary. Crashed episodes (an exception inside mgpp, not a policy failure) are counted
+    in `crashed` and left out of `pc_success`, `n_episodes`, `successes` and `failures`."""
     results = sorted(results, key=lambda r: (cfg.tasks.index(r.task), r.index))
+    ran = [r for r in results if not r.crashed]
     per_task = {}
     for task in cfg.tasks:
-        rs = [r for r in results if r.task == task]
+        rs = [r for r in ran if r.task == task]
         per_task[task] = {
             "pc_success": 100.0 * sum(r.success for r in rs) / max(len(rs), 1),
             "n_episodes": len(rs),
             "successes": sum(r.success for r in rs),
+            "failures": sum(not r.success for r in rs),
+            "crashed": sum(r.crashed and r.task == task for r in results),
             "mean_steps": float(np.mean([r.steps for r in rs])) if rs else 0.0,
             "eval_s": float(sum(r.seconds for r in rs)),
             "seeds": [r.seed for r in rs],
         }
-    n = len(results)
+    n = len(ran)
     return {
         "checkpoint": checkpoint,
         "step": step,
@@ -356,12 +375,13 @@ def eval_info(
         "start_seed": cfg.start_seed,
         "per_task": per_task,
         "aggregated": {
-            "pc_success": 100.0 * sum(r.success for r in results) / max(n, 1),
+            "pc_success": 100.0 * sum(r.success for r in ran) / max(n, 1),
             "n_episodes": n,
+            "crashed": len(results) - n,
             "eval_s": seconds,
-            "mean_inference_s": float(np.mean([r.inference_s for r in results])) if n else 0.0,
-            "mean_simulation_s": float(np.mean([r.simulation_s for r in results])) if n else 0.0,
-            "mean_rendering_s": float(np.mean([r.rendering_s for r in results])) if n else 0.0,
+            "mean_inference_s": float(np.mean([r.inference_s for r in ran])) if n else 0.0,
+            "mean_simulation_s": float(np.mean([r.simulation_s for r in ran])) if n else 0.0,
+            "mean_rendering_s": float(np.mean([r.rendering_s for r in ran])) if n else 0.0,
         },
         "per_episode": [asdict(r) for r in results],
         "eval_config": asdict(cfg),

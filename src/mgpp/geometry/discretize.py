@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mgpp.errors import UserError
 from mgpp.geometry.voxel import SCENE_BOUNDS, Bounds, voxel_to_world, world_to_voxel
 from mgpp.sim.types import ArmAction
 
@@ -81,7 +82,7 @@ def discretize_arm(
     pos = np.asarray(action.pos, dtype=np.float64)
     lo, hi = np.asarray(bounds[:3], float), np.asarray(bounds[3:], float)
     if pos.shape != (3,) or not np.isfinite(pos).all() or (pos < lo).any() or (pos > hi).any():
-        raise ValueError(f"discretize_arm: position {pos.tolist()} is outside the bounds {tuple(bounds)}")
+        raise UserError(f"discretize_arm: position {pos.tolist()} is outside the bounds {tuple(bounds)}")
     return DiscreteArmAction(
         trans_index=world_to_voxel(pos, bounds, size),
         rot_bins=quat_to_euler_bins(action.quat, resolution),

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mgpp.errors import UserError
 from mgpp.geometry.pointcloud import backproject
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,7 @@ def voxelize(
 def _field(frame: Any, name: str, camera: str) -> np.ndarray:
     value = frame.get(name) if isinstance(frame, Mapping) else getattr(frame, name, None)
     if value is None:
-        raise KeyError(f"point_cloud: camera {camera!r} has no {name!r}")
+        raise UserError(f"point_cloud: camera {camera!r} has no {name!r}")
     return np.asarray(value)
 
 
@@ -189,7 +190,7 @@ def point_cloud(
     names = list(frames) if cameras is None else list(cameras)
     missing = [c for c in names if c not in frames]
     if missing:
-        raise KeyError(f"point_cloud: no frame for camera(s) {missing}; have {sorted(frames)}")
+        raise UserError(f"point_cloud: no frame for camera(s) {missing}; have {sorted(frames)}")
     points, colors, n_bad = [], [], 0
     for name in names:
         f = frames[name]

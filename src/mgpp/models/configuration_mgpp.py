@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from mgpp.data.labels import DEFAULT_CLASSES
+from mgpp.errors import UserError
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, PAPER_VOXEL_SIZE
 from mgpp.models.encoder import EncoderConfig
 from mgpp.models.gaussians import GaussianConfig
@@ -89,9 +90,9 @@ class AgentConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHOD_SPECS:
-            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+            raise UserError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.render.views_per_step < 1:
-            raise ValueError(f"render.views_per_step must be >= 1, got {self.render.views_per_step}")
+            raise UserError(f"render.views_per_step must be >= 1, got {self.render.views_per_step}")
 
     @property
     def spec(self) -> MethodSpec:
@@ -114,7 +115,7 @@ def _from_dict(cls: type, d: dict[str, Any]) -> Any:
     known = {f.name: f for f in fields(cls)}
     unknown = set(d) - set(known)
     if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+        raise UserError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
     kwargs = {}
     defaults = cls()
     for name, value in d.items():
@@ -138,7 +139,7 @@ def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> Age
     channels costs ~27 GMAC at 50^3, more than all the rest), warm-ups at 1/10 of upstream's steps.
     """
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     cfg = AgentConfig(method=method, preset=preset, seed=seed)
     if preset == "paper":
         cfg.inputs.voxel_size = PAPER_VOXEL_SIZE

@@ -20,6 +20,8 @@ from math import gcd
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.errors import UserError
+
 
 @dataclass(frozen=True)
 class EncoderConfig:
@@ -64,7 +66,7 @@ class VoxelEncoder3D(nn.Module):
         cfg = cfg or EncoderConfig()
         ch = tuple(cfg.stage_channels)
         if len(ch) < 1 or min(ch) < 1:
-            raise ValueError(f"stage_channels must be a non-empty tuple of positive ints, got {ch}")
+            raise UserError(f"stage_channels must be a non-empty tuple of positive ints, got {ch}")
         self.cfg = cfg
         self.stem = _conv(cfg.in_channels, ch[0], 1, cfg)
         self.down = nn.ModuleList(
@@ -83,7 +85,7 @@ class VoxelEncoder3D(nn.Module):
 
     def forward(self, voxels: Tensor) -> Tensor:  # voxels: [B, Cin, X, Y, Z] -> [B, out_channels, X, Y, Z]
         if voxels.dim() != 5 or voxels.shape[1] != self.cfg.in_channels:
-            raise ValueError(
+            raise UserError(
                 f"voxels: expected [B, {self.cfg.in_channels}, X, Y, Z], got {list(voxels.shape)}"
             )
         x = self.stem(voxels)

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from mgpp.data.samples import keyframe_time
+from mgpp.errors import UserError
 from mgpp.geometry.pointcloud import backproject_batch
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, in_bounds, voxelize
 from mgpp.models.language import LanguageEncoder
@@ -50,7 +51,7 @@ def camera_points(
     """One camera of a collated observation -> points [B, H*W, 3], colours [B, H*W, 3] in [0, 1], valid [B, H*W]."""
     for key in ("rgb", "depth", "intrinsics", "extrinsics"):
         if key not in frame:
-            raise KeyError(f"inputs: camera {camera!r} has no {key!r} in the batch")
+            raise UserError(f"inputs: camera {camera!r} has no {key!r} in the batch")
     rgb, depth = frame["rgb"], frame["depth"]
     if rgb.ndim != 4 or rgb.shape[:3] != depth.shape or rgb.shape[-1] != 3:
         raise ValueError(
@@ -81,7 +82,7 @@ def build_inputs(
     obs = out["obs"]
     missing = [c for c in (*cfg.cameras, cfg.anchor_camera) if c not in obs]
     if missing:
-        raise KeyError(f"inputs: batch has no camera(s) {sorted(set(missing))}; has {sorted(obs)}")
+        raise UserError(f"inputs: batch has no camera(s) {sorted(set(missing))}; has {sorted(obs)}")
     clouds = {
         c: camera_points(obs[c], c, cfg.max_depth) for c in dict.fromkeys((*cfg.cameras, cfg.anchor_camera))
     }
@@ -115,7 +116,7 @@ def observation_batch(
     `build_inputs` and the agent's `select_action`)."""
     missing = [c for c in cameras if c not in obs.cameras]
     if missing:
-        raise KeyError(f"inputs: observation has no camera(s) {missing}; has {sorted(obs.cameras)}")
+        raise UserError(f"inputs: observation has no camera(s) {missing}; has {sorted(obs.cameras)}")
     frames = {
         c: {
             "rgb": torch.from_numpy(np.ascontiguousarray(obs.cameras[c].rgb))[None],

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.errors import UserError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_TOKENS = 77  # L, the token count of CLIP and PerAct's language input
@@ -57,7 +59,7 @@ def _text_tower(model: nn.Module, path: Path) -> nn.Module:
     ]
     extra = [n for n in required if n not in ("input_ids", "attention_mask")]
     if "input_ids" not in params or extra:
-        raise ValueError(
+        raise UserError(
             f"language: {path}: {type(model).__name__}.forward is not a text encoder's "
             f"(needs input_ids and attention_mask only, requires {required})"
         )
@@ -83,43 +85,41 @@ class LanguageEncoder:
         hf_logging.disable_progress_bar()  # its "Loading weights" bar is noise on every command's stderr
 
         if max_tokens < 2:
-            raise ValueError(
+            raise UserError(
                 f"language: max_tokens must be >= 2 (room for the special tokens), got {max_tokens}"
             )
         path = Path(model_path).expanduser() if model_path is not None else default_model_path()
         if not path.is_dir():
-            raise FileNotFoundError(f"language: model folder {path} does not exist")
+            raise UserError(f"language: model folder {path} does not exist")
         if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"language: {path} has no config.json (not a Hugging Face model folder)")
+            raise UserError(f"language: {path} has no config.json (not a Hugging Face model folder)")
         self.path = path
         self.max_tokens = max_tokens
         # local_files_only: a folder path never needs the Hub, and this guarantees no request is attempted
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
         except (OSError, ValueError, KeyError) as e:
-            raise FileNotFoundError(f"language: cannot load a tokenizer from {path}: {_first_line(e)}") from e
+            raise UserError(f"language: cannot load a tokenizer from {path}: {_first_line(e)}") from e
         try:
             # float32 whatever the folder stores: the outputs are float32 and half ops are slow on CPU
             model = AutoModel.from_pretrained(str(path), local_files_only=True, dtype=torch.float32)
         except Exception as e:  # any failure (torn safetensors, shape mismatch, ...) is the folder's fault
-            raise FileNotFoundError(
-                f"language: cannot load model weights from {path}: {_first_line(e)}"
-            ) from e
+            raise UserError(f"language: cannot load model weights from {path}: {_first_line(e)}") from e
         if self.tokenizer.pad_token is None:  # GPT-style tokenizers: padding is masked out anyway
             if self.tokenizer.eos_token is None:
-                raise ValueError(f"language: tokenizer in {path} has neither a pad nor an eos token")
+                raise UserError(f"language: tokenizer in {path} has neither a pad nor an eos token")
             self.tokenizer.pad_token = self.tokenizer.eos_token
         self.model = _text_tower(model, path).eval().requires_grad_(False).to(device)
         # transformers builds a specials-only tokenizer from a bare config.json: every word would be [UNK]
         vocab = getattr(self.model.config, "vocab_size", None)
         if vocab is not None and len(self.tokenizer) < vocab // 2:
-            raise FileNotFoundError(
+            raise UserError(
                 f"language: {path}: tokenizer has {len(self.tokenizer)} tokens for a {vocab}-token model "
                 "(tokenizer files missing?)"
             )
         max_pos = getattr(self.model.config, "max_position_embeddings", None)
         if max_pos is not None and max_tokens > max_pos:
-            raise ValueError(f"language: max_tokens={max_tokens} exceeds {path}'s {max_pos} positions")
+            raise UserError(f"language: max_tokens={max_tokens} exceeds {path}'s {max_pos} positions")
         self.dim = int(self.model.config.hidden_size)  # D
         self._cache: dict[str, tuple[Tensor, Tensor, Tensor]] = {}  # instruction -> ([L, D], [L], [D])
 

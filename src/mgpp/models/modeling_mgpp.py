@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.errors import UserError
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.voxel import voxel_to_world
 from mgpp.models.configuration_mgpp import AgentConfig
@@ -87,7 +88,7 @@ class MGPPAgent(nn.Module):
         cams = self.cfg.render.cameras
         missing = [c for c in cams if c not in batch["obs"]]
         if missing:
-            raise KeyError(
+            raise UserError(
                 f"agent: supervision camera(s) {missing} not in the batch (has {sorted(batch['obs'])})"
             )
         b, v = len(batch["instruction"]), min(self.cfg.render.views_per_step, len(cams))
@@ -108,7 +109,7 @@ class MGPPAgent(nn.Module):
         res = self.cfg.render.resolution
         if res is not None and res < h:
             if h % res:
-                raise ValueError(f"agent: render.resolution {res} must divide the image size {h}")
+                raise UserError(f"agent: render.resolution {res} must divide the image size {h}")
             f = h // res
             b, v = rgb.shape[:2]
             rgb = (

@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.errors import UserError
+
 NUM_ARMS = 2
 POSE_FEATURES = 9  # per arm with pose_proprio: position scaled to [-1, 1] in the bounds + 6D rotation
 
@@ -149,9 +151,9 @@ class BimanualPerceiver(nn.Module):
         super().__init__()
         p = cfg.patch_size
         if voxel_size < p or voxel_size % p != 0:
-            raise ValueError(f"voxel_size: must be a positive multiple of patch_size={p}, got {voxel_size}")
+            raise UserError(f"voxel_size: must be a positive multiple of patch_size={p}, got {voxel_size}")
         if cfg.num_latents < 2 or cfg.num_latents % NUM_ARMS != 0:
-            raise ValueError(f"num_latents: must be even (one half per arm), got {cfg.num_latents}")
+            raise UserError(f"num_latents: must be even (one half per arm), got {cfg.num_latents}")
         self.cfg, self.feature_channels, self.voxel_size, self.lang_dim = (
             cfg,
             feature_channels,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Literal
 
 import torch
@@ -29,8 +30,11 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     if backend not in BACKENDS:
         raise RenderInputError(f"rasterize: unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if backend == "auto":
-        if device.type == "cuda" and gsplat_backend.available():
-            return "gsplat"
+        if device.type == "cuda":
+            if gsplat_backend.available():
+                return "gsplat"
+            _warn_cuda_without_gsplat()
+            return "torch"
         if device.type == "cpu" and cpu_backend.available():
             return "cpu"
         return "torch"
@@ -43,6 +47,21 @@ def resolve_backend(backend: str, device: torch.device) -> str:
             f"rasterize: backend 'gsplat' needs CUDA tensors and gsplat installed (got {device})"
         )
     return backend
+
+
+_warned_no_gsplat = False
+
+
+def _warn_cuda_without_gsplat() -> None:
+    global _warned_no_gsplat
+    if not _warned_no_gsplat:
+        warnings.warn(
+            "rasterize: CUDA tensors but gsplat is not installed; falling back to the much slower pure-PyTorch "
+            'rasterizer (pip install -e ".[gsplat]" for the fused CUDA kernels)',
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        _warned_no_gsplat = True
 
 
 def _check_shape(name: str, t: Tensor, shape: tuple) -> None:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from mgpp.errors import UserError
 from mgpp.sim.types import CAMERAS, CameraFrame
 
 # MuJoCo cameras look along -z with +y up; OpenCV cameras look along +z with +y down.
@@ -78,7 +79,7 @@ def mujoco_camera_name(camera: str) -> str:
         return camera
     if camera in WRIST_CAMERAS:
         return WRIST_CAMERAS[camera]
-    raise KeyError(f"unknown camera {camera!r}; cameras are {', '.join(CAMERAS)}")
+    raise UserError(f"unknown camera {camera!r}; cameras are {', '.join(CAMERAS)}")
 
 
 def intrinsics(fovy_deg: float, width: int, height: int) -> np.ndarray:

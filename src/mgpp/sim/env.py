@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mgpp.errors import UserError
 from mgpp.sim.cameras import CameraRenderer
 from mgpp.sim.executor import ExecutorConfig, KeyframeExecutor, check_action
 from mgpp.sim.tasks import make_task_env, task_info
@@ -33,10 +34,10 @@ class BimanualEnv:
         fast_render: bool = True,
     ):
         if not 8 <= int(resolution) <= MAX_RESOLUTION:
-            raise ValueError(f"resolution {resolution} is outside 8..{MAX_RESOLUTION}")
+            raise UserError(f"resolution {resolution} is outside 8..{MAX_RESOLUTION}")
         unknown = [c for c in cameras if c not in CAMERAS]
         if unknown:
-            raise ValueError(f"unknown camera(s) {unknown}; cameras are {', '.join(CAMERAS)}")
+            raise UserError(f"unknown camera(s) {unknown}; cameras are {', '.join(CAMERAS)}")
         self.task = task
         self.info = task_info(task)
         self.resolution = int(resolution)

@@ -34,6 +34,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.optim import Optimizer
 
+from mgpp.errors import UserError
 from mgpp.fileio import fsync_dir, fsync_file
 
 CHECKPOINTS = "checkpoints"
@@ -48,7 +49,7 @@ TMP_PREFIX = ".tmp-"
 MAX_LISTED_KEYS = 5  # keys named in a mismatch error before "(+n more)"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint is missing, incomplete, corrupt or does not fit the model; the message names the path."""
 
 

@@ -15,6 +15,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from mgpp.errors import UserError
+
 
 @dataclass
 class DistInfo:
@@ -36,16 +38,17 @@ def _env_int(name: str, default: int) -> int:
     try:
         return int(raw)
     except ValueError:
-        raise ValueError(f"environment variable {name}: expected an integer, got {raw!r}") from None
+        raise UserError(f"environment variable {name}: expected an integer, got {raw!r}") from None
 
 
-def _pick_device(device: str, local_rank: int) -> torch.device:
+def pick_device(device: str, local_rank: int = 0) -> torch.device:
+    """ "auto" (cuda if available, else cpu), "cpu", "cuda" or "cuda:N" -> a device; one-line error if absent."""
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"device: {device!r} requested but CUDA is not available")
+            raise UserError(f"device: {device!r} requested but CUDA is not available")
         if dev.index is None:  # one GPU per local rank
             dev = torch.device("cuda", local_rank % torch.cuda.device_count())
         torch.cuda.set_device(dev)
@@ -63,17 +66,17 @@ def init_distributed(device: str = "auto") -> DistInfo:
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
     if world_size < 1:
-        raise ValueError(f"environment variable WORLD_SIZE: expected >= 1, got {world_size}")
+        raise UserError(f"environment variable WORLD_SIZE: expected >= 1, got {world_size}")
     if not 0 <= rank < world_size:
-        raise ValueError(f"environment variable RANK: expected 0 <= RANK < {world_size}, got {rank}")
+        raise UserError(f"environment variable RANK: expected 0 <= RANK < {world_size}, got {rank}")
     if local_rank < 0:
-        raise ValueError(f"environment variable LOCAL_RANK: expected >= 0, got {local_rank}")
-    dev = _pick_device(device, local_rank)
+        raise UserError(f"environment variable LOCAL_RANK: expected >= 0, got {local_rank}")
+    dev = pick_device(device, local_rank)
     info = DistInfo(rank=rank, world_size=world_size, local_rank=local_rank, device=dev)
     if world_size > 1 and not dist.is_initialized():
         missing = [v for v in ("MASTER_ADDR", "MASTER_PORT") if not os.environ.get(v)]
         if missing:
-            raise ValueError(
+            raise UserError(
                 f"environment: WORLD_SIZE={world_size} but {', '.join(missing)} unset (use torchrun)"
             )
         backend = "nccl" if dev.type == "cuda" else "gloo"

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import torch
 from torch import Tensor
-from torch.utils.data import Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from mgpp.seeding import step_seed
 
@@ -95,3 +95,26 @@ class StepSampler(Sampler[list[tuple[int, int]]]):
 def split_draw_id(draw_id: int, world_size: int, batch_size: int) -> tuple[int, int]:
     """(step, global position) of a draw id made with the given world_size and batch_size."""
     return divmod(int(draw_id), world_size * batch_size)
+
+
+def step_loader(
+    dataset: Dataset,
+    weights: Tensor,  # [N] per-sample draw weights, e.g. data.samples.task_uniform_weights
+    batch_size: int,
+    seed: int,
+    num_workers: int = 2,
+    **sampler_kwargs: int,  # start_step, rank, world_size, total_steps of StepSampler
+) -> DataLoader:
+    """The trainer's loader: `StepSampler` batches of `dataset` (a SampleDataset: it takes (index, draw)
+    keys), collated by `data.samples.collate`, `num_workers` worker processes."""
+    from mgpp.data.samples import collate
+
+    return DataLoader(
+        dataset,
+        batch_sampler=StepSampler(weights, batch_size, seed, **sampler_kwargs),
+        num_workers=num_workers,
+        collate_fn=collate,
+        # own generator: creating the loader iterator must not consume the global RNG (exact resume)
+        generator=torch.Generator().manual_seed(seed),
+        persistent_workers=False,
+    )

@@ -17,7 +17,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,8 @@ from torch.utils.data import DataLoader
 from mgpp.data.augment import SampleAugmentation
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError
-from mgpp.data.samples import SampleDataset, build_samples, collate, task_uniform_weights
+from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
+from mgpp.errors import UserError
 from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
@@ -42,7 +43,7 @@ from mgpp.train.checkpoint import (
     save_checkpoint,
 )
 from mgpp.train.distributed import DistInfo, all_reduce_mean, cleanup, init_distributed, is_main, wrap_ddp
-from mgpp.train.sampler import StepSampler
+from mgpp.train.sampler import step_loader
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,54 @@ class TrainConfig:
     val_data: list[str] = field(default_factory=list)  # held-out dataset folders for open-loop validation
     val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never
     val_samples: int = 48  # evenly spaced held-out samples per validation
+
+
+# Settings a resumed run may change: how long, where, and what is logged; none changes the training itself.
+SAFE_ON_RESUME = frozenset(
+    {"steps", "device", "num_workers", "progress", "log_every", "image_every", "save_every", "keep_checkpoints",
+     "val_data", "val_every", "val_samples"}
+)  # fmt: skip
+# TrainConfig field -> the `mgpp train` flag that sets it, where the two differ
+FLAGS = {"num_workers": "--workers", "warmup_steps": "--warmup", "augment": "--no-augment",
+         "merge_keyframes_m": "--merge-keyframes"}  # fmt: skip
+
+
+def flag_name(field_name: str) -> str:
+    return FLAGS.get(field_name, "--" + field_name.replace("_", "-"))
+
+
+def resume_conflicts(
+    saved: dict[str, Any], agent_cfg: AgentConfig, train_cfg: TrainConfig, given: Collection[str]
+) -> list[str]:
+    """What the user asked (`given`: TrainConfig field names, and "method", "preset" or "config" for the
+    network) that differs from a run's saved config, one "FLAG now (run: before)" each. Data folders are
+    checked apart (they may change with --allow-new-data)."""
+    defaults = TrainConfig()
+    conflicts = []
+    for name in [f.name for f in fields(TrainConfig)]:
+        if name not in given or name in SAFE_ON_RESUME or name in ("data", "out"):
+            continue
+        before, now = saved["train"].get(name, getattr(defaults, name)), getattr(train_cfg, name)
+        if before != now:
+            if name == "augment":  # the flag switches it off
+                conflicts.append(
+                    f"{'--no-augment' if not now else 'no --no-augment'} (run: augment={before})"
+                )
+            else:
+                conflicts.append(f"{flag_name(name)} {now} (run: {before})")
+    try:
+        saved_agent = AgentConfig.from_dict(saved["agent"]).to_dict()
+    except (KeyError, TypeError, ValueError):
+        return conflicts  # the caller reports an unreadable agent config with its path
+    asked = agent_cfg.to_dict()
+    for key in ("method", "preset"):
+        if key in given and asked[key] != saved_agent[key]:
+            conflicts.append(f"--{key} {asked[key]} (run: {saved_agent[key]})")
+    if "config" in given:
+        differ = sorted(k for k in asked if asked[k] != saved_agent.get(k) and k != "seed")
+        if differ:
+            conflicts.append(f"--config with other {', '.join(differ)} than the run's")
+    return conflicts
 
 
 def _absolute(dirs: list[str]) -> list[str]:
@@ -117,7 +166,7 @@ def _batches(loader: DataLoader) -> Iterator[dict]:
             last = [ln for ln in text.splitlines() if ln.strip()][-1]  # "mgpp...EpisodeError: <path>: <what>"
             parts = last.split(": ", 2)
             if len(parts) < 3:
-                raise ValueError(f"DataLoader worker: {last}") from None
+                raise UserError(f"DataLoader worker: {last}") from None
             raise EpisodeError(parts[1], parts[2]) from None
         yield batch
 
@@ -129,6 +178,7 @@ class Trainer:
         train_cfg: TrainConfig,
         resume: bool = False,
         allow_new_data: bool = False,  # --resume on other --data folders than the run's (no exact resume)
+        given: Collection[str] = (),  # settings the user chose (see resume_conflicts): checked on --resume
     ) -> None:
         self.cfg, self.tc = agent_cfg, train_cfg
         self.run = Path(train_cfg.out)
@@ -137,9 +187,9 @@ class Trainer:
         self.dataset_info: dict[str, Any] = {}
         self._resume_from: Path | None = None
         if self.run.exists() and not self.run.is_dir():
-            raise ValueError(f"--out {self.run} is a file, not a run folder")
+            raise UserError(f"--out {self.run} is a file, not a run folder")
         if train_cfg.steps < 1:
-            raise ValueError(f"--steps must be >= 1, got {train_cfg.steps}")
+            raise UserError(f"--steps must be >= 1, got {train_cfg.steps}")
         # absolute, so config.json says which folders these were and a resume from elsewhere finds them
         data, val_data = _absolute(train_cfg.data), _absolute(train_cfg.val_data)
         if resume:
@@ -150,15 +200,22 @@ class Trainer:
             try:  # the network is the checkpoint's, whatever was asked
                 self.cfg = AgentConfig.from_dict(saved["agent"])
             except (KeyError, TypeError, ValueError) as e:
-                raise ValueError(f"{where}: {e}") from None
+                raise UserError(f"{where}: {e}") from None
             unknown = sorted(set(saved.get("train", {})) - {f.name for f in fields(TrainConfig)})
             if unknown:
-                raise ValueError(f"{where}: unknown train config keys {unknown}")
+                raise UserError(f"{where}: unknown train config keys {unknown}")
+            conflicts = resume_conflicts(saved, agent_cfg, train_cfg, given)
+            if conflicts:
+                raise UserError(
+                    f"--resume: {self.run} was trained with other settings: {'; '.join(conflicts)}. A resumed run "
+                    "keeps its recipe (only --steps, --device, --workers and logging flags may change): drop "
+                    "those flags to continue it, or train a new run with another --out"
+                )
             saved_train = {**saved["train"], "steps": train_cfg.steps, "progress": train_cfg.progress}
             saved_train.update(device=train_cfg.device, num_workers=train_cfg.num_workers)
             before = _absolute(saved_train["data"])
             if data and data != before and not allow_new_data:
-                raise ValueError(
+                raise UserError(
                     f"--resume: {self.run} was trained on {' '.join(before)}, not {' '.join(data)}; "
                     "pass the same --data, or add --allow-new-data to continue on the new folders"
                 )
@@ -205,23 +262,16 @@ class Trainer:
         _optimizer_to(self.optimizer, dist.device)
         # Unused parameters: the world model before its warm-up ends, the instance head before L_Task's.
         self.model = wrap_ddp(self.agent, dist, find_unused_parameters=self.agent.world_model is not None)
-        self.sampler = StepSampler(
+        self.loader = step_loader(
+            ds,
             task_uniform_weights(index, tc.gripper_change_weight),
             tc.batch_size,
             tc.seed,
+            tc.num_workers,
             start_step=self.start_step,
             rank=dist.rank,
             world_size=dist.world_size,
             total_steps=tc.steps,  # absolute: the last step is steps - 1
-        )
-        # own generator: creating the loader iterator must not consume the global RNG (exact resume)
-        self.loader = DataLoader(
-            ds,
-            batch_sampler=self.sampler,
-            num_workers=tc.num_workers,
-            collate_fn=collate,
-            generator=torch.Generator().manual_seed(tc.seed),
-            persistent_workers=False,
         )
         self.language = LanguageEncoder.from_config(cfg.language, dist.device)
         if self.language.dim != cfg.lang_dim:
@@ -256,10 +306,16 @@ class Trainer:
         last_ckpt = self._resume_from
         bar = _progress(self.start_step, tc.steps, main and tc.progress)
         t0, last_info, step = time.perf_counter(), {}, self.start_step
+        drawn = fell_back = 0  # augmented samples of this process, and those left untransformed
         self.model.train()
         for step, batch in enumerate(_batches(self.loader), start=self.start_step):
+            if tc.augment and "augment_fallback" in batch:
+                drawn += len(batch["augment_fallback"])
+                fell_back += int(batch["augment_fallback"].sum())
             inputs = build_inputs(batch, self.cfg.inputs, self.language, dist.device)
             loss, info = self.model(inputs, step)
+            if drawn:  # share of samples since this process started whose every draw left the grid
+                info["aug_fallback"] = fell_back / drawn
             if not math.isfinite(float(loss.detach())):
                 bad = {k: v for k, v in info.items() if not math.isfinite(v)}
                 raise TrainingError(
@@ -308,6 +364,7 @@ class Trainer:
             "seconds": seconds,
             "metrics": last_info,
             "checkpoint": last_ckpt,
+            "augment_fallback": (fell_back, drawn),  # this process's samples left untransformed, of all drawn
         }
 
     def _validate(self, writer: Any, step: int, elapsed: float) -> None:

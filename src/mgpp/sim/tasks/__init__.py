@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 
+from mgpp.errors import UserError
 from mgpp.sim.scene import TaskInfo
 
 # name -> "module:Class" inside mgpp.sim.tasks
@@ -18,7 +19,7 @@ _REGISTRY = {
 }
 
 
-class UnknownTaskError(ValueError):
+class UnknownTaskError(UserError):
     pass
 
 
