@@ -10,8 +10,6 @@ from pathlib import Path
 
 from mgpp import __version__
 
-QUICKSTART_TASK = "bimanual_handover_item_easy"
-
 
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1 (a count of steps, episodes, demos, workers)."""
