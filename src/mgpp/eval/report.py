@@ -1,5 +1,6 @@
 """Reports: comparison tables across runs (methods x tasks, mean and spread over training seeds), bar
-charts, training curves, and the one-page quickstart report."""
+charts, training and learning curves. The one-page quickstart report (report.md) is written by
+`mgpp.quickstart` from these pieces."""
 
 from __future__ import annotations
 

@@ -1,7 +1,11 @@
-"""EWA projection of 3D Gaussians into pinhole cameras (3DGS / gsplat conventions), in PyTorch.
+"""EWA projection of 3D Gaussians into pinhole cameras (3DGS / gsplat conventions), in PyTorch, and the
+constants the backends share.
 
-Every backend except `gsplat` shares this code, so its gradients (to means, quats, scales) come from
-autograd. The constants below are the 3DGS constants; each says why it has its value.
+`project` is the `torch` backend's projection: its gradients (to means, quats, scales, viewmats, Ks)
+come from autograd. The `cpu` backend projects with its own fused C++ version (`cpu_backend.project`,
+hand-written backward, no gradient to viewmats or Ks) and uses this one only when viewmats or Ks need
+gradients (see `rasterize.rasterize`); `gsplat` projects in its own CUDA kernels and takes only EPS2D
+from here. The constants below are the 3DGS constants; each says why it has its value.
 """
 
 from __future__ import annotations
