@@ -174,7 +174,7 @@ def test_translation_argmax_layout() -> None:
     }
     loss, info = policy_losses(out, tgt)
     assert info["trans_acc"] == 1.0 and info["loss_trans"] < 1e-6
-    with pytest.raises(ValueError, match=r"^trans: expected"):
+    with pytest.raises(ValueError, match=r"^translation_argmax: trans must be"):
         translation_argmax(torch.zeros(2, 7, 7, 7))
 
 
@@ -230,9 +230,9 @@ def test_bad_inputs_name_argument() -> None:
         "proprio": (feats, lang, mask, torch.zeros(2, 4)),
     }
     for name, args in cases.items():
-        with pytest.raises(ValueError, match=rf"^{name}: expected"):
+        with pytest.raises(ValueError, match=rf"^BimanualPerceiver: {name} must be"):
             model(*args)
-    with pytest.raises(ValueError, match=r"^features: expected \[B, 6, 20, 20, 20\]"):
+    with pytest.raises(ValueError, match=r"^BimanualPerceiver: features must be \[B, 6, 20, 20, 20\]"):
         model(torch.zeros(2, C + 1, S, S, S), lang, mask, proprio)
     with pytest.raises(ValueError, match="max_lang_tokens"):
         model(feats, torch.zeros(2, 11, LD), torch.ones(2, 11, dtype=torch.bool), proprio)

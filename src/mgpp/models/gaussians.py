@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mgpp.geometry.voxel import Bounds, split_bounds
+from mgpp.models._checks import shape_error
 from mgpp.render.rasterize import rasterize
 
 # Fixed head layout: [3 offset | 1 opacity | 3 scale | 4 quat wxyz | 3 colour | K logits]
@@ -34,10 +35,6 @@ def normalize_points(points: Tensor, bounds: Bounds | Tensor) -> Tensor:  # [...
     """World points mapped affinely so that the bounds become [-1, 1] per axis (outside points exceed it)."""
     lo, hi = bounds_lo_hi(bounds, points)
     return (points - lo) * (2.0 / (hi - lo)) - 1.0
-
-
-def _shape_error(fn: str, name: str, want: str, t: Tensor) -> ValueError:
-    return ValueError(f"{fn}: {name} must be {want}, got {list(t.shape)}")
 
 
 @dataclass
@@ -58,17 +55,17 @@ class Gaussians:
 
     def __post_init__(self) -> None:
         if self.means.dim() != 3 or self.means.shape[-1] != 3:
-            raise _shape_error("Gaussians", "means", "[B, N, 3]", self.means)
+            raise shape_error("Gaussians", "means", "[B, N, 3]", self.means)
         b, n = self.means.shape[:2]
         want = {"quats": (b, n, 4), "scales": (b, n, 3), "opacities": (b, n), "colors": (b, n, 3)}
         for name, shape in want.items():
             t = getattr(self, name)
             if tuple(t.shape) != shape:
-                raise _shape_error("Gaussians", name, str(list(shape)), t)
+                raise shape_error("Gaussians", name, str(list(shape)), t)
         for name in ("logits", "features"):
             t = getattr(self, name)
             if t is not None and (t.dim() != 3 or tuple(t.shape[:2]) != (b, n)):
-                raise _shape_error("Gaussians", name, f"[{b}, {n}, *]", t)
+                raise shape_error("Gaussians", name, f"[{b}, {n}, *]", t)
         if self.features is None:
             raise ValueError("Gaussians: features must be a [B, N, F] tensor, got None")
 
@@ -103,9 +100,9 @@ def sample_volume(
     value (padding "border"): an anchor on the bounds reads its own voxel, not a blend with zeros.
     """
     if volume.dim() != 5:
-        raise _shape_error("sample_volume", "volume", "[B, C, X, Y, Z]", volume)
+        raise shape_error("sample_volume", "volume", "[B, C, X, Y, Z]", volume)
     if points.dim() != 3 or points.shape[-1] != 3 or points.shape[0] != volume.shape[0]:
-        raise _shape_error("sample_volume", "points", f"[{volume.shape[0]}, N, 3]", points)
+        raise shape_error("sample_volume", "points", f"[{volume.shape[0]}, N, 3]", points)
     g = normalize_points(points.to(volume.dtype), bounds)
     # grid_sample's last grid dim is (x, y, z) = (W, H, D), i.e. the volume's LAST three dims reversed:
     # our [x, y, z] layout needs the coordinates as (z, y, x).
@@ -123,7 +120,7 @@ def positional_encoding(
     Inputs in [-1, 1] make the lowest frequency span the scene exactly once.
     """
     if x.shape[-1] != 3:
-        raise _shape_error("positional_encoding", "x", "[..., 3]", x)
+        raise shape_error("positional_encoding", "x", "[..., 3]", x)
     if num_freqs < 0:
         raise ValueError(f"positional_encoding: num_freqs must be >= 0, got {num_freqs}")
     if num_freqs == 0:
@@ -158,7 +155,7 @@ class ResnetFC(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:  # [..., in_dim] -> [..., out_dim]
         if x.shape[-1] != self.in_dim:
-            raise _shape_error("ResnetFC", "x", f"[..., {self.in_dim}]", x)
+            raise shape_error("ResnetFC", "x", f"[..., {self.in_dim}]", x)
         h = self.lin_in(x)
         for fc1, fc2 in zip(self.fc1, self.fc2, strict=True):
             h = h + fc2(F.relu(fc1(F.relu(h))))
@@ -177,9 +174,9 @@ def select_anchors(
     and the remainder drawn with replacement (so no valid point is left out).
     """
     if points.dim() != 3 or points.shape[-1] != 3:
-        raise _shape_error("select_anchors", "points", "[B, P, 3]", points)
+        raise shape_error("select_anchors", "points", "[B, P, 3]", points)
     if tuple(valid.shape) != tuple(points.shape[:2]):
-        raise _shape_error("select_anchors", "valid", str(list(points.shape[:2])), valid)
+        raise shape_error("select_anchors", "valid", str(list(points.shape[:2])), valid)
     if int(count) != count or count < 1:
         raise ValueError(f"select_anchors: count must be a positive int, got {count!r}")
     valid = valid.to(torch.bool).cpu()
@@ -269,11 +266,9 @@ class GaussianRegressor(nn.Module):
         bounds: Bounds | Tensor,
     ) -> Gaussians:
         if volume.dim() != 5 or volume.shape[1] != self.feature_channels:
-            raise _shape_error(
-                "GaussianRegressor", "volume", f"[B, {self.feature_channels}, X, Y, Z]", volume
-            )
+            raise shape_error("GaussianRegressor", "volume", f"[B, {self.feature_channels}, X, Y, Z]", volume)
         if anchors.dim() != 3 or anchors.shape[-1] != 3 or anchors.shape[0] != volume.shape[0]:
-            raise _shape_error("GaussianRegressor", "anchors", f"[{volume.shape[0]}, N, 3]", anchors)
+            raise shape_error("GaussianRegressor", "anchors", f"[{volume.shape[0]}, N, 3]", anchors)
         cfg = self.cfg
         anchors = anchors.to(volume.dtype)
         feat = sample_volume(volume, anchors, bounds)  # [B, N, C]
@@ -311,9 +306,9 @@ def render_gaussians(
     """
     b = g.batch_size
     if viewmats.dim() != 4 or viewmats.shape[0] != b or viewmats.shape[2:] != (4, 4):
-        raise _shape_error("render_gaussians", "viewmats", f"[{b}, V, 4, 4]", viewmats)
+        raise shape_error("render_gaussians", "viewmats", f"[{b}, V, 4, 4]", viewmats)
     if tuple(Ks.shape) != (b, viewmats.shape[1], 3, 3):
-        raise _shape_error("render_gaussians", "Ks", f"[{b}, {viewmats.shape[1]}, 3, 3]", Ks)
+        raise shape_error("render_gaussians", "Ks", f"[{b}, {viewmats.shape[1]}, 3, 3]", Ks)
     dtype = g.means.dtype
     colors = g.colors if g.logits is None else torch.cat([g.colors, g.logits.to(dtype)], dim=-1)
     bg = colors.new_zeros(viewmats.shape[1], colors.shape[-1])

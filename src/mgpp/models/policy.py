@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.models._checks import shape_error
+
 NUM_ARMS = 2
 POSE_FEATURES = 9  # per arm with pose_proprio: position scaled to [-1, 1] in the bounds + 6D rotation
 
@@ -138,10 +140,6 @@ class _SelfBlock(nn.Module):
         return x + self.ff(x)
 
 
-def _shape_error(name: str, expected: str, t: Tensor) -> ValueError:
-    return ValueError(f"{name}: expected {expected}, got {list(t.shape)}")
-
-
 class BimanualPerceiver(nn.Module):
     """PerceiverIO bimanual policy: (features, language, proprio) -> PolicyOutput of per-arm logits."""
 
@@ -216,21 +214,26 @@ class BimanualPerceiver(nn.Module):
     def _check(self, features: Tensor, lang_tokens: Tensor, lang_mask: Tensor, proprio: Tensor) -> None:
         S, C = self.voxel_size, self.feature_channels
         if features.dim() != 5 or features.shape[1] != C or tuple(features.shape[2:]) != (S, S, S):
-            raise _shape_error("features", f"[B, {C}, {S}, {S}, {S}]", features)
+            raise shape_error("BimanualPerceiver", "features", f"[B, {C}, {S}, {S}, {S}]", features)
         B = features.shape[0]
         L = lang_tokens.shape[1] if lang_tokens.dim() == 3 else -1
         if lang_tokens.dim() != 3 or lang_tokens.shape[0] != B or lang_tokens.shape[2] != self.lang_dim:
-            raise _shape_error("lang_tokens", f"[{B}, L, {self.lang_dim}]", lang_tokens)
+            raise shape_error("BimanualPerceiver", "lang_tokens", f"[{B}, L, {self.lang_dim}]", lang_tokens)
         if not 1 <= L <= self.cfg.max_lang_tokens:
-            raise _shape_error(
-                "lang_tokens", f"1 <= L <= max_lang_tokens={self.cfg.max_lang_tokens}", lang_tokens
+            raise shape_error(
+                "BimanualPerceiver",
+                "lang_tokens",
+                f"1 <= L <= max_lang_tokens={self.cfg.max_lang_tokens}",
+                lang_tokens,
             )
         if tuple(lang_mask.shape) != (B, L) or lang_mask.dtype != torch.bool:
             raise ValueError(
-                f"lang_mask: expected bool [{B}, {L}], got {lang_mask.dtype} {list(lang_mask.shape)}"
+                f"BimanualPerceiver: lang_mask must be bool [{B}, {L}], got {lang_mask.dtype} {list(lang_mask.shape)}"
             )
         if tuple(proprio.shape) != (B, NUM_ARMS, self.proprio_width):
-            raise _shape_error("proprio", f"[{B}, {NUM_ARMS}, {self.proprio_width}]", proprio)
+            raise shape_error(
+                "BimanualPerceiver", "proprio", f"[{B}, {NUM_ARMS}, {self.proprio_width}]", proprio
+            )
 
     def forward(
         self,
@@ -303,7 +306,7 @@ class BimanualPerceiver(nn.Module):
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
     """Voxel index (x, y, z) of each arm's heatmap peak, in the grid layout [b, arm, x, y, z]."""
     if trans.dim() != 5 or not trans.shape[2] == trans.shape[3] == trans.shape[4]:
-        raise _shape_error("trans", "[B, 2, S, S, S]", trans)
+        raise shape_error("translation_argmax", "trans", "[B, 2, S, S, S]", trans)
     S = trans.shape[-1]
     flat = trans.flatten(2).argmax(dim=-1)  # [B, 2], index = x*S*S + y*S + z
     return torch.stack([flat // (S * S), (flat // S) % S, flat % S], dim=-1)

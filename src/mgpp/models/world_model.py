@@ -17,13 +17,10 @@ import torch
 from torch import Tensor, nn
 
 from mgpp.geometry.voxel import Bounds
+from mgpp.models._checks import shape_error
 from mgpp.models.gaussians import Gaussians, ResnetFC, bounds_lo_hi, normalize_points, positional_encoding
 
 ACTION_DIM = 8  # per arm: position in [-1, 1] (3), unit quaternion xyzw with w >= 0 (4), gripper +-1 (1)
-
-
-def _shape_error(fn: str, name: str, want: str, t: Tensor) -> ValueError:
-    return ValueError(f"{fn}: {name} must be {want}, got {list(t.shape)}")
 
 
 def normalize_arm_action(
@@ -39,12 +36,12 @@ def normalize_arm_action(
     codes); the gripper becomes +1 (open, > 0.5) or -1 (closed).
     """
     if pos.dim() != 2 or pos.shape[-1] != 3:
-        raise _shape_error("normalize_arm_action", "pos", "[B, 3]", pos)
+        raise shape_error("normalize_arm_action", "pos", "[B, 3]", pos)
     b = pos.shape[0]
     if tuple(quat.shape) != (b, 4):
-        raise _shape_error("normalize_arm_action", "quat", f"[{b}, 4]", quat)
+        raise shape_error("normalize_arm_action", "quat", f"[{b}, 4]", quat)
     if tuple(gripper_open.shape) != (b,):
-        raise _shape_error("normalize_arm_action", "gripper_open", f"[{b}]", gripper_open)
+        raise shape_error("normalize_arm_action", "gripper_open", f"[{b}]", gripper_open)
     pos = pos.float() if not pos.is_floating_point() else pos
     q = quat.to(pos.dtype)
     q = q / q.norm(dim=-1, keepdim=True).clamp(min=1e-8)
@@ -62,14 +59,14 @@ def arm_actions_by_role(
 ) -> tuple[Tensor, Tensor]:  # (a_s [B, 8], a_a [B, 8]) normalized (normalize_arm_action)
     """The stabilizing and acting arms' normalized actions, picked per sample from the task's roles."""
     if action_pos.dim() != 3 or action_pos.shape[1:] != (2, 3):
-        raise _shape_error("arm_actions_by_role", "action_pos", "[B, 2, 3]", action_pos)
+        raise shape_error("arm_actions_by_role", "action_pos", "[B, 2, 3]", action_pos)
     b = action_pos.shape[0]
     if tuple(action_quat.shape) != (b, 2, 4):
-        raise _shape_error("arm_actions_by_role", "action_quat", f"[{b}, 2, 4]", action_quat)
+        raise shape_error("arm_actions_by_role", "action_quat", f"[{b}, 2, 4]", action_quat)
     if tuple(gripper.shape) != (b, 2):
-        raise _shape_error("arm_actions_by_role", "gripper", f"[{b}, 2]", gripper)
+        raise shape_error("arm_actions_by_role", "gripper", f"[{b}, 2]", gripper)
     if tuple(stabilizing_index.shape) != (b,):
-        raise _shape_error("arm_actions_by_role", "stabilizing_index", f"[{b}]", stabilizing_index)
+        raise shape_error("arm_actions_by_role", "stabilizing_index", f"[{b}]", stabilizing_index)
     s = stabilizing_index.long().to(action_pos.device)
     if bool(((s != 0) & (s != 1)).any()):
         raise ValueError(f"arm_actions_by_role: stabilizing_index must be 0 or 1, got {s.tolist()}")
@@ -105,9 +102,9 @@ def apply_deformation(
 ) -> Gaussians:
     """Gaussians moved by (d_mu, d_quat): means + d_mu, quats = normalize(d_quat * quats); rest carried."""
     if tuple(d_mu.shape) != tuple(g.means.shape):
-        raise _shape_error("apply_deformation", "d_mu", str(list(g.means.shape)), d_mu)
+        raise shape_error("apply_deformation", "d_mu", str(list(g.means.shape)), d_mu)
     if tuple(d_quat.shape) != tuple(g.quats.shape):
-        raise _shape_error("apply_deformation", "d_quat", str(list(g.quats.shape)), d_quat)
+        raise shape_error("apply_deformation", "d_quat", str(list(g.quats.shape)), d_quat)
     q = quat_multiply(d_quat, g.quats)
     return g.replace(means=g.means + d_mu, quats=q / q.norm(dim=-1, keepdim=True).clamp(min=1e-8))
 
@@ -163,11 +160,9 @@ class DeformationField(nn.Module):
         """(d_mu [B, N, 3] metres, d_quat [B, N, 4] unit wxyz)."""
         b, n = g.batch_size, g.num_points
         if g.features.shape[-1] != self.feature_dim:
-            raise _shape_error(
-                "DeformationField", "g.features", f"[{b}, {n}, {self.feature_dim}]", g.features
-            )
+            raise shape_error("DeformationField", "g.features", f"[{b}, {n}, {self.feature_dim}]", g.features)
         if tuple(action.shape) != (b, self.action_dim):
-            raise _shape_error("DeformationField", "action", f"[{b}, {self.action_dim}]", action)
+            raise shape_error("DeformationField", "action", f"[{b}, {self.action_dim}]", action)
         dtype = g.features.dtype
         mean = normalize_points(g.means.detach(), self.bounds.to(g.means))
         params = [
