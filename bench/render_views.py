@@ -21,10 +21,10 @@ import torch
 
 from _machine import machine
 from mgpp.data.preview import INSTANCE_PALETTE
-from mgpp.geometry.cameras import look_at
 from mgpp.geometry.pointcloud import backproject
 from mgpp.render import rasterize
 from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
+from mgpp.sim.cameras import look_at
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.gl import select_gl_backend
 from mgpp.sim.types import CAMERAS as ALL_CAMERAS

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from mgpp.geometry.cameras import look_at, pinhole
 from mgpp.geometry.voxel import (
     SCENE_BOUNDS,
     in_bounds,
@@ -17,6 +16,7 @@ from mgpp.geometry.voxel import (
     voxelize,
     world_to_voxel,
 )
+from mgpp.sim.cameras import intrinsics, look_at
 from mgpp.sim.executor import WORKSPACE_BOUNDS
 
 BOUNDS = (-0.3, -0.6, 0.7, 0.5, 0.6, 1.3)  # deliberately not a cube: per-axis voxel sizes differ
@@ -144,7 +144,7 @@ def test_scene_bounds_contain_table_top_and_workspace():
 
 def test_point_cloud_merges_cameras_and_drops_invalid_depth(caplog):
     h = w = 16
-    k = pinhole(60.0, w, h)
+    k = intrinsics(60.0, w, h)
     down = look_at(
         np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 0.8]), up=(1.0, 0.0, 0.0)
     )  # 1.2 m above z=0.8

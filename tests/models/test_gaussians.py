@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from mgpp.geometry.cameras import look_at, pinhole
 from mgpp.geometry.pointcloud import backproject
 from mgpp.geometry.voxel import SCENE_BOUNDS, in_bounds
 from mgpp.models.gaussians import (
@@ -23,6 +22,7 @@ from mgpp.models.gaussians import (
 )
 from mgpp.render.rasterize import rasterize
 from mgpp.render.scenes import world_to_camera
+from mgpp.sim.cameras import intrinsics, look_at
 
 FRONT_EYE, FRONT_TARGET = np.array([1.15, 0.0, 1.45]), np.array([-0.05, 0.0, 0.85])  # mgpp.sim.cameras
 
@@ -31,7 +31,7 @@ def front_table_cloud(res: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     """The front camera's back-projected depth of the table top (z = 0.8, 0.8 x 1.2 m): a synthetic
     supervision-free input. Returns points [1, res^2, 3], valid [1, res^2], viewmat [4, 4], K [3, 3]."""
     pose = look_at(FRONT_EYE, FRONT_TARGET)
-    K = pinhole(50.0, res, res)
+    K = intrinsics(50.0, res, res)
     u, v = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5)
     ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ pose[:3, :3].T
     t = (0.8 - pose[2, 3]) / ray[..., 2]  # z-depth: the camera-frame ray has z = 1
@@ -224,7 +224,7 @@ def test_regressor_init_renders_a_sane_front_view() -> None:
     reg = GaussianRegressor(cfg, feature_channels=4, num_classes=3)
     with torch.no_grad():
         g = reg(torch.randn(1, 4, 10, 10, 10), anchors, SCENE_BOUNDS)
-        K = torch.tensor(pinhole(50.0, 64, 64), dtype=torch.float32)
+        K = torch.tensor(intrinsics(50.0, 64, 64), dtype=torch.float32)
         out = render_gaussians(g, viewmat[None, None], K[None, None], 64, 64)
     alpha = out["alpha"][0, 0, ..., 0]
     table = front_table_cloud(64)[1].reshape(64, 64)  # pixels that see the table
@@ -239,7 +239,7 @@ def test_regressor_init_renders_a_sane_front_view() -> None:
 def test_regressor_gradients_reach_the_volume() -> None:
     points, valid, viewmat, _ = front_table_cloud(48)
     anchors = select_anchors(points, valid, 800, torch.Generator().manual_seed(0))
-    K = torch.tensor(pinhole(50.0, 32, 32), dtype=torch.float32)[None, None]
+    K = torch.tensor(intrinsics(50.0, 32, 32), dtype=torch.float32)[None, None]
     reg = GaussianRegressor(small_cfg(), feature_channels=4, num_classes=2)
     vol = torch.randn(1, 4, 8, 8, 8, requires_grad=True)
     loss = render_gaussians(reg(vol, anchors, SCENE_BOUNDS), viewmat[None, None], K, 32, 32)["rgb"].sum()
@@ -283,7 +283,7 @@ def random_gaussians(b: int, n: int, k: int | None, seed: int = 0) -> Gaussians:
 def cams(b: int, v: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     eyes = [FRONT_EYE, np.array([0.2, -1.1, 1.3]), np.array([-0.6, 0.7, 1.6])][:v]
     vm = torch.stack([world_to_camera(look_at(e, np.array([0.0, 0.0, 0.82]))) for e in eyes])
-    K = torch.tensor(pinhole(50.0, size, size), dtype=torch.float32).expand(v, 3, 3)
+    K = torch.tensor(intrinsics(50.0, size, size), dtype=torch.float32).expand(v, 3, 3)
     return vm.expand(b, -1, -1, -1).contiguous(), K.expand(b, -1, -1, -1).contiguous()
 
 

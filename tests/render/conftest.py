@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from mgpp.geometry.cameras import look_at, pinhole
 from mgpp.render.scenes import surface_gaussians, world_to_camera
+from mgpp.sim.cameras import intrinsics, look_at
 
 
 def tabletop_points(m: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -38,7 +38,7 @@ def cameras(width: int, height: int, n: int = 2) -> tuple[torch.Tensor, torch.Te
     """n viewmats [n, 4, 4] and Ks [n, 3, 3] looking at the table from the front and the side."""
     eyes = [(-1.0, 0.0, 1.4), (0.2, -1.1, 1.3), (0.9, 0.6, 1.5)][:n]
     viewmats = torch.stack([world_to_camera(look_at(np.array(e), np.array([0.0, 0.0, 0.82]))) for e in eyes])
-    K = torch.tensor(pinhole(50.0, width, height), dtype=torch.float32)
+    K = torch.tensor(intrinsics(50.0, width, height), dtype=torch.float32)
     return viewmats, K[None].repeat(n, 1, 1)
 
 

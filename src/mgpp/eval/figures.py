@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from mgpp.data.preview import INSTANCE_PALETTE
-from mgpp.models.modeling_mgpp import MGPPAgent, invert_rigid
+from mgpp.geometry.cameras import invert_rigid
+from mgpp.models.modeling_mgpp import MGPPAgent
 
 COLUMNS = ("truth", "render", "instances", "leader", "follower", "next truth")
 

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.voxel import voxel_to_world
 from mgpp.models.configuration_mgpp import AgentConfig
@@ -40,15 +41,6 @@ from mgpp.sim.executor import WORKSPACE_BOUNDS
 from mgpp.sim.types import ARMS, ArmAction, BimanualAction
 
 EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
-
-
-def invert_rigid(extrinsics: Tensor) -> Tensor:  # [..., 4, 4] camera-to-world -> world-to-camera
-    r, t = extrinsics[..., :3, :3], extrinsics[..., :3, 3:]
-    out = torch.zeros_like(extrinsics)
-    out[..., :3, :3] = r.transpose(-1, -2)
-    out[..., :3, 3:] = -r.transpose(-1, -2) @ t
-    out[..., 3, 3] = 1.0
-    return out
 
 
 class MGPPAgent(nn.Module):

@@ -42,14 +42,32 @@ FIXED_CAMERAS: dict[str, FixedCamera] = {
 WRIST_CAMERAS = {"wrist_right": "robot0_eye_in_hand", "wrist_left": "robot1_eye_in_hand"}
 
 
-def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """MuJoCo camera orientation (quaternion wxyz) looking from pos at target."""
-    forward = np.asarray(target, float) - np.asarray(pos, float)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    cam_up = np.cross(right, forward)
-    rot = np.stack([right, cam_up, -forward], axis=1)  # columns: camera x, y, z in world
+WORLD_UP = (0.0, 0.0, 1.0)  # mgpp's world frame is z-up (MuJoCo)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: tuple | np.ndarray = WORLD_UP) -> np.ndarray:
+    """Camera-to-world pose [4, 4] (OpenCV axes, as `extrinsics` returns) of a camera at `eye` looking
+    at `target` (world z up by default)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    forward = target - eye
+    if np.linalg.norm(forward) < 1e-9:
+        raise ValueError("look_at: eye and target coincide")
+    z = forward / np.linalg.norm(forward)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along `up`: any perpendicular right vector will do
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)  # image y points down
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def look_at_quat(pos: np.ndarray, target: np.ndarray, up: tuple | np.ndarray = WORLD_UP) -> np.ndarray:
+    """MuJoCo camera orientation (quaternion wxyz) looking from pos at target: `look_at`'s rotation in
+    MuJoCo's camera axes (looking along -z, y up)."""
+    rot = look_at(pos, target, up)[:3, :3] @ _MJ_TO_CV  # _MJ_TO_CV is its own inverse
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, rot.flatten())
     return quat
@@ -82,7 +100,8 @@ def mujoco_camera_name(camera: str) -> str:
 
 
 def intrinsics(fovy_deg: float, width: int, height: int) -> np.ndarray:
-    """Pinhole K of a MuJoCo camera: square pixels, principal point at the image centre."""
+    """Pinhole K [3, 3] of a MuJoCo camera (float32): square pixels, principal point at the image centre,
+    pixel centres at +0.5."""
     f = 0.5 * height / np.tan(np.radians(fovy_deg) / 2)
     return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=np.float32)
 
