@@ -28,8 +28,9 @@ import numpy as np
 import torch
 
 from _machine import machine
+from _scenes import surface_gaussians
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.render import cpu_backend, project, rasterize
-from mgpp.render.scenes import surface_gaussians, world_to_camera
 
 # Arithmetic per contributing pair, counted from csrc/rasterize_cpu.cpp (K = C + 1 with depth):
 # forward: offsets 2, sigma 7, exp ~10, alpha/T 4, accumulate 2K; backward: sigma 7, exp ~10,
@@ -131,7 +132,7 @@ def main() -> None:
     print(
         f"fp32 matmul 2048^2: {peak:.0f} GFLOP/s (the '%peak' reference); scene: {len(points):,} surface points"
     )
-    viewmats = world_to_camera(c2w)[None]
+    viewmats = invert_rigid(torch.from_numpy(c2w)).float()[None]
     renderers = {
         "cpu": lambda **kw: rasterize(**kw, backend="cpu"),
         "torch": lambda **kw: rasterize(**kw, backend="torch"),

@@ -20,10 +20,11 @@ import numpy as np
 import torch
 
 from _machine import machine
+from _scenes import gaussians_from_rgbd, psnr
 from mgpp.data.preview import INSTANCE_PALETTE
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.pointcloud import backproject
 from mgpp.render import rasterize
-from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
 from mgpp.sim.cameras import look_at
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.gl import select_gl_backend
@@ -75,7 +76,12 @@ def main() -> None:
 
     front = obs.cameras["front"]
     novel = look_at(np.array([0.55, -0.95, 1.55]), np.array([0.0, 0.0, 0.85]))  # right of and above the table
-    viewmats = torch.stack([world_to_camera(front.extrinsics), world_to_camera(novel)])
+    viewmats = torch.stack(
+        [
+            invert_rigid(torch.from_numpy(front.extrinsics)).float(),
+            invert_rigid(torch.from_numpy(novel)).float(),
+        ]
+    )
     Ks = torch.tensor(front.intrinsics, dtype=torch.float32)[None].repeat(2, 1, 1)
     out, depth, alpha = rasterize(**g, viewmats=viewmats, Ks=Ks, width=res, height=res)
     covered = alpha[0, ..., 0] > 0.5  # the crop keeps the table top; the room behind is not splatted
@@ -114,7 +120,10 @@ def main() -> None:
     for name in ALL_CAMERAS:
         f = obs.cameras[name]
         g = gaussians_from_rgbd(f.rgb, f.depth, f.intrinsics, f.extrinsics, pixel_scale=0.1)
-        vm, K = world_to_camera(f.extrinsics)[None], torch.from_numpy(f.intrinsics)[None]
+        vm, K = (
+            invert_rigid(torch.from_numpy(f.extrinsics)).float()[None],
+            torch.from_numpy(f.intrinsics)[None],
+        )
         out, _, _ = rasterize(**g, viewmats=vm, Ks=K, width=res, height=res)
         print(
             f"  {name:20s} re-rendered from its own RGB-D: PSNR {psnr(out[0], torch.from_numpy(f.rgb).float() / 255):.2f} dB"

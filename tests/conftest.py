@@ -1,6 +1,12 @@
+import sys
+from pathlib import Path
+
 from mgpp.sim.gl import select_gl_backend
 
 select_gl_backend()  # EGL, else OSMesa, before any test module imports mujoco
+
+# bench/_scenes.py (test scenes of Gaussians) is shared with the bench scripts; appended, so it shadows nothing.
+sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))
 
 import pytest  # noqa: E402
 

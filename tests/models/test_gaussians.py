@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.pointcloud import backproject
 from mgpp.geometry.voxel import SCENE_BOUNDS, in_bounds
 from mgpp.models.gaussians import (
@@ -21,7 +22,6 @@ from mgpp.models.gaussians import (
     select_anchors,
 )
 from mgpp.render.rasterize import rasterize
-from mgpp.render.scenes import world_to_camera
 from mgpp.sim.cameras import intrinsics, look_at
 
 FRONT_EYE, FRONT_TARGET = np.array([1.15, 0.0, 1.45]), np.array([-0.05, 0.0, 0.85])  # mgpp.sim.cameras
@@ -40,7 +40,7 @@ def front_table_cloud(res: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     points, valid = backproject(np.where(on_table, t, 0.0), K, pose)
     pts = torch.from_numpy(points.reshape(1, -1, 3))
     ok = torch.from_numpy(valid.reshape(1, -1)) & in_bounds(pts, SCENE_BOUNDS)
-    return pts, ok, world_to_camera(pose), torch.tensor(K, dtype=torch.float32)
+    return pts, ok, invert_rigid(torch.from_numpy(pose)).float(), torch.tensor(K, dtype=torch.float32)
 
 
 def small_cfg(**kw) -> GaussianConfig:  # noqa: ANN003
@@ -282,7 +282,9 @@ def random_gaussians(b: int, n: int, k: int | None, seed: int = 0) -> Gaussians:
 
 def cams(b: int, v: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     eyes = [FRONT_EYE, np.array([0.2, -1.1, 1.3]), np.array([-0.6, 0.7, 1.6])][:v]
-    vm = torch.stack([world_to_camera(look_at(e, np.array([0.0, 0.0, 0.82]))) for e in eyes])
+    vm = torch.stack(
+        [invert_rigid(torch.from_numpy(look_at(e, np.array([0.0, 0.0, 0.82])))).float() for e in eyes]
+    )
     K = torch.tensor(intrinsics(50.0, size, size), dtype=torch.float32).expand(v, 3, 3)
     return vm.expand(b, -1, -1, -1).contiguous(), K.expand(b, -1, -1, -1).contiguous()
 

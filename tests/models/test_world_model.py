@@ -10,6 +10,7 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch import Tensor, nn
 
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.models.gaussians import GaussianConfig, GaussianRegressor, Gaussians, render_gaussians
 from mgpp.models.world_model import (
@@ -22,7 +23,6 @@ from mgpp.models.world_model import (
     normalize_arm_action,
     quat_multiply,
 )
-from mgpp.render.scenes import world_to_camera
 from mgpp.sim.cameras import intrinsics, look_at
 
 BOUNDS = (-0.4, -0.6, 0.78, 0.4, 0.6, 1.2)
@@ -281,7 +281,9 @@ def test_prediction_loss_reaches_the_feature_volume() -> None:
     vol = torch.randn(b, c, 6, 6, 6, requires_grad=True)
     g = reg(vol, anchors, SCENE_BOUNDS)
     leader, follower = wm(g, *actions(b))
-    vm = world_to_camera(look_at(np.array([1.15, 0.0, 1.45]), np.array([-0.05, 0.0, 0.85])))[None, None]
+    vm = invert_rigid(
+        torch.from_numpy(look_at(np.array([1.15, 0.0, 1.45]), np.array([-0.05, 0.0, 0.85])))
+    ).float()[None, None]
     K = torch.tensor(intrinsics(50.0, 32, 32), dtype=torch.float32)[None, None]
     out = render_gaussians(follower, vm, K, 32, 32)
     target = torch.rand(out["rgb"].shape, generator=gen)

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from mgpp.render.scenes import surface_gaussians, world_to_camera
+from _scenes import surface_gaussians
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.sim.cameras import intrinsics, look_at
 
 
@@ -37,7 +38,12 @@ def tabletop_points(m: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 def cameras(width: int, height: int, n: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
     """n viewmats [n, 4, 4] and Ks [n, 3, 3] looking at the table from the front and the side."""
     eyes = [(-1.0, 0.0, 1.4), (0.2, -1.1, 1.3), (0.9, 0.6, 1.5)][:n]
-    viewmats = torch.stack([world_to_camera(look_at(np.array(e), np.array([0.0, 0.0, 0.82]))) for e in eyes])
+    viewmats = torch.stack(
+        [
+            invert_rigid(torch.from_numpy(look_at(np.array(e), np.array([0.0, 0.0, 0.82])))).float()
+            for e in eyes
+        ]
+    )
     K = torch.tensor(intrinsics(50.0, width, height), dtype=torch.float32)
     return viewmats, K[None].repeat(n, 1, 1)
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+from _scenes import gaussians_from_rgbd, psnr
+from mgpp.geometry.cameras import invert_rigid
 from mgpp.render import rasterize
-from mgpp.render.scenes import gaussians_from_rgbd, psnr, world_to_camera
 from mgpp.sim.env import BimanualEnv
 
 
@@ -20,7 +21,7 @@ def test_rgbd_point_cloud_rerenders_its_view(observation, camera):
     frame = observation.cameras[camera]
     g = gaussians_from_rgbd(frame.rgb, frame.depth, frame.intrinsics, frame.extrinsics, pixel_scale=0.1)
     assert len(g["means"]) > 0.9 * 128 * 128  # nearly every pixel sees a surface
-    viewmats = world_to_camera(frame.extrinsics)[None]
+    viewmats = invert_rigid(torch.from_numpy(frame.extrinsics)).float()[None]
     Ks = torch.from_numpy(frame.intrinsics)[None]
     colors, depth, alpha = rasterize(**g, viewmats=viewmats, Ks=Ks, width=128, height=128)
     target = torch.from_numpy(frame.rgb).float() / 255.0
@@ -35,6 +36,6 @@ def test_point_cloud_seen_from_another_camera_is_not_that_camera(observation):
     """Guard against a PSNR that passes for any image: the front cloud rendered elsewhere must differ."""
     front, other = observation.cameras["front"], observation.cameras["overhead"]
     g = gaussians_from_rgbd(front.rgb, front.depth, front.intrinsics, front.extrinsics, pixel_scale=0.1)
-    colors, _, _ = rasterize(**g, viewmats=world_to_camera(other.extrinsics)[None],
+    colors, _, _ = rasterize(**g, viewmats=invert_rigid(torch.from_numpy(other.extrinsics)).float()[None],
                              Ks=torch.from_numpy(other.intrinsics)[None], width=128, height=128)  # fmt: skip
     assert psnr(colors[0], torch.from_numpy(front.rgb).float() / 255.0) < 20.0

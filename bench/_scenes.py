@@ -1,4 +1,5 @@
-"""Gaussians from real camera data: one splat per valid RGB-D pixel (used by tests and bench/render.py)."""
+"""Test scenes of Gaussians, shared by bench/ (render.py, render_views.py) and tests/ (tests/conftest.py
+puts bench/ on sys.path): one splat per valid RGB-D pixel, or random splats on a surface point cloud."""
 
 from __future__ import annotations
 
@@ -34,11 +35,6 @@ def gaussians_from_rgbd(
         "opacities": torch.full((n,), opacity),
         "colors": torch.from_numpy(rgb[valid].astype(np.float32) / 255.0),
     }
-
-
-def world_to_camera(extrinsics: np.ndarray) -> Tensor:
-    """viewmat [4, 4] (world-to-camera) from a camera-to-world pose."""
-    return torch.from_numpy(np.linalg.inv(extrinsics.astype(np.float64)).astype(np.float32))
 
 
 def psnr(image: Tensor, target: Tensor) -> float:
