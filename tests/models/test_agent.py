@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from mgpp.data.samples import SampleDataset, build_samples, collate
+from mgpp.eval.rollout import observation_batch
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.models.configuration_mgpp import METHODS, AgentConfig, make_config
-from mgpp.models.inputs import build_inputs, observation_batch
+from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
 from mgpp.models.modeling_mgpp import MGPPAgent
 from mgpp.sim.types import ARMS, CAMERAS

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mgpp.sim.types import ARMS, Observation
+
 log = logging.getLogger(__name__)
 
 MAX_STEPS = 25  # keyframe steps per episode (RLBench2)
@@ -119,6 +121,47 @@ class _Video:
         os.replace(tmp, path)
 
 
+def observation_batch(
+    obs: Observation,
+    instruction: str,
+    actions_taken: int,  # keyframe actions executed so far in this episode (PerAct2's time feature)
+    cameras: tuple[str, ...] | list[str],
+) -> dict[str, Any]:
+    """A live simulator observation as a collated batch of one, in `SampleDataset`'s layout (for
+    `build_inputs` and the agent's `select_action`)."""
+    from mgpp.data.samples import keyframe_time
+
+    missing = [c for c in cameras if c not in obs.cameras]
+    if missing:
+        raise KeyError(f"inputs: observation has no camera(s) {missing}; has {sorted(obs.cameras)}")
+    frames = {
+        c: {
+            "rgb": torch.from_numpy(np.ascontiguousarray(obs.cameras[c].rgb))[None],
+            "depth": torch.from_numpy(np.asarray(obs.cameras[c].depth, np.float32))[None],
+            "intrinsics": torch.from_numpy(np.asarray(obs.cameras[c].intrinsics, np.float32))[None],
+            "extrinsics": torch.from_numpy(np.asarray(obs.cameras[c].extrinsics, np.float32))[None],
+        }
+        for c in cameras
+    }
+    time = keyframe_time(actions_taken)
+    proprio = np.stack(
+        [
+            np.r_[obs.arms[a].gripper_open, np.asarray(obs.arms[a].finger_joints, np.float32), time]
+            for a in ARMS
+        ]
+    ).astype(np.float32)
+    pose = {
+        "pos": np.stack([obs.arms[a].eef_pos for a in ARMS]).astype(np.float32),
+        "quat": np.stack([obs.arms[a].eef_quat for a in ARMS]).astype(np.float32),
+    }
+    return {
+        "instruction": [instruction],
+        "obs": frames,
+        "proprio": torch.from_numpy(proprio)[None],  # [1, 2, 4]
+        "pose": {k: torch.from_numpy(v)[None] for k, v in pose.items()},
+    }
+
+
 def run_episode(
     agent: Any,
     language: Any,
@@ -131,7 +174,7 @@ def run_episode(
     video_every: int = 2,
 ) -> EpisodeResult:
     """One closed-loop episode; never raises for what the policy does (errors become failure reasons)."""
-    from mgpp.models.inputs import build_inputs, observation_batch
+    from mgpp.models.inputs import build_inputs
 
     cfg = agent.cfg
     cams = list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera)))

@@ -3,7 +3,8 @@
 `SampleDataset` yields what is on disk (images per camera, actions, targets); this turns a collated batch
 into what the networks read, on the training device, so the heavy tensors (a 100^3 grid is 40 MB per
 element) are built where they are used and never cross a worker pipe. The same path serves evaluation:
-a live observation collated into a batch of one goes through `build_inputs` unchanged.
+a live observation collated into a batch of one (`mgpp.eval.rollout.observation_batch`) goes through
+`build_inputs` unchanged.
 """
 
 from __future__ import annotations
@@ -13,15 +14,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from mgpp.data.samples import keyframe_time
 from mgpp.geometry.pointcloud import backproject_batch
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, in_bounds, voxelize
 from mgpp.models.language import LanguageEncoder
-from mgpp.sim.types import ARMS, CAMERAS, Observation
+from mgpp.sim.types import CAMERAS
 
 log = logging.getLogger(__name__)
 
@@ -103,42 +102,3 @@ def build_inputs(
             pooled.to(device),
         )
     return out
-
-
-def observation_batch(
-    obs: Observation,
-    instruction: str,
-    actions_taken: int,  # keyframe actions executed so far in this episode (PerAct2's time feature)
-    cameras: tuple[str, ...] | list[str],
-) -> dict[str, Any]:
-    """A live simulator observation as a collated batch of one, in `SampleDataset`'s layout (for
-    `build_inputs` and the agent's `select_action`)."""
-    missing = [c for c in cameras if c not in obs.cameras]
-    if missing:
-        raise KeyError(f"inputs: observation has no camera(s) {missing}; has {sorted(obs.cameras)}")
-    frames = {
-        c: {
-            "rgb": torch.from_numpy(np.ascontiguousarray(obs.cameras[c].rgb))[None],
-            "depth": torch.from_numpy(np.asarray(obs.cameras[c].depth, np.float32))[None],
-            "intrinsics": torch.from_numpy(np.asarray(obs.cameras[c].intrinsics, np.float32))[None],
-            "extrinsics": torch.from_numpy(np.asarray(obs.cameras[c].extrinsics, np.float32))[None],
-        }
-        for c in cameras
-    }
-    time = keyframe_time(actions_taken)
-    proprio = np.stack(
-        [
-            np.r_[obs.arms[a].gripper_open, np.asarray(obs.arms[a].finger_joints, np.float32), time]
-            for a in ARMS
-        ]
-    ).astype(np.float32)
-    pose = {
-        "pos": np.stack([obs.arms[a].eef_pos for a in ARMS]).astype(np.float32),
-        "quat": np.stack([obs.arms[a].eef_quat for a in ARMS]).astype(np.float32),
-    }
-    return {
-        "instruction": [instruction],
-        "obs": frames,
-        "proprio": torch.from_numpy(proprio)[None],  # [1, 2, 4]
-        "pose": {k: torch.from_numpy(v)[None] for k, v in pose.items()},
-    }
