@@ -107,7 +107,7 @@ def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float, float]:
             (translation_argmax(out["policy"].trans) == batch["target"]["trans_index"]).all(-1).float().mean()
         )
         views = torch.arange(len(CAMERAS)).expand(len(batch["instruction"]), -1)
-        t = agent._targets(batch["obs"], views)
+        t = agent.target_views(batch["obs"], views)
         r = agent.render_views(out["gaussians"], t)
         recon = photometric_loss(r["rgb"], t["rgb"])
         task = instance_loss(r["logits"], t["labels"])
@@ -154,7 +154,7 @@ def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
     v = agent.encode(batch)
     g = agent.gaussians(v, batch, agent._generator(11))
     views = agent._views(batch, agent._generator(11))
-    l_pred, info = agent._prediction_loss(g, batch, views, agent._targets(batch["obs"], views))
+    l_pred, info = agent._prediction_loss(g, batch, views, agent.target_views(batch["obs"], views))
     l_pred.backward()
     enc = [p.grad for p in agent.encoder.parameters()]
     assert all(gr is not None for gr in enc)

@@ -181,9 +181,9 @@ def _render_metrics(
     agent: Any, v: torch.Tensor, inputs: dict, cameras: Sequence[str], acc: dict[str, dict[str, list[float]]]
 ) -> None:
     """Append per-image PSNRs of one batch to ``acc[camera][metric]``."""
-    from mgpp.eval.figures import batch_row, camera_view
+    from mgpp.models.inputs import batch_row
 
-    g = agent.gaussians(v, inputs, agent._generator(None))
+    g = agent.gaussians(v, inputs)  # anchors from the stream for draws outside training steps
     leader, nxt = (None, None)
     if agent.world_model is not None:
         leader, nxt = agent.predict_next(g, inputs)
@@ -192,7 +192,7 @@ def _render_metrics(
     for b in range(v.shape[0]):
         gb = g.select(b)
         for cam in cameras:
-            cur = camera_view(batch_row(inputs["obs"][cam], b))
+            cur = agent.camera_view(batch_row(inputs["obs"][cam], b))
             r = agent.render_views(gb, cur)["rgb"][0, 0]
             truth = cur["rgb"][0, 0]
             acc[cam]["current_psnr"].append(_psnr(r, truth))
@@ -203,7 +203,7 @@ def _render_metrics(
             )
             if nxt is None:
                 continue
-            t = camera_view(batch_row(inputs["next_obs"][cam], b))
+            t = agent.camera_view(batch_row(inputs["next_obs"][cam], b))
             nxt_truth = t["rgb"][0, 0]
             moving = fg_cur | (t["labels"][0, 0] != background)
             changed = moving & ((truth - nxt_truth).abs().amax(-1) > 0.05)

@@ -43,6 +43,16 @@ def to_device(batch: Any, device: torch.device | str) -> Any:
     return batch
 
 
+def batch_row(batch: Any, b: int) -> Any:
+    """Batch row ``b`` of a (nested) batch, keeping a batch dimension of one (tensors and lists sliced,
+    everything else as is)."""
+    if isinstance(batch, Mapping):
+        return {k: batch_row(v, b) for k, v in batch.items()}
+    if isinstance(batch, Tensor | list):
+        return batch[b : b + 1]
+    return batch
+
+
 def camera_points(
     frame: Mapping[str, Tensor], camera: str, max_depth: float = 10.0
 ) -> tuple[Tensor, Tensor, Tensor]:

@@ -43,6 +43,31 @@ from mgpp.sim.types import ARMS, ArmAction, BimanualAction
 EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
 
 
+def _view_layout(
+    rgb: Tensor, labels: Tensor | None, K: Tensor, c2w: Tensor, resolution: int | None
+) -> dict[str, Tensor | None]:
+    """Stored views [B, V, ...] (uint8 rgb, int labels or None, K, camera-to-world) as the float tensors
+    the renderer reads, average-pooled (labels: nearest) to ``resolution`` if that is smaller."""
+    rgb, K, c2w = rgb.float() / 255.0, K.float(), c2w.float()
+    labels = None if labels is None else labels.long()
+    h = rgb.shape[2]
+    if resolution is not None and resolution < h:
+        if h % resolution:
+            raise ValueError(f"agent: render.resolution {resolution} must divide the image size {h}")
+        f = h // resolution
+        b, v = rgb.shape[:2]
+        rgb = (
+            F.avg_pool2d(rgb.flatten(0, 1).permute(0, 3, 1, 2), f)
+            .permute(0, 2, 3, 1)
+            .view(b, v, resolution, resolution, 3)
+        )
+        if labels is not None:
+            labels = labels[:, :, f // 2 :: f, f // 2 :: f]  # nearest: labels do not average
+        K = K.clone()
+        K[..., :2, :] /= f  # pixel-corner origin: scaling keeps centres at (u + 0.5) / f
+    return {"rgb": rgb, "labels": labels, "viewmats": invert_rigid(c2w), "Ks": K, "c2w": c2w}
+
+
 class MGPPAgent(nn.Module):
     def __init__(self, cfg: AgentConfig) -> None:
         super().__init__()
@@ -85,36 +110,31 @@ class MGPPAgent(nn.Module):
         b, v = len(batch["instruction"]), min(self.cfg.render.views_per_step, len(cams))
         return torch.stack([torch.randperm(len(cams), generator=generator)[:v] for _ in range(b)])
 
-    def _targets(self, frames: dict, views: Tensor) -> dict[str, Tensor]:
-        """Images, labels and cameras of the chosen views: rgb [B,V,H,W,3], labels [B,V,H,W], viewmats
-        [B,V,4,4], Ks [B,V,3,3], c2w [B,V,4,4]; downsampled to render.resolution if it is smaller."""
+    def target_views(self, frames: dict, views: Tensor) -> dict[str, Tensor]:
+        """The supervision views ``views`` [B, V] (indices into render.cameras) of ``frames`` (a batch's
+        ``obs`` or ``next_obs``) in the layout `render_views` reads: rgb [B,V,H,W,3] in [0, 1], labels
+        [B,V,H,W], viewmats [B,V,4,4], Ks [B,V,3,3], c2w [B,V,4,4]; downsampled to render.resolution if
+        it is smaller."""
         cams = self.cfg.render.cameras
         rows = torch.arange(views.shape[0])[:, None]
 
         def pick(key: str) -> Tensor:
             return torch.stack([frames[c][key] for c in cams], 1)[rows, views.to(frames[cams[0]][key].device)]
 
-        rgb = pick("rgb").float() / 255.0
-        labels, K, c2w = pick("labels").long(), pick("intrinsics").float(), pick("extrinsics").float()
-        h = rgb.shape[2]
-        res = self.cfg.render.resolution
-        if res is not None and res < h:
-            if h % res:
-                raise ValueError(f"agent: render.resolution {res} must divide the image size {h}")
-            f = h // res
-            b, v = rgb.shape[:2]
-            rgb = (
-                F.avg_pool2d(rgb.flatten(0, 1).permute(0, 3, 1, 2), f)
-                .permute(0, 2, 3, 1)
-                .view(b, v, res, res, 3)
-            )
-            labels = labels[:, :, f // 2 :: f, f // 2 :: f]  # nearest: labels do not average
-            K = K.clone()
-            K[..., :2, :] /= f  # pixel-corner origin: scaling keeps centres at (u + 0.5) / f
-        return {"rgb": rgb, "labels": labels, "viewmats": invert_rigid(c2w), "Ks": K, "c2w": c2w}
+        return _view_layout(
+            pick("rgb"), pick("labels"), pick("intrinsics"), pick("extrinsics"), self.cfg.render.resolution
+        )
+
+    def camera_view(self, frame: dict) -> dict[str, Tensor | None]:
+        """One camera of a batch (``batch["obs"][camera]``) in `target_views`' layout with V = 1, at the
+        full image size (labels None when the frame has none): what pictures and metrics render into."""
+        labels = frame["labels"][:, None] if "labels" in frame else None
+        return _view_layout(
+            frame["rgb"][:, None], labels, frame["intrinsics"][:, None], frame["extrinsics"][:, None], None
+        )
 
     def render_views(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Render Gaussians into the views of `t` (the layout of `_targets`): rgb [B,V,H,W,3] (+ logits)."""
+        """Render Gaussians into the views of `t` (`target_views` or `camera_view`): rgb [B,V,H,W,3] (+ logits)."""
         h, w = t["rgb"].shape[2:4]
         r = self.cfg.render
         bg_logits = None
@@ -147,7 +167,11 @@ class MGPPAgent(nn.Module):
             )
         return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index)
 
-    def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator) -> Gaussians:
+    def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator | None = None) -> Gaussians:
+        """Gaussians of the encoded scene ``v``; anchors drawn with ``generator`` (default: the stream for
+        draws outside training steps, as `scene` uses)."""
+        if generator is None:
+            generator = self._generator(None)
         anchors = select_anchors(
             batch["anchor_points"], batch["anchor_valid"], self.cfg.gaussians.num_points, generator
         )
@@ -174,7 +198,7 @@ class MGPPAgent(nn.Module):
         gen = self._generator(step)
         g = self.gaussians(v, batch, gen)
         views = self._views(batch, gen)
-        cur = self._targets(batch["obs"], views)
+        cur = self.target_views(batch["obs"], views)
         rend = self.render_views(g, cur)
         l_recon = photometric_loss(rend["rgb"], cur["rgb"])
         loss = loss + lc.recon * l_recon
@@ -196,7 +220,7 @@ class MGPPAgent(nn.Module):
     ) -> tuple[Tensor, dict[str, float]]:
         lc = self.cfg.loss
         leader, nxt = self.predict_next(g, batch)
-        t = self._targets(batch["next_obs"], views)
+        t = self.target_views(batch["next_obs"], views)
         r = self.render_views(nxt, t)
         l_next = photometric_loss(r["rgb"], t["rgb"])
         info = {"loss_pred_next": float(l_next.detach())}
@@ -227,7 +251,7 @@ class MGPPAgent(nn.Module):
         v = self.encode(batch)
         out: dict[str, Any] = {"policy": self.act(v, batch)}
         if self.regressor is not None:
-            g = self.gaussians(v, batch, self._generator(None))
+            g = self.gaussians(v, batch)
             out["gaussians"] = g
             if self.world_model is not None and "action" in batch:
                 out["leader"], out["next"] = self.predict_next(g, batch)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mgpp.eval.figures import scene_grid
 from mgpp.models.modeling_mgpp import MGPPAgent
+from mgpp.models.scene_grid import scene_grid
 
 LOGGED_CAMERAS = ("front", "overhead")  # rows of the training image grid (when the batch has them)
 
