@@ -43,6 +43,7 @@ from mgpp.train.checkpoint import (
 )
 from mgpp.train.distributed import DistInfo, all_reduce_mean, cleanup, init_distributed, is_main, wrap_ddp
 from mgpp.train.sampler import StepSampler
+from mgpp.train.validation import open_loop
 
 log = logging.getLogger(__name__)
 
@@ -312,8 +313,6 @@ class Trainer:
 
     def _validate(self, writer: Any, step: int, elapsed: float) -> None:
         """Open-loop metrics on the held-out folders -> RUN/val.jsonl and TensorBoard val/ (rank 0)."""
-        from mgpp.eval.open_loop import open_loop  # deferred: eval imports the trainer
-
         t = time.perf_counter()
         res = open_loop(self.agent, self.language, self.tc.val_data, max_samples=self.tc.val_samples,
                         render_cameras=("front",))  # fmt: skip
