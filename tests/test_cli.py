@@ -104,7 +104,10 @@ def test_only_a_user_error_is_one_line_anything_else_keeps_its_traceback(monkeyp
 @pytest.mark.skipif(
     __import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA"
 )
-def test_eval_on_a_device_that_is_absent(tmp_path):
+def test_eval_and_render_on_a_device_that_is_absent(tmp_path):
     line = _error_line(_run("eval", "--checkpoint", str(tmp_path / "none"), "--task", "bimanual_push_box",
                             "--device", "cuda", "--out", str(tmp_path / "ev")), "eval")  # fmt: skip
+    assert "'cuda' requested but CUDA is not available" in line
+    line = _error_line(_run("render", "--checkpoint", str(tmp_path / "none"), "--data", str(tmp_path), "--device",
+                            "cuda", "--out", str(tmp_path / "png")), "render")  # fmt: skip
     assert "'cuda' requested but CUDA is not available" in line

@@ -236,7 +236,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     from mgpp.eval.figures import render_episode
 
-    files = render_episode(args.checkpoint, args.data, args.episode, args.out, args.frames)
+    files = render_episode(args.checkpoint, args.data, args.episode, args.out, args.frames, args.device)
     print(f"{len(files)} grid(s) -> {args.out}")
     return 0
 
@@ -542,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episode", type=int, default=0, help="episode index in the dataset (default 0)")
     s.add_argument("--frames", type=int, nargs="+", help="stored-frame positions (default: every sample)")
     s.add_argument("--out", required=True, help="output folder for the PNGs")
+    s.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N, auto (cuda if available)")
     s.set_defaults(func=_cmd_render)
 
     s = sub.add_parser(
