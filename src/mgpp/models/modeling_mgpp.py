@@ -54,7 +54,7 @@ def _view_layout(
     h = rgb.shape[2]
     if resolution is not None and resolution < h:
         if h % resolution:
-            raise ValueError(f"agent: render.resolution {resolution} must divide the image size {h}")
+            raise UserError(f"agent: render.resolution {resolution} must divide the image size {h}")
         f = h // resolution
         b, v = rgb.shape[:2]
         rgb = (
