@@ -111,8 +111,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     }
     if args.no_augment:
         chosen["augment"] = False
-    if args.val_data is not None:
-        chosen["val_data"] = list(args.val_data)
     tc = TrainConfig(data=list(args.data), out=args.out, progress=not args.no_progress, **chosen)
     given = set(chosen) | {k for k in ("method", "preset", "config") if getattr(args, k) is not None}
     if args.config:

@@ -147,11 +147,12 @@ def test_resume_refuses_flags_that_differ_from_the_run_and_names_each(tmp_path, 
     res = subprocess.run([*MGPP, *bare, "--method", "peract2"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "--method peract2 (run: mgpp)" in res.stderr, res.stderr[-2000:]
     assert [s for s, _ in list_checkpoints(run)] == [2]  # nothing was trained by the refused runs
-    # how long, where and what is logged may change
+    # how long, where and what is logged may change, and the change is applied (the run saved every 3)
+    bare[bare.index("--steps") + 1] = "5"
     ok = subprocess.run([*MGPP, *bare, "--log-every", "1", "--save-every", "1", "--no-progress"],
                         capture_output=True, text=True, timeout=300)  # fmt: skip
     assert ok.returncode == 0, ok.stderr[-2000:]
-    assert [s for s, _ in list_checkpoints(run)][-1] == 3
+    assert [s for s, _ in list_checkpoints(run)] == [3, 4, 5]  # (the 3 newest are kept)
 
 
 def _free_port() -> int:

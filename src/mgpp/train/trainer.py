@@ -214,6 +214,9 @@ class Trainer:
                 )
             saved_train = {**saved["train"], "steps": train_cfg.steps, "progress": train_cfg.progress}
             saved_train.update(device=train_cfg.device, num_workers=train_cfg.num_workers)
+            saved_train.update(
+                {k: getattr(train_cfg, k) for k in SAFE_ON_RESUME & set(given)}
+            )  # e.g. --save-every
             before = _absolute(saved_train["data"])
             if data and data != before and not allow_new_data:
                 raise UserError(
