@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from mgpp.errors import UserError
 from mgpp.geometry.voxel import (
     SCENE_BOUNDS,
     in_bounds,
@@ -163,7 +164,7 @@ def test_point_cloud_merges_cameras_and_drops_invalid_depth(caplog):
     assert np.isfinite(pts).all()
     np.testing.assert_array_equal(colors[0], [1.0, 0.0, 0.0])
     assert "dropped 4 non-finite depth values" in caplog.text
-    with pytest.raises(KeyError, match="front"):
+    with pytest.raises(UserError, match="front"):
         point_cloud(frames, ["front"])
 
 

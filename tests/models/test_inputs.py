@@ -10,6 +10,7 @@ import torch
 
 from mgpp.data.collect import CollectConfig, collect
 from mgpp.data.samples import SampleDataset, build_samples, collate
+from mgpp.errors import UserError
 from mgpp.geometry.pointcloud import backproject, backproject_batch
 from mgpp.geometry.voxel import SCENE_BOUNDS, in_bounds, point_cloud, voxelize
 from mgpp.models.inputs import InputConfig, build_inputs
@@ -74,7 +75,7 @@ def test_nan_depth_is_dropped_with_a_count(batch, caplog):
 
 def test_missing_camera_names_it(batch):
     obs = {c: v for c, v in batch["obs"].items() if c != "wrist_right"}
-    with pytest.raises(KeyError, match="wrist_right"):
+    with pytest.raises(UserError, match="wrist_right"):
         build_inputs({**batch, "obs": obs}, InputConfig(voxel_size=20), language=None)
 
 

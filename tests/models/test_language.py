@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from mgpp.errors import UserError
 from mgpp.models.language import DEFAULT_MAX_TOKENS, LanguageEncoder, default_model_path
 
 A, B = "lift the tray with both arms", "push the red button and the blue button"
@@ -119,9 +120,9 @@ def test_loads_without_network(enc: LanguageEncoder, tmp_path: Path, offline_env
 
 def test_bad_paths_are_named(tmp_path: Path) -> None:
     missing = tmp_path / "no_such_model"
-    with pytest.raises(FileNotFoundError, match=re.escape(f"model folder {missing} does not exist")):
+    with pytest.raises(UserError, match=re.escape(f"model folder {missing} does not exist")):
         LanguageEncoder(missing)
-    with pytest.raises(FileNotFoundError, match=re.escape(f"{tmp_path} has no config.json")):
+    with pytest.raises(UserError, match=re.escape(f"{tmp_path} has no config.json")):
         LanguageEncoder(tmp_path)
 
 
@@ -173,7 +174,7 @@ def test_other_local_text_encoder(tmp_path: Path, text_only: bool) -> None:
         LanguageEncoder(folder, max_tokens=100)
     for name in ("tokenizer.json", "vocab.txt"):
         (folder / name).unlink()
-    with pytest.raises(FileNotFoundError, match=re.escape(f"{folder}: tokenizer has")):
+    with pytest.raises(UserError, match=re.escape(f"{folder}: tokenizer has")):
         LanguageEncoder(folder)
 
 
