@@ -263,3 +263,41 @@ def test_the_agents_decoder_round_trips_discretized_expert_actions():
             angle = (Rotation.from_quat(got.quat).inv() * Rotation.from_quat(a.quat)).magnitude()
             assert np.degrees(angle) <= 3 * 2.5 + 1e-6  # at most half a 5-degree bin on each Euler axis
             assert (got.gripper_open, got.ignore_collisions) == (a.gripper_open, a.ignore_collisions)
+
+
+def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the_rest(
+    dataset, language, tiny_config
+):
+    import copy
+
+    base = tiny_config("gs")
+    cfg = copy.deepcopy(base)
+    cfg.gaussians.anchor_colour, cfg.render.learned_background = True, 8
+    batch = _inputs(dataset, cfg, language, rows=(0, 5))
+    plain, agent = MGPPAgent(base).eval(), MGPPAgent(cfg).eval()
+    assert plain.background is None and agent.background.shape == (len(CAMERAS), 3, 8, 8)
+    with torch.no_grad():
+        v = agent.encode(batch)
+        g = agent.gaussians(v, batch)
+        # at init each Gaussian has its anchor pixel's colour (the head's colour output starts at zero)
+        front = CAMERAS.index("front")
+        one = {k: batch["obs"]["front"][k][:1] for k in batch["obs"]["front"]}
+        view = agent.camera_view(one, "front")
+        assert view["camera_index"].tolist() == [[front]]
+        r_colour = agent.render_views(g.select(0), view)
+        r_grey = plain.render_views(plain.gaussians(plain.encode(batch), batch).select(0), view)
+        covered = r_colour["alpha"][..., 0] > 0.5  # where the Gaussians sit (same anchors, same opacity)
+        err = lambda r: float((r["rgb"] - view["rgb"]).square()[covered].mean())  # noqa: E731
+        assert covered.any() and err(r_colour) < 0.5 * err(r_grey), (err(r_colour), err(r_grey))
+        # the learned background shows where no Gaussian covers a pixel, only for a named camera
+        agent.background.fill_(1.0)
+        r = agent.render_views(g.select(0), view)
+        empty = r["alpha"][..., 0] < 1e-3
+        assert empty.any() and torch.allclose(r["rgb"][empty], torch.ones(3), atol=1e-5)
+        unnamed = agent.render_views(g.select(0), agent.camera_view(one))
+        assert torch.allclose(unnamed["rgb"][empty], torch.zeros(3), atol=1e-5)  # the constant background
+    agent.train()
+    agent.background.data.fill_(0.0)
+    loss, _ = agent(batch, step=0)
+    loss.backward()
+    assert agent.background.grad is not None and agent.background.grad.abs().sum() > 0  # L_Recon reaches it

@@ -342,3 +342,21 @@ def test_render_gaussians_rejects_bad_cameras() -> None:
         render_gaussians(g, vm, K[:, :1], 8, 8)
     with pytest.raises(ValueError, match="viewmats"):
         render_gaussians(g, vm[0], K, 8, 8)
+
+
+def test_anchor_colour_starts_each_gaussian_at_its_pixel_colour() -> None:
+    import dataclasses
+
+    points, valid, _, _ = front_table_cloud(32)
+    cfg = dataclasses.replace(small_cfg(), anchor_colour=True)
+    anchors = select_anchors(points, valid, 200, torch.Generator().manual_seed(0))
+    colours = torch.rand(anchors.shape, generator=torch.Generator().manual_seed(1))
+    colours[0, :3] = torch.tensor([0.0, 1.0, 0.5])  # the clamp keeps the inverse sigmoid finite
+    reg = GaussianRegressor(cfg, feature_channels=4, num_classes=0)
+    with torch.no_grad():
+        g = reg(torch.randn(1, 4, 8, 8, 8), anchors, SCENE_BOUNDS, colours)
+    torch.testing.assert_close(g.colors, colours.clamp(0.01, 0.99))
+    with pytest.raises(ValueError, match="no anchor_colors"):
+        reg(torch.randn(1, 4, 8, 8, 8), anchors, SCENE_BOUNDS)
+    with pytest.raises(ValueError, match="anchor_colors must be"):
+        reg(torch.randn(1, 4, 8, 8, 8), anchors, SCENE_BOUNDS, colours[:, :10])

@@ -52,6 +52,9 @@ class RenderConfig:
     views_per_step: int = 1  # cameras rendered per sample and step (paper: one randomly selected view)
     resolution: int | None = None  # render size; None = the dataset's, smaller = area-downsampled images
     background: float = 0.0  # RGB behind all Gaussians (the sim's far background is dark)
+    learned_background: int = 0  # > 0: a learned background image per supervision camera, this many pixels a
+    # side, upsampled to the render size, behind the Gaussians (what lies outside the scene bounds: floor,
+    # walls, the robots' bases); 0: the constant `background`
     background_logit: float = 0.0  # background-class logit behind all Gaussians. 0: uncovered pixels are
     # uniform, a constant ln K in L_Task with no gradient (argmax still says background); > 0 makes empty
     # space background but every covered pixel must outvote it (measured: 5 kept the map all background)

@@ -168,7 +168,18 @@ def select_anchors(
     count: int,
     generator: torch.Generator | None = None,  # a CPU generator; None uses the global RNG
 ) -> Tensor:  # [B, count, 3]
-    """`count` random valid points per batch row.
+    """`count` random valid points per batch row (`select_anchor_index` picks them)."""
+    index = select_anchor_index(points, valid, count, generator)
+    return points.gather(1, index.to(points.device)[..., None].expand(-1, -1, 3))
+
+
+def select_anchor_index(
+    points: Tensor,  # [B, P, 3]
+    valid: Tensor,  # [B, P] bool
+    count: int,
+    generator: torch.Generator | None = None,
+) -> Tensor:  # [B, count] int64 positions in P (CPU)
+    """Positions of `count` random valid points per batch row.
 
     Without replacement when a row has at least `count` valid points; otherwise every valid point once
     and the remainder drawn with replacement (so no valid point is left out).
@@ -191,8 +202,11 @@ def select_anchors(
         else:
             extra = torch.randint(n, (count - n,), generator=generator)
             pick = torch.cat([idx, idx[extra]])
-        rows.append(points[b, pick.to(points.device)])
+        rows.append(pick)
     return torch.stack(rows)
+
+
+ANCHOR_COLOUR_EPS = 0.01  # pixel colours are clamped into [eps, 1 - eps] before the inverse sigmoid
 
 
 @dataclass
@@ -210,6 +224,7 @@ class GaussianConfig:
         0.05  # 16k Gaussians on the front view: table alpha ~0.75, max ~0.93 (no saturation)
     )
     num_points: int = 16384  # Gaussians (anchors) per sample: 128^2 front-camera pixels, as ManiGaussian
+    anchor_colour: bool = False  # colour = sigmoid(logit(the anchor pixel's own colour) + predicted residual)
 
 
 class GaussianRegressor(nn.Module):
@@ -264,6 +279,8 @@ class GaussianRegressor(nn.Module):
         volume: Tensor,  # [B, C, S, S, S] feature volume indexed [b, c, x, y, z]
         anchors: Tensor,  # [B, N, 3] world points inside the bounds
         bounds: Bounds | Tensor,
+        anchor_colors: Tensor
+        | None = None,  # [B, N, 3] in [0, 1]: the anchors' pixel colours (anchor_colour)
     ) -> Gaussians:
         if volume.dim() != 5 or volume.shape[1] != self.feature_channels:
             raise shape_error("GaussianRegressor", "volume", f"[B, {self.feature_channels}, X, Y, Z]", volume)
@@ -274,13 +291,23 @@ class GaussianRegressor(nn.Module):
         feat = sample_volume(volume, anchors, bounds)  # [B, N, C]
         pe = positional_encoding(normalize_points(anchors, bounds), cfg.pe_freqs)
         out = self.net(torch.cat([feat, pe], dim=-1))  # [B, N, 14 + K]
+        colour = out[..., _COLOUR]
+        if cfg.anchor_colour:
+            if anchor_colors is None:
+                raise ValueError("GaussianRegressor: anchor_colour is on but no anchor_colors were given")
+            if tuple(anchor_colors.shape) != tuple(anchors.shape):
+                raise shape_error(
+                    "GaussianRegressor", "anchor_colors", str(list(anchors.shape)), anchor_colors
+                )
+            c = anchor_colors.to(colour.dtype).clamp(ANCHOR_COLOUR_EPS, 1 - ANCHOR_COLOUR_EPS)
+            colour = colour + torch.log(c / (1 - c))  # the zero-initialized head starts at the pixel colour
         quat = out[..., _QUAT]
         return Gaussians(
             means=anchors + cfg.max_offset * torch.tanh(out[..., _OFFSET]),
             quats=quat / quat.norm(dim=-1, keepdim=True).clamp(min=1e-8),
             scales=torch.exp(out[..., _SCALE]).clamp(cfg.min_scale, cfg.max_scale),
             opacities=torch.sigmoid(out[..., _OPACITY.start]),
-            colors=torch.sigmoid(out[..., _COLOUR]),
+            colors=torch.sigmoid(colour),
             logits=out[..., HEAD_FIXED:] if self.num_classes else None,
             features=feat,
         )

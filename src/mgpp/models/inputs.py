@@ -82,7 +82,8 @@ def build_inputs(
 ) -> dict[str, Any]:
     """The batch on ``device`` plus:
 
-    voxels [B, 10, S, S, S] (all input cameras merged), anchor_points [B, H*W, 3] / anchor_valid [B, H*W]
+    voxels [B, 10, S, S, S] (all input cameras merged), anchor_points [B, H*W, 3] / anchor_colors [B, H*W, 3]
+    (in [0, 1]) / anchor_valid [B, H*W]
     (the anchor camera's points inside the bounds: where Gaussians are placed), lang_tokens [B, L, D],
     lang_mask [B, L], lang_pooled [B, D].
     Non-finite depth values are dropped with one warning giving their count.
@@ -102,8 +103,9 @@ def build_inputs(
     colors = torch.cat([clouds[c][1] for c in cfg.cameras], 1)
     valid = torch.cat([clouds[c][2] for c in cfg.cameras], 1)
     out["voxels"] = voxelize(points, colors, cfg.bounds, cfg.voxel_size, valid=valid)
-    anchor, _, anchor_valid = clouds[cfg.anchor_camera]
+    anchor, anchor_colors, anchor_valid = clouds[cfg.anchor_camera]
     out["anchor_points"] = anchor
+    out["anchor_colors"] = anchor_colors
     out["anchor_valid"] = anchor_valid & in_bounds(anchor, cfg.bounds)
     if language is not None:
         tokens, mask, pooled = language.encode(list(out["instruction"]))

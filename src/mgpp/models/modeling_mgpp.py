@@ -27,7 +27,7 @@ from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.voxel import voxel_to_world
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
-from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchors
+from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
 from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
 from mgpp.models.policy import (
     BimanualPerceiver,
@@ -90,6 +90,12 @@ class MGPPAgent(nn.Module):
             "single": lambda: SingleWorldModel(feat, cfg.deformation, bounds),
             "hierarchical": lambda: HierarchicalWorldModel(feat, cfg.deformation, bounds),
         }[spec.world_model]()
+        side = cfg.render.learned_background
+        self.background: nn.Parameter | None = None
+        if spec.gaussians and side > 0:  # [cameras, 3, side, side] RGB, starts at the constant background
+            self.background = nn.Parameter(
+                torch.full((len(cfg.render.cameras), 3, side, side), float(cfg.render.background))
+            )
 
     def reset(self) -> None:
         """Nothing is carried between steps (the policy is Markovian); kept for the policy interface."""
@@ -122,17 +128,23 @@ class MGPPAgent(nn.Module):
         def pick(key: str) -> Tensor:
             return torch.stack([frames[c][key] for c in cams], 1)[rows, views.to(frames[cams[0]][key].device)]
 
-        return _view_layout(
+        view = _view_layout(
             pick("rgb"), pick("labels"), pick("intrinsics"), pick("extrinsics"), self.cfg.render.resolution
         )
+        view["camera_index"] = views  # [B, V] into render.cameras: which learned background goes behind
+        return view
 
-    def camera_view(self, frame: dict) -> dict[str, Tensor | None]:
+    def camera_view(self, frame: dict, camera: str | None = None) -> dict[str, Tensor | None]:
         """One camera of a batch (``batch["obs"][camera]``) in `target_views`' layout with V = 1, at the
-        full image size (labels None when the frame has none): what pictures and metrics render into."""
+        full image size (labels None when the frame has none): what pictures and metrics render into.
+        Naming a supervision `camera` puts its learned background behind the Gaussians (if there is one)."""
         labels = frame["labels"][:, None] if "labels" in frame else None
-        return _view_layout(
+        view = _view_layout(
             frame["rgb"][:, None], labels, frame["intrinsics"][:, None], frame["extrinsics"][:, None], None
         )
+        if camera in self.cfg.render.cameras:
+            view["camera_index"] = torch.full((len(frame["rgb"]), 1), self.cfg.render.cameras.index(camera))
+        return view
 
     def render_views(self, g: Gaussians, t: dict[str, Tensor]) -> dict[str, Tensor]:
         """Render Gaussians into the views of `t` (`target_views` or `camera_view`): rgb [B,V,H,W,3] (+ logits)."""
@@ -142,16 +154,24 @@ class MGPPAgent(nn.Module):
         if g.logits is not None and "background" in self.cfg.classes:
             bg_logits = g.means.new_zeros(g.logits.shape[-1])
             bg_logits[self.cfg.classes["background"]] = r.background_logit
-        return render_gaussians(
+        learned = self.background is not None and t.get("camera_index") is not None
+        out = render_gaussians(
             g,
             t["viewmats"],
             t["Ks"],
             w,
             h,
-            background=r.background,
+            background=0.0 if learned else r.background,
             background_logits=bg_logits,
             backend=r.backend,
         )
+        if learned:  # composite the camera's learned background image behind the Gaussians
+            idx = t["camera_index"].to(self.background.device)  # [B, V]
+            # unclamped: a clamp has no gradient at its bounds, where the image starts (0: the dark background)
+            bg = F.interpolate(self.background, size=(h, w), mode="bilinear", align_corners=False)
+            bg = bg[idx].permute(0, 1, 3, 4, 2)  # [B, V, H, W, 3]
+            out["rgb"] = out["rgb"] + (1 - out["alpha"]) * bg.to(out["rgb"].dtype)
+        return out
 
     def encode(self, batch: dict) -> Tensor:  # [B, C, S, S, S]
         return self.encoder(batch["voxels"])
@@ -173,10 +193,15 @@ class MGPPAgent(nn.Module):
         draws outside training steps, as `scene` uses)."""
         if generator is None:
             generator = self._generator(None)
-        anchors = select_anchors(
-            batch["anchor_points"], batch["anchor_valid"], self.cfg.gaussians.num_points, generator
-        )
-        return self.regressor(v, anchors, self.cfg.inputs.bounds)
+        points = batch["anchor_points"]
+        index = select_anchor_index(points, batch["anchor_valid"], self.cfg.gaussians.num_points, generator)
+        index = index.to(points.device)
+
+        def pick(x: Tensor) -> Tensor:  # [B, P, 3] -> [B, N, 3] at the drawn anchors
+            return x.gather(1, index[..., None].expand(-1, -1, x.shape[-1]))
+
+        colors = pick(batch["anchor_colors"]) if self.cfg.gaussians.anchor_colour else None
+        return self.regressor(v, pick(points), self.cfg.inputs.bounds, colors)
 
     def predict_next(self, g: Gaussians, batch: dict) -> tuple[Gaussians | None, Gaussians]:
         """(leader or None, predicted next-keyframe Gaussians) under the batch's next-keyframe actions."""

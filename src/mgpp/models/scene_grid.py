@@ -38,13 +38,13 @@ def scene_grid(
     out = agent.scene(one)
     rows = []
     for cam in list(cameras or one["obs"].keys()):
-        cur = agent.camera_view(one["obs"][cam])
+        cur = agent.camera_view(one["obs"][cam], cam)
         r = agent.render_views(out["gaussians"], cur)
         panels = {"truth": to_u8(cur["rgb"][0, 0]), "render": to_u8(r["rgb"][0, 0])}
         if "logits" in r:
             panels["instances"] = labels_rgb(r["logits"][0, 0].argmax(-1).cpu().numpy())
         if "next" in out and "next_obs" in one:
-            nxt = agent.camera_view(one["next_obs"][cam])
+            nxt = agent.camera_view(one["next_obs"][cam], cam)
             panels["follower"] = to_u8(agent.render_views(out["next"], nxt)["rgb"][0, 0])
             if out.get("leader") is not None:
                 panels["leader"] = to_u8(agent.render_views(out["leader"], nxt)["rgb"][0, 0])

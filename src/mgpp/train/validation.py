@@ -194,7 +194,7 @@ def _render_metrics(
     for b in range(v.shape[0]):
         gb = g.select(b)
         for cam in cameras:
-            cur = agent.camera_view(batch_row(inputs["obs"][cam], b))
+            cur = agent.camera_view(batch_row(inputs["obs"][cam], b), cam)
             r = agent.render_views(gb, cur)["rgb"][0, 0]
             truth = cur["rgb"][0, 0]
             acc[cam]["current_psnr"].append(_psnr(r, truth))
@@ -205,7 +205,7 @@ def _render_metrics(
             )
             if nxt is None:
                 continue
-            t = agent.camera_view(batch_row(inputs["next_obs"][cam], b))
+            t = agent.camera_view(batch_row(inputs["next_obs"][cam], b), cam)
             nxt_truth = t["rgb"][0, 0]
             moving = fg_cur | (t["labels"][0, 0] != background)
             changed = moving & ((truth - nxt_truth).abs().amax(-1) > 0.05)
