@@ -197,6 +197,7 @@ def test_peract2_quickstart_writes_its_report_and_a_rerun_with_another_method_is
     info = json.loads((out / "eval" / "eval_info.json").read_text())
     assert info["method"] == "peract2" and info["eval_config"]["device"] == "cpu"
     again = subprocess.run([*MGPP, *args, "--method", "mgpp"], capture_output=True, text=True, timeout=300)
-    assert again.returncode == 2, again.stderr[-2000:]
-    (line,) = again.stderr.strip().splitlines()
-    assert "--method mgpp (run: peract2)" in line and "another --out" in line
+    assert again.returncode == 2 and "Traceback" not in again.stderr, again.stderr[-2000:]
+    line = again.stderr.strip().splitlines()[-1]  # after the collection's progress lines
+    assert line.startswith("mgpp quickstart: error: ") and "--method mgpp (run: peract2)" in line, line
+    assert "another --out" in line

@@ -182,8 +182,6 @@ def test_weights_that_fail_to_load_name_the_folder(tmp_path: Path) -> None:
     folder = _tiny_clip_folder(tmp_path, text_only=True)
     weights = folder / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:1000])  # torn copy
-    with pytest.raises(
-        FileNotFoundError, match=re.escape(f"cannot load model weights from {folder}")
-    ) as info:
+    with pytest.raises(UserError, match=re.escape(f"cannot load model weights from {folder}")) as info:
         LanguageEncoder(folder)
     assert "\n" not in str(info.value)
