@@ -59,9 +59,8 @@ class EpisodeResult:
     simulation_s: float  # executor (physics and control)
     rendering_s: float  # camera images for the policy (and video frames)
     video: str | None = None
-    crashed: bool = (
-        False  # the episode raised (a bug, not a policy failure): not in pc_success; retried on rerun
-    )
+    # the episode raised inside mgpp (a bug, not a policy failure): left out of pc_success, rerun next time
+    crashed: bool = False
 
 
 def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
