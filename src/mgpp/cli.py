@@ -92,23 +92,18 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-# `mgpp train` flag dest -> TrainConfig field (flags default to None so that --resume knows which were given)
-_TRAIN_FIELDS = {
-    "steps": "steps", "batch_size": "batch_size", "optimizer": "optimizer", "lr": "lr", "warmup": "warmup_steps",
-    "schedule": "schedule", "workers": "num_workers", "gripper_change_weight": "gripper_change_weight",
-    "merge_keyframes": "merge_keyframes_m", "seed": "seed", "log_every": "log_every",
-    "image_every": "image_every", "save_every": "save_every", "device": "device", "val_every": "val_every",
-    "val_samples": "val_samples", "val_data": "val_data",
-}  # fmt: skip
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
-    from mgpp.models.configuration_mgpp import make_config
-    from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
+    from dataclasses import fields
 
-    chosen = {
-        field: getattr(args, dest) for dest, field in _TRAIN_FIELDS.items() if getattr(args, dest) is not None
-    }
+    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.train.trainer import TrainConfig, Trainer, TrainingError, flag_name
+
+    # TrainConfig fields whose flag was given (flags default to None, so --resume knows which were)
+    chosen = {}
+    for f in fields(TrainConfig):
+        dest = flag_name(f.name).removeprefix("--").replace("-", "_")
+        if f.name not in ("data", "out", "augment") and getattr(args, dest, None) is not None:
+            chosen[f.name] = getattr(args, dest)
     if args.no_augment:
         chosen["augment"] = False
     tc = TrainConfig(data=list(args.data), out=args.out, progress=not args.no_progress, **chosen)

@@ -105,6 +105,11 @@ class AgentConfig:
     def num_classes(self) -> int:
         return max(self.classes.values()) + 1
 
+    @property
+    def cameras_needed(self) -> list[str]:
+        """Every camera a sample must carry: the inputs', the anchor camera and the supervision ones."""
+        return list(dict.fromkeys((*self.inputs.cameras, self.inputs.anchor_camera, *self.render.cameras)))
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -136,10 +136,6 @@ def _absolute(dirs: list[str]) -> list[str]:
     return [str(Path(d).resolve()) for d in dirs]
 
 
-def cameras_needed(cfg: AgentConfig) -> list[str]:
-    return list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera, *cfg.render.cameras)))
-
-
 def _metrics_truncate(path: Path, before_step: int) -> list[dict]:
     """Drop metric lines of steps a resumed run will redo (they happened after the last checkpoint);
     returns the records kept."""
@@ -246,7 +242,7 @@ class Trainer:
     # ------------------------------------------------------------------ set-up
     def _setup(self, dist: DistInfo) -> None:
         cfg, tc = self.cfg, self.tc
-        cams = cameras_needed(cfg)
+        cams = cfg.cameras_needed
         index = build_samples(tc.data, cams, tc.merge_keyframes_m)
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")

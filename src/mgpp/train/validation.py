@@ -95,10 +95,9 @@ def open_loop(
     from mgpp.geometry.voxel import world_to_voxel
     from mgpp.models.inputs import build_inputs
     from mgpp.models.modeling_mgpp import decode_actions
-    from mgpp.train.trainer import cameras_needed  # deferred: the trainer imports this module
 
     cfg = agent.cfg
-    cams = cameras_needed(cfg)
+    cams = cfg.cameras_needed
     render_cameras = [c for c in render_cameras if c in cams] if agent.regressor is not None else []
     index = build_samples([str(d) for d in data], cams)
     n = len(index)
