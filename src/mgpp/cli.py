@@ -386,6 +386,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--no-augment", action="store_true", help="switch SE(3) augmentation off")
     s.add_argument(
+        "--aug-yaw",
+        type=float,
+        default=None,
+        help="augmentation yaw range, +- degrees (default 45, PerAct2's)",
+    )
+    s.add_argument(
+        "--aug-shift",
+        type=float,
+        default=None,
+        help="augmentation translation range as a multiple of PerAct2's (+-12.5%% of the bounds in x, y; "
+        "2.5%% in z); default 1",
+    )
+    s.add_argument(
         "--gripper-change-weight",
         type=float,
         default=None,

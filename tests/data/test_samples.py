@@ -239,6 +239,29 @@ def test_sample_augmentation_moves_actions_and_cameras_together(index):
     assert len({t.tobytes() for t in transforms}) > 1
 
 
+def test_sample_augmentation_ranges_bound_its_draws(index):
+    """The trainer's --aug-yaw / --aug-shift reach the draws: yaw and shift stay inside the given ranges."""
+    from mgpp.data.augment import TRANS_FRAC, SampleAugmentation
+
+    extent = np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])
+    centre = (np.array(SCENE_BOUNDS[3:]) + np.array(SCENE_BOUNDS[:3])) / 2
+    for yaw, shift in ((0.0, 0.0), (10.0, 0.3)):
+        ds = SampleDataset(
+            index,
+            CAMS,
+            transform=SampleAugmentation(yaw_deg=yaw, trans_frac=tuple(shift * f for f in TRANS_FRAC)),
+        )
+        yaws, moves = [], []
+        for d in range(40):
+            T = ds[(len(ds) // 2, d)]["augmentation"].astype(np.float64)
+            yaws.append(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
+            moves.append(T[:3, :3] @ centre + T[:3, 3] - centre)  # where the bounds centre went
+        yaws, moves = np.abs(yaws), np.abs(moves)
+        assert yaws.max() <= yaw + 1e-6 and (moves <= shift * np.array(TRANS_FRAC) * extent + 1e-6).all()
+        if yaw:
+            assert yaws.max() > yaw / 2 and moves[:, 0].max() > 0  # draws fill the range, not the identity
+
+
 def test_draw_keys_seed_augmentation_by_stream_position(index):
     """(index, draw) keys: the same draw gives the same transform in any process; draws differ."""
     from mgpp.data.augment import SampleAugmentation

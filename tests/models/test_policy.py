@@ -11,6 +11,7 @@ from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyConfig,
     PolicyOutput,
+    local_cubes,
     policy_losses,
     pose_features,
     translation_argmax,
@@ -302,6 +303,42 @@ def test_local_features_read_the_given_voxel_in_training_and_the_peak_at_inferen
     with torch.no_grad():
         a, b = plain(feats, lang, mask, proprio, peak), plain(feats, lang, mask, proprio, (peak + 3) % S)
     torch.testing.assert_close(a.rot, b.rot)
+
+
+def test_local_cubes_read_the_neighbourhood_and_zeros_beyond_the_grid() -> None:
+    vol = torch.arange(2 * 3 * 6**3, dtype=torch.float32).view(2, 3, 6, 6, 6)
+    idx = torch.tensor([[[2, 3, 4], [0, 0, 0]], [[5, 5, 5], [1, 2, 3]]])
+    cubes = local_cubes(vol, idx, 3)  # [B, 2, C, 3, 3, 3]
+    assert cubes.shape == (2, 2, 3, 3, 3, 3)
+    torch.testing.assert_close(cubes[0, 0], vol[0, :, 1:4, 2:5, 3:6])
+    torch.testing.assert_close(cubes[1, 1], vol[1, :, 0:3, 1:4, 2:5])
+    # at a corner, the half of the cube beyond the grid is zero and the rest is the grid's
+    assert (cubes[0, 1, :, 0] == 0).all() and (cubes[1, 0, :, 2] == 0).all()
+    torch.testing.assert_close(cubes[0, 1, :, 1:, 1:, 1:], vol[0, :, :2, :2, :2])
+    # k = 1 is the voxel itself
+    torch.testing.assert_close(local_cubes(vol, idx, 1)[1, 1, :, 0, 0, 0], vol[1, :, 1, 2, 3])
+
+
+def test_local_patch_feeds_each_arms_mlp_the_cube_around_its_voxel() -> None:
+    feats, lang, mask, proprio = _inputs(b=1)
+    idx = torch.tensor([[[10, 10, 10], [0, 5, 19]]])
+    for k in (1, 3):
+        model = _tiny(local_features=True, local_patch=k).eval()
+        seen = {}
+
+        def keep(arm: int, seen: dict = seen):
+            return lambda module, args, out: seen.__setitem__(arm, args[0])
+
+        for a in range(2):
+            model.mlp[a][0].register_forward_hook(keep(a))
+        with torch.no_grad():
+            model(feats, lang, mask, proprio, idx)
+        cubes = local_cubes(feats, idx, k).flatten(2)  # [1, 2, C k^3]
+        for a in range(2):  # the MLP input ends with this arm's cube of d0
+            assert seen[a].shape[-1] == model.mlp[a][1].in_features
+            torch.testing.assert_close(seen[a][0, -cubes.shape[-1] :], cubes[0, a])
+    with pytest.raises(ValueError, match="local_patch"):
+        _tiny(local_features=True, local_patch=4)
 
 
 def test_gripper_head_reads_proprio() -> None:

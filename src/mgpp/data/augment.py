@@ -285,9 +285,16 @@ class SampleAugmentation:
     """
 
     def __init__(
-        self, bounds: Bounds = SCENE_BOUNDS, seed: int = 0, enabled: bool = True, max_tries: int = 10
+        self,
+        bounds: Bounds = SCENE_BOUNDS,
+        seed: int = 0,
+        enabled: bool = True,
+        max_tries: int = 10,
+        yaw_deg: float = YAW_DEG,  # yaw drawn within +- this (degrees, on the YAW_STEP_DEG grid)
+        trans_frac: tuple[float, float, float] = TRANS_FRAC,  # per-axis shift range, fraction of the extent
     ):
         self.bounds, self.seed, self.enabled, self.max_tries = bounds, int(seed), enabled, max_tries
+        self.yaw_deg, self.trans_frac = float(yaw_deg), tuple(float(f) for f in trans_frac)
         self._calls = 0
 
     def __call__(self, sample: dict) -> dict:
@@ -319,6 +326,8 @@ class SampleAugmentation:
             enabled=self.enabled,
             max_tries=self.max_tries,
             check=[f"action{j}" for j in range(n_arms)],  # targets must stay in the grid; poses may not
+            yaw_deg=self.yaw_deg,
+            trans_frac=self.trans_frac,
         )
         out = {**sample, "action": dict(action), "augmentation": res.transform.astype(np.float32)}
         out["augment_fallback"] = np.float32(res.fell_back)  # counted by the trainer

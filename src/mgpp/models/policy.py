@@ -63,6 +63,9 @@ class PolicyConfig:
     local_features: bool = False  # rotation/gripper/collision MLP also reads the arm's voxel of the final
     # volume and of d0: the target voxel in training, the predicted one at inference (RVT-2's local read-out).
     # Pools alone do not say *where* the arm goes, and the grasp's yaw and gripper state depend on it.
+    local_patch: int = 1  # with local_features: d0 is read over this odd-sized cube of voxels around the
+    # arm's voxel, so the MLP sees the local geometry (a handle's direction sets the yaw). 1 = the voxel alone
+    # (runs A-M); 5 = 5^3 voxels, 9 x 13 x 7 cm at the cpu preset (docs/experiments.md, run N).
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -195,9 +198,11 @@ class BimanualPerceiver(nn.Module):
         self.final_feat = nn.Conv3d(feature_channels, fd, k, padding=k // 2)
         self.final_up = nn.Conv3d(fd, fd, k, padding=k // 2, bias=False)
         self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
+        if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
+            raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
         flat = feature_channels + d_in + fd + d_lat + ic
         if cfg.local_features:
-            flat += feature_channels + fd
+            flat += feature_channels * cfg.local_patch**3 + fd
         # LayerNorm: the pools mix scales (std-1 latents, ReLU volumes); without it a large early step left
         # the plain-ReLU MLP dead and the gripper head at chance (measured at lr 3e-3).
         self.mlp = nn.ModuleList(
@@ -291,9 +296,8 @@ class BimanualPerceiver(nn.Module):
             idx = translation_argmax(trans.detach()) if trans_index is None else trans_index
             flat_idx = idx[..., 0] * (S * S) + idx[..., 1] * S + idx[..., 2]  # [B, 2]
             at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
-            at_d0 = features.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
-            at_d0 = at_d0.gather(3, flat_idx[:, :, None, None].expand(-1, -1, features.shape[1], 1))
-            parts += [at_hid[..., 0], at_d0[..., 0]]  # [B, 2, fd], [B, 2, C]
+            at_d0 = local_cubes(features, idx, cfg.local_patch).flatten(2)  # [B, 2, C k^3]
+            parts += [at_hid[..., 0], at_d0]  # [B, 2, fd], [B, 2, C k^3]
         pooled = torch.cat(parts, dim=-1)
         heads = torch.stack([self.mlp[a](pooled[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 3R + 4]
         return PolicyOutput(
@@ -302,6 +306,19 @@ class BimanualPerceiver(nn.Module):
             gripper=heads[..., 3 * R : 3 * R + 2],
             collision=heads[..., 3 * R + 2 :],
         )
+
+
+def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
+    """The k^3 cube of ``volume`` [B, C, S, S, S] centred on each arm's voxel ``idx`` [B, 2, 3] (x, y, z)
+    -> [B, 2, C, k, k, k]; voxels beyond the grid read as zeros."""
+    r = k // 2
+    padded = F.pad(volume, (r, r) * 3) if r else volume
+    cubes = [
+        padded[b, :, x : x + k, y : y + k, z : z + k]
+        for b in range(volume.shape[0])
+        for x, y, z in idx[b].tolist()
+    ]
+    return torch.stack(cubes).view(volume.shape[0], NUM_ARMS, volume.shape[1], k, k, k)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)

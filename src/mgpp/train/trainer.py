@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-from mgpp.data.augment import SampleAugmentation
+from mgpp.data.augment import TRANS_FRAC, YAW_DEG, SampleAugmentation
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError
 from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
@@ -68,6 +68,10 @@ class TrainConfig:
     grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
     num_workers: int = 2  # DataLoader worker processes per rank
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
+    aug_yaw: float = YAW_DEG  # augmentation's yaw range, +- degrees (PerAct2: 45)
+    aug_shift: float = (
+        1.0  # augmentation's translation range, a multiple of PerAct2's (data.augment.TRANS_FRAC)
+    )
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
@@ -248,7 +252,13 @@ class Trainer:
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
         self.dataset_info = dataset_info(tc.data)
-        transform = SampleAugmentation(cfg.inputs.bounds, seed=tc.seed, enabled=tc.augment)
+        transform = SampleAugmentation(
+            cfg.inputs.bounds,
+            seed=tc.seed,
+            enabled=tc.augment,
+            yaw_deg=tc.aug_yaw,
+            trans_frac=tuple(tc.aug_shift * f for f in TRANS_FRAC),
+        )
         ds = SampleDataset(
             index, cams, cfg.inputs.voxel_size, cfg.inputs.bounds, classes=cfg.classes, transform=transform
         )
