@@ -11,6 +11,8 @@ from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyConfig,
     PolicyOutput,
+    exclude_other_arm,
+    gaussian_voxel_target,
     local_cubes,
     policy_losses,
     pose_features,
@@ -194,6 +196,75 @@ def test_losses_at_uniform_logits() -> None:
     assert float(loss) == pytest.approx(expected, rel=1e-5) and info["loss_bc"] == pytest.approx(expected)
     for key in ("trans_acc", "rot_acc", "rot_acc_all", "grip_acc", "coll_acc"):
         assert 0.0 <= info[key] <= 1.0
+
+
+def test_gaussian_translation_target_and_its_loss() -> None:
+    b, s, r = 2, 9, 12
+    tgt = _target(b, s, r)
+    ti = tgt["trans_index"]
+    soft = gaussian_voxel_target(ti, s, 1.0)  # [B, 2, S, S, S]
+    torch.testing.assert_close(soft.sum(dim=(2, 3, 4)), torch.ones(b, 2))
+    flat_t = ti[..., 0] * s * s + ti[..., 1] * s + ti[..., 2]
+    assert torch.equal(soft.flatten(2).argmax(-1), flat_t)  # peaked on the expert's voxel
+    one_hot = gaussian_voxel_target(ti, s, 0.0).flatten(2)
+    assert torch.equal(one_hot.argmax(-1), flat_t) and torch.equal(one_hot.sum(-1), torch.ones(b, 2))
+    g = torch.Generator().manual_seed(3)
+    out = PolicyOutput(
+        torch.randn(b, 2, s, s, s, generator=g),
+        torch.zeros(b, 2, 3, r),
+        torch.zeros(b, 2, 2),
+        torch.zeros(b, 2, 2),
+    )
+    hard = policy_losses(out, tgt)[1]["loss_trans"]
+    assert policy_losses(out, tgt, trans_sigma=0.0)[1]["loss_trans"] == hard
+    assert policy_losses(out, tgt, trans_sigma=1e-3)[1]["loss_trans"] == pytest.approx(hard, rel=1e-5)
+    # the soft loss is smallest at logits = log(target), where it is the target's entropy (summed over arms)
+    best = PolicyOutput(soft.clamp_min(1e-30).log(), out.rot, out.gripper, out.collision)
+    entropy = float(-(soft * soft.clamp_min(1e-30).log()).sum(dim=(2, 3, 4)).sum(1).mean())
+    at_best = policy_losses(best, tgt, trans_sigma=1.0)[1]["loss_trans"]
+    assert (
+        at_best == pytest.approx(entropy, rel=1e-4)
+        and at_best < policy_losses(out, tgt, trans_sigma=1.0)[1]["loss_trans"]
+    )
+    # a near miss costs less than a far one, unlike the one-hot loss where both are equally wrong
+    near, far = torch.full((b, 2, s, s, s), -20.0), torch.full((b, 2, s, s, s), -20.0)
+    for i in range(b):
+        for a in range(2):
+            x, y, z = ti[i, a].tolist()
+            near[i, a, x + 1 if x + 1 < s else x - 1, y, z] = 20.0  # one voxel off
+            far[i, a, (x + 4) % s, (y + 4) % s, z] = 20.0  # 4-5 voxels off on two axes
+    cost = [
+        policy_losses(PolicyOutput(t, out.rot, out.gripper, out.collision), tgt, 1.0)[1]["loss_trans"]
+        for t in (near, far)
+    ]
+    assert cost[0] < cost[1]
+
+
+def test_arm_exclusion_lowers_each_arm_where_the_other_arm_goes() -> None:
+    s = 6
+    g = torch.Generator().manual_seed(0)
+    trans = torch.randn(2, 2, s, s, s, generator=g)
+    trans[:, 1, 1, 2, 3] = 30.0  # arm 1 sure of one voxel
+    trans.requires_grad_(True)
+    weight = torch.tensor([4.0, 2.0], requires_grad=True)
+    out = exclude_other_arm(trans, weight)
+    drop = (trans - out).detach()  # [B, 2, S, S, S] >= 0
+    assert (drop >= 0).all()
+    assert drop[:, 0, 1, 2, 3].tolist() == pytest.approx([4.0, 4.0])  # arm 0 loses the weight there
+    assert float(drop[:, 0].flatten(1).max(-1).values.min()) == pytest.approx(4.0)
+    assert drop[:, 0].sum() - drop[:, 0, 1, 2, 3].sum() < 1e-6  # ...and (almost) nothing elsewhere
+    assert float(drop[:, 1].flatten(1).max(-1).values.max()) == pytest.approx(2.0)  # arm 1: its own weight
+    # the penalty is detached: arm 0's output does not move arm 1's logits, but it does move the weight
+    out[:, 0].sum().backward()
+    assert trans.grad[:, 1].abs().max() == 0 and trans.grad[:, 0].abs().min() > 0
+    assert weight.grad[0] != 0 and weight.grad[1] == 0
+    # in the policy: off by default (no parameter), on it changes the heatmaps
+    feats, lang, mask, proprio = _inputs(b=1)
+    assert not hasattr(_tiny(), "exclusion")
+    on, off = _tiny(arm_exclusion=True).eval(), _tiny().eval()
+    with torch.no_grad():
+        a, b = on(feats, lang, mask, proprio), off(feats, lang, mask, proprio)
+    assert not torch.allclose(a.trans, b.trans)
 
 
 def test_fit_single_target() -> None:

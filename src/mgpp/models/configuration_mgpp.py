@@ -73,6 +73,8 @@ class LossConfig:
     pred_labels: float = 1.0  # weight of the predicted next instance map's CE inside L_follower
     pred_warmup_steps: int = 2000  # L_Pred is off before this step (upstream dynamics warm-up)
     task_warmup_steps: int = 5000  # L_Task is off before this step (upstream: 3000 after the dynamics)
+    trans_sigma: float = 0.0  # L_BC's translation target: a Gaussian of this std (voxels) around the expert's
+    # voxel, so near misses cost less than far ones (RVT's heatmaps); 0 = one-hot (PerAct, upstream)
 
 
 @dataclass

@@ -33,6 +33,7 @@ from mgpp.errors import UserError
 from mgpp.models._checks import shape_error
 
 NUM_ARMS = 2
+EXCLUSION_INIT = 4.0  # initial logit penalty at the other arm's most likely voxel (arm_exclusion)
 POSE_FEATURES = 9  # per arm with pose_proprio: position scaled to [-1, 1] in the bounds + 6D rotation
 
 
@@ -66,6 +67,9 @@ class PolicyConfig:
     local_patch: int = 1  # with local_features: d0 is read over this odd-sized cube of voxels around the
     # arm's voxel, so the MLP sees the local geometry (a handle's direction sets the yaw). 1 = the voxel alone
     # (runs A-M); 5 = 5^3 voxels, 9 x 13 x 7 cm at the cpu preset (docs/experiments.md, run N).
+    arm_exclusion: bool = False  # each arm's translation logits lose a learned weight (init
+    # EXCLUSION_INIT) times the other arm's heatmap (softmax, detached, scaled to peak 1): the two targets are
+    # not the same place. In run M the left arm took the right arm's button on 25% of held-out samples.
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -198,6 +202,8 @@ class BimanualPerceiver(nn.Module):
         self.final_feat = nn.Conv3d(feature_channels, fd, k, padding=k // 2)
         self.final_up = nn.Conv3d(fd, fd, k, padding=k // 2, bias=False)
         self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
+        if cfg.arm_exclusion:
+            self.exclusion = nn.Parameter(torch.full((NUM_ARMS,), EXCLUSION_INIT))
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
         flat = feature_channels + d_in + fd + d_lat + ic
@@ -284,6 +290,8 @@ class BimanualPerceiver(nn.Module):
         up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
         hid = F.relu(up_part + self.final_feat(features)[:, None])  # [B, 2, fd, S, S, S], d0 part broadcast
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
+        if cfg.arm_exclusion:
+            trans = exclude_other_arm(trans, self.exclusion)
 
         parts = [
             features.amax(dim=(2, 3, 4))[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
@@ -306,6 +314,15 @@ class BimanualPerceiver(nn.Module):
             gripper=heads[..., 3 * R : 3 * R + 2],
             collision=heads[..., 3 * R + 2 :],
         )
+
+
+def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
+    """trans [B, 2, S, S, S] minus weight [2] (per arm) times the *other* arm's heatmap: its softmax over the
+    grid, detached (each arm's loss moves its own logits only) and divided by its peak, so the penalty at
+    the other arm's most likely voxel is the weight, whatever the heatmap's spread."""
+    p = torch.softmax(trans.detach().flatten(2), dim=-1)
+    p = p / p.amax(dim=-1, keepdim=True)
+    return trans - weight.view(1, NUM_ARMS, 1, 1, 1) * p.flip(1).view_as(trans)
 
 
 def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
@@ -350,12 +367,27 @@ def _check_target(out: PolicyOutput, target: dict) -> None:
             )
 
 
-def policy_losses(out: PolicyOutput, target: dict) -> tuple[Tensor, dict[str, float]]:
+def gaussian_voxel_target(index: Tensor, size: int, sigma: float) -> Tensor:
+    """Soft translation target [..., S, S, S] (sums to 1) around voxels ``index`` [..., 3]: a separable
+    Gaussian of std ``sigma`` voxels, cut at the grid's border; sigma 0 = the one-hot target."""
+    grid = torch.arange(size, device=index.device, dtype=torch.float32)
+    if sigma > 0:
+        w = torch.exp(-0.5 * ((grid - index[..., None].float()) / sigma) ** 2)  # [..., 3, S]
+    else:
+        w = (grid == index[..., None]).float()
+    w = w / w.sum(-1, keepdim=True)
+    return w[..., 0, :, None, None] * w[..., 1, None, :, None] * w[..., 2, None, None, :]
+
+
+def policy_losses(
+    out: PolicyOutput, target: dict, trans_sigma: float = 0.0
+) -> tuple[Tensor, dict[str, float]]:
     """L_BC: per-arm cross-entropies (translation over S^3, 3 rotation axes, gripper, collision).
 
     target: trans_index [B, 2, 3], rot_bins [B, 2, 3], gripper_open [B, 2], ignore_collisions [B, 2], all
     int64. Each term is summed over arms (and rotation axes) and averaged over the batch; the loss is their
-    sum. info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
+    sum. With ``trans_sigma`` > 0 the translation term is the cross-entropy against
+    `gaussian_voxel_target` instead of the one-hot voxel (its floor is then that target's entropy, not 0). info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
     rot_acc_all: all three axes right; grip_acc, coll_acc), averaged over batch and arms.
     """
     _check_target(out, target)
@@ -368,8 +400,13 @@ def policy_losses(out: PolicyOutput, target: dict) -> tuple[Tensor, dict[str, fl
         nll = F.cross_entropy(logits.flatten(0, -2), labels.flatten(), reduction="none")
         return nll.view(B, -1).sum(1).mean()
 
+    if trans_sigma > 0:
+        soft = gaussian_voxel_target(ti, S, trans_sigma).flatten(2)  # [B, 2, S^3]
+        loss_trans = -(soft * F.log_softmax(out.trans.flatten(2), dim=-1)).sum(-1).sum(1).mean()
+    else:
+        loss_trans = ce(out.trans.flatten(2), flat_t)
     terms = {
-        "loss_trans": ce(out.trans.flatten(2), flat_t),
+        "loss_trans": loss_trans,
         "loss_rot": ce(out.rot, rb),
         "loss_grip": ce(out.gripper, grip),
         "loss_coll": ce(out.collision, coll),
