@@ -69,7 +69,8 @@ class PolicyConfig:
     # (runs A-M); 5 = 5^3 voxels, 9 x 13 x 7 cm at the cpu preset (docs/experiments.md, run N).
     arm_exclusion: bool = False  # each arm's translation logits lose a learned weight (init
     # EXCLUSION_INIT) times the other arm's heatmap (softmax, detached, scaled to peak 1): the two targets are
-    # not the same place. In run M the left arm took the right arm's button on 25% of held-out samples.
+    # not the same place. Run M's left arm took the right arm's button on 25% of held-out samples; with this
+    # (run P) the heads learned to outbid the penalty and the arms shared a button more often, not less.
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -387,7 +388,8 @@ def policy_losses(
     target: trans_index [B, 2, 3], rot_bins [B, 2, 3], gripper_open [B, 2], ignore_collisions [B, 2], all
     int64. Each term is summed over arms (and rotation axes) and averaged over the batch; the loss is their
     sum. With ``trans_sigma`` > 0 the translation term is the cross-entropy against
-    `gaussian_voxel_target` instead of the one-hot voxel (its floor is then that target's entropy, not 0). info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
+    `gaussian_voxel_target` instead of the one-hot voxel (its floor is then that target's entropy, not 0).
+    info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
     rot_acc_all: all three axes right; grip_acc, coll_acc), averaged over batch and arms.
     """
     _check_target(out, target)

@@ -69,9 +69,7 @@ class TrainConfig:
     num_workers: int = 2  # DataLoader worker processes per rank
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
     aug_yaw: float = YAW_DEG  # augmentation's yaw range, +- degrees (PerAct2: 45)
-    aug_shift: float = (
-        1.0  # augmentation's translation range, a multiple of PerAct2's (data.augment.TRANS_FRAC)
-    )
+    aug_shift: float = 1.0  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC)
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
