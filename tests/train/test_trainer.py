@@ -210,6 +210,11 @@ def test_bad_arguments_are_refused_before_the_model_is_built(tmp_path, tiny_conf
                 tiny_config("mgpp"),
                 TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r"), steps=steps),
             )
+    for bad in ({"aug_yaw": -1.0}, {"aug_shift": -0.5}):
+        with pytest.raises(ValueError, match="--aug-yaw and --aug-shift must be >= 0"):
+            Trainer(
+                tiny_config("mgpp"), TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r"), **bad)
+            )
     file = tmp_path / "afile"
     file.write_text("x")
     with pytest.raises(ValueError, match="is a file, not a run folder"):

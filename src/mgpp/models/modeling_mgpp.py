@@ -217,7 +217,7 @@ class MGPPAgent(nn.Module):
         """Total loss and scalar logs of one batch at training step ``step`` (warm-ups and draws use it)."""
         lc = self.cfg.loss
         v = self.encode(batch)
-        loss, info = policy_losses(self.act(v, batch), batch["target"], self.cfg.loss.trans_sigma)
+        loss, info = policy_losses(self.act(v, batch), batch["target"], lc.trans_sigma)
         if self.regressor is None:
             info["loss"] = float(loss.detach())
             return loss, info

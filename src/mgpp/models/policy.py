@@ -328,15 +328,20 @@ def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
 
 def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
     """The k^3 cube of ``volume`` [B, C, S, S, S] centred on each arm's voxel ``idx`` [B, 2, 3] (x, y, z)
-    -> [B, 2, C, k, k, k]; voxels beyond the grid read as zeros."""
+    -> [B, 2, C, k, k, k]; voxels beyond the grid read as zeros. One gather (no host sync): the same
+    path serves k = 1, the voxel alone."""
+    B, C = volume.shape[0], volume.shape[1]
     r = k // 2
+    P = volume.shape[-1] + 2 * r  # padded grid size
     padded = F.pad(volume, (r, r) * 3) if r else volume
-    cubes = [
-        padded[b, :, x : x + k, y : y + k, z : z + k]
-        for b in range(volume.shape[0])
-        for x, y, z in idx[b].tolist()
-    ]
-    return torch.stack(cubes).view(volume.shape[0], NUM_ARMS, volume.shape[1], k, k, k)
+    off = torch.arange(k, device=idx.device)
+    ox, oy, oz = torch.meshgrid(off, off, off, indexing="ij")  # x-major, as the cube's layout
+    # the cube's first corner is the centre voxel in padded coordinates (centre + r) minus r
+    flat = (idx[..., 0, None] + ox.flatten()) * (P * P) + (idx[..., 1, None] + oy.flatten()) * P
+    flat = flat + idx[..., 2, None] + oz.flatten()  # [B, 2, k^3]
+    src = padded.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)  # [B, 2, C, P^3]
+    out = src.gather(3, flat[:, :, None, :].expand(-1, -1, C, -1))  # [B, 2, C, k^3]
+    return out.view(B, NUM_ARMS, C, k, k, k)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)

@@ -189,6 +189,10 @@ class Trainer:
             raise UserError(f"--out {self.run} is a file, not a run folder")
         if train_cfg.steps < 1:
             raise UserError(f"--steps must be >= 1, got {train_cfg.steps}")
+        if train_cfg.aug_yaw < 0 or train_cfg.aug_shift < 0:
+            raise UserError(
+                f"--aug-yaw and --aug-shift must be >= 0, got {train_cfg.aug_yaw} and {train_cfg.aug_shift}"
+            )
         # absolute, so config.json says which folders these were and a resume from elsewhere finds them
         data, val_data = _absolute(train_cfg.data), _absolute(train_cfg.val_data)
         if resume:
