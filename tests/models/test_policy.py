@@ -17,6 +17,7 @@ from mgpp.models.policy import (
     policy_losses,
     pose_features,
     translation_argmax,
+    voxel_coords,
 )
 
 TINY = PolicyConfig(
@@ -265,6 +266,31 @@ def test_arm_exclusion_lowers_each_arm_where_the_other_arm_goes() -> None:
     with torch.no_grad():
         a, b = on(feats, lang, mask, proprio), off(feats, lang, mask, proprio)
     assert not torch.allclose(a.trans, b.trans)
+
+
+def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() -> None:
+    coords = voxel_coords(4)
+    assert coords.shape == (3, 4, 4, 4) and coords[:, 3, 1, 2].tolist() == [0.75, 0.25, 0.5]
+    feats, lang, mask, proprio = _inputs(b=2)
+    assert not hasattr(_tiny(), "condition")
+    model = _tiny(arm_conditioning=True).eval()
+    here = torch.tensor([[[1, 2, 3], [4, 5, 6]]] * 2)
+    there = here.clone()
+    there[:, 0] = torch.tensor([15, 12, 9])  # the right arm's voxel moves, the left arm's does not
+    with torch.no_grad():
+        a, b = model(feats, lang, mask, proprio, here), model(feats, lang, mask, proprio, there)
+        free = model(feats, lang, mask, proprio)  # inference: conditioned on the right arm's own peak
+        peak = translation_argmax(free.trans)
+        forced = model(feats, lang, mask, proprio, peak)
+    assert torch.equal(a.trans[:, 0], b.trans[:, 0])  # the right arm is not conditioned on anything new
+    assert (a.trans[:, 1] - b.trans[:, 1]).abs().max() > 1e-4  # the left arm reads the right arm's voxel
+    assert torch.allclose(free.trans, forced.trans)
+    # the left arm's loss trains the conditioning weights, the right arm's does not reach them
+    model.train()
+    model(feats, lang, mask, proprio, here).trans[:, 0].sum().backward()
+    assert model.condition.weight.grad is None or model.condition.weight.grad.abs().max() == 0
+    model(feats, lang, mask, proprio, here).trans[:, 1].sum().backward()
+    assert model.condition.weight.grad.abs().max() > 0
 
 
 def test_fit_single_target() -> None:

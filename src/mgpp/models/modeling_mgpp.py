@@ -177,7 +177,8 @@ class MGPPAgent(nn.Module):
         return self.encoder(batch["voxels"])
 
     def act(self, v: Tensor, batch: dict) -> PolicyOutput:
-        # Training reads local features at the target voxel (teacher forcing); inference at the predicted one.
+        # Training reads local features (and arm_conditioning's right-arm voxel) at the targets (teacher
+        # forcing); inference at the predicted ones.
         target = batch.get("target") if self.training else None
         trans_index = None if target is None else target["trans_index"]
         proprio = batch["proprio"]

@@ -71,6 +71,10 @@ class PolicyConfig:
     # EXCLUSION_INIT) times the other arm's heatmap (softmax, detached, scaled to peak 1): the two targets are
     # not the same place. Run M's left arm took the right arm's button on 25% of held-out samples; with this
     # (run P) the heads learned to outbid the penalty and the arms shared a button more often, not less.
+    arm_conditioning: bool = False  # the left arm's translation head also reads, at every voxel, its offset
+    # from the right arm's target (the expert's in training, the right arm's predicted peak at inference), so
+    # it can learn a relation between the two targets ("of the two named buttons, the one with the larger y
+    # is mine"), which run M's left arm had not: it took the right arm's button on 25% of held-out samples.
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -205,6 +209,9 @@ class BimanualPerceiver(nn.Module):
         self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
         if cfg.arm_exclusion:
             self.exclusion = nn.Parameter(torch.full((NUM_ARMS,), EXCLUSION_INIT))
+        if cfg.arm_conditioning:  # voxel offsets (3 channels, in units of the grid) -> the left arm's hidden
+            self.condition = nn.Conv3d(3, fd, 1)
+            self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
         flat = feature_channels + d_in + fd + d_lat + ic
@@ -254,7 +261,8 @@ class BimanualPerceiver(nn.Module):
         lang_tokens: Tensor,  # [B, L, lang_dim]
         lang_mask: Tensor,  # [B, L] bool, True = real token
         proprio: Tensor,  # [B, 2, proprio_dim (+ POSE_FEATURES with pose_proprio, see pose_features)]
-        trans_index: Tensor | None = None,  # [B, 2, 3] voxel read by local_features; None = predicted peak
+        trans_index: Tensor | None = None,  # [B, 2, 3] voxels read by local_features and (arm 0's)
+        # arm_conditioning: the targets in training; None = the predicted peaks
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio)
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
@@ -289,7 +297,16 @@ class BimanualPerceiver(nn.Module):
         up = F.relu(self.up(dec_vol))  # [2B, fd, S, S, S], arms stacked in the batch (index b * 2 + arm)
         fd = up.shape[1]
         up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
-        hid = F.relu(up_part + self.final_feat(features)[:, None])  # [B, 2, fd, S, S, S], d0 part broadcast
+        pre = up_part + self.final_feat(features)[:, None]  # [B, 2, fd, S, S, S], d0 part broadcast
+        hid = F.relu(pre)
+        if cfg.arm_conditioning:  # arm 0's logits do not depend on arm 1's hidden (grouped conv), so its peak
+            # can be read before arm 1 is conditioned on it
+            if trans_index is None:
+                lead = translation_argmax(self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S)))[:, 0]
+            else:
+                lead = trans_index[:, 0]  # [B, 3]
+            offsets = self.voxel_coords - lead[:, :, None, None, None].to(pre.dtype) / S  # [B, 3, S, S, S]
+            hid = torch.stack([hid[:, 0], F.relu(pre[:, 1] + self.condition(offsets))], 1)
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)
@@ -342,6 +359,12 @@ def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
     src = padded.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)  # [B, 2, C, P^3]
     out = src.gather(3, flat[:, :, None, :].expand(-1, -1, C, -1))  # [B, 2, C, k^3]
     return out.view(B, NUM_ARMS, C, k, k, k)
+
+
+def voxel_coords(size: int) -> Tensor:
+    """[3, S, S, S]: each voxel's (x, y, z) index divided by S, so offsets between voxels lie in (-1, 1)."""
+    axis = torch.arange(size, dtype=torch.float32) / size
+    return torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
