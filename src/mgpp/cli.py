@@ -479,7 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="open-loop accuracy and render quality of a checkpoint on stored (held-out) demos",
         description="Decode the policy on every sample of the given dataset folders exactly as evaluation "
         "does and compare with the expert's next keyframe: per arm translation error (cm; exact voxel, "
-        "within one voxel), rotation error (deg), gripper and collision accuracy, also per keyframe. For "
+        "within one voxel), rotation error (deg), gripper and collision accuracy, also per keyframe; and "
+        "per sample whether each arm went to its own target, both to one, or swapped (within 3 cm). For "
         "Gaussian methods also PSNR of the current render and of the leader's / follower's predicted next "
         "keyframe, beside copying the current image (a world model that predicts no motion). No simulation: "
         "seconds to minutes. Writes the full result to --out as JSON.",

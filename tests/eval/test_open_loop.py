@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -14,12 +15,14 @@ from mgpp.eval.open_loop import format_open_loop, open_loop
 from mgpp.eval.rollout import load_agent
 from mgpp.models.language import LanguageEncoder
 from mgpp.models.policy import PolicyOutput
+from mgpp.train.validation import ASSIGNMENTS, assignment
 
 MGPP = [sys.executable, "-m", "mgpp.cli"]
 
 
-def _oracle(agent, shift: int = 0):
-    """Replace the policy by one whose logits peak at the batch's own targets (x index moved by shift)."""
+def _oracle(agent, shift: int = 0, arms: tuple[int, int] = (0, 1)):
+    """Replace the policy by one whose logits peak at the batch's own targets (x index moved by shift);
+    arm a goes to the target of arm arms[a]."""
     S = agent.cfg.inputs.voxel_size
     R = agent.cfg.policy.rotation_bins
 
@@ -29,7 +32,7 @@ def _oracle(agent, shift: int = 0):
         trans = torch.zeros(B, 2, S, S, S)
         for b in range(B):
             for a in range(2):
-                x, y, z = t["trans_index"][b, a].tolist()
+                x, y, z = t["trans_index"][b, arms[a]].tolist()
                 trans[b, a, min(x + shift, S - 1), y, z] = 1.0
         rot = torch.nn.functional.one_hot(t["rot_bins"], R).float()
         grip = torch.nn.functional.one_hot(t["gripper_open"], 2).float()
@@ -63,6 +66,20 @@ def test_oracle_policy_is_exact_and_a_one_voxel_shift_is_not(quickstart, trained
     assert shifted["exact_voxel"] < 0.2 and shifted["within_1_voxel"] == 1.0
     assert shifted["trans_err_cm_median"] > m["trans_err_cm_median"]
     assert "per keyframe" in format_open_loop(perfect)
+    n = perfect["assignment"]["samples"]
+    assert n == perfect["samples"] and perfect["assignment"]["both_right"] == n  # lift_tray: handles apart
+    for arms, kind in (((1, 0), "swapped"), ((0, 0), "shared"), ((1, 1), "shared")):
+        a = open_loop(_oracle(agent, arms=arms), language, data, render_cameras=())["assignment"]
+        assert a[kind] == n and sum(a[k] for k in ASSIGNMENTS) == n, (arms, a)
+    assert "swapped 0" in format_open_loop(perfect)
+
+
+def test_assignment_one_right_neither_and_too_close() -> None:
+    true = np.array([[0.0, -0.2, 1.0], [0.0, 0.2, 1.0]])
+    assert assignment(true + 0.01, true) == "both_right"  # 1.7 cm off each
+    assert assignment(np.array([true[0], [0.3, 0.0, 1.0]]), true) == "one_right"
+    assert assignment(true + 0.1, true) == "neither"
+    assert assignment(true, np.array([[0.0, 0.0, 1.0], [0.0, 0.05, 1.0]])) is None  # 5 cm apart: ambiguous
 
 
 def test_diagnose_cli_writes_policy_and_render_metrics(quickstart, tmp_path):

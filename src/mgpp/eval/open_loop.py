@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from mgpp.sim.types import ARMS
-from mgpp.train.validation import RENDER_CAMERAS, open_loop
+from mgpp.train.validation import ASSIGNMENTS, RENDER_CAMERAS, open_loop
 
 __all__ = ["RENDER_CAMERAS", "format_open_loop", "open_loop"]
 
@@ -29,6 +29,12 @@ def format_open_loop(result: dict[str, Any]) -> str:
         f"grip {100 * (m[ARMS[0]]['gripper_acc'] + m[ARMS[1]]['gripper_acc']) / 2:.0f}%"
         for k, m in result["per_keyframe"].items()
     ))  # fmt: skip
+    a = result.get("assignment")
+    if a and a["samples"]:
+        lines.append(
+            f"assignment ({a['samples']} samples, at = within {a['threshold_cm']:g} cm): "
+            + ", ".join(f"{k.replace('_', ' ')} {a[k]}" for k in ASSIGNMENTS)
+        )
     for cam, m in result.get("render", {}).items():
         parts = [
             f"current {m['current_psnr']:.1f} dB (in bounds {m['current_psnr_inbounds']:.1f}, "

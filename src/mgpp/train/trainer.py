@@ -391,6 +391,9 @@ class Trainer:
             **{k: m[k] for k in ("trans_err_cm_median", "exact_voxel", "within_1_voxel", "within_2_cm")},
             **{k: m[k] for k in ("rot_err_deg_median", "rot_within_10_deg", "gripper_acc", "collision_acc")},
         }
+        a = res["assignment"]
+        if a["samples"]:  # fractions of the samples whose two targets are apart (see validation.assignment)
+            rec.update({f"assign_{k}": a[k] / a["samples"] for k in ("both_right", "shared", "swapped")})
         for k, v in res.get("render", {}).get("front", {}).items():
             rec[f"front_{k}"] = v
         self._val_s += time.perf_counter() - t

@@ -33,6 +33,27 @@ from mgpp.errors import UserError
 from mgpp.sim.types import ARMS
 
 RENDER_CAMERAS = ("front", "overhead")  # the cameras the render metrics use by default
+# Assignment: a decoded position within this distance (cm) of an expert target is "at" that target. Only
+# samples whose two expert targets lie more than twice this apart are counted, so "at" is never ambiguous.
+ASSIGN_CM = 3.0
+ASSIGNMENTS = ("both_right", "shared", "swapped", "one_right", "neither")
+
+
+def assignment(pred: np.ndarray, true: np.ndarray) -> str | None:
+    """How two arms' decoded positions ``pred`` [2, 3] (m) sit on the expert's targets ``true`` [2, 3]: each
+    on its own, both on one, each on the other's, one on its own (the other on neither), or neither;
+    None where the targets are too close to tell (see ASSIGN_CM). A bimanual error that per-arm medians
+    hide: run M's left arm took the right arm's button on 25% of held-out samples."""
+    if 100.0 * np.linalg.norm(true[0] - true[1]) <= 2 * ASSIGN_CM:
+        return None
+    at = 100.0 * np.linalg.norm(pred[:, None] - true[None], axis=-1) <= ASSIGN_CM  # [pred arm, target arm]
+    if at[0, 0] and at[1, 1]:
+        return "both_right"
+    if at[:, 0].all() or at[:, 1].all():
+        return "shared"
+    if at[0, 1] and at[1, 0]:
+        return "swapped"
+    return "one_right" if at[0, 0] or at[1, 1] else "neither"
 
 
 def _psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
@@ -111,6 +132,7 @@ def open_loop(
     was_training = agent.training
     agent.eval()
     rows: list[dict] = []
+    kinds: list[str | None] = []  # per sample, see `assignment`
     renders: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     chunks = [picks[i : i + batch_size] for i in range(0, len(picks), batch_size)]
     bar = None
@@ -129,6 +151,7 @@ def open_loop(
             pred_idx = world_to_voxel(pred_pos, cfg.inputs.bounds, cfg.inputs.voxel_size)
             act, tgt = batch["action"], batch["target"]
             for j, i in enumerate(chunk):
+                kinds.append(assignment(pred_pos[j], act["pos"][j].numpy()))
                 s = index.samples[i]
                 ordinal = s.actions_taken  # index of the target among the episode's action keyframes
                 for a, arm in enumerate(ARMS):
@@ -170,6 +193,12 @@ def open_loop(
         },
     }
     result["all"] = _summary(rows)
+    counted = [k for k in kinds if k is not None]
+    result["assignment"] = {
+        "threshold_cm": ASSIGN_CM,
+        "samples": len(counted),
+        **{k: counted.count(k) for k in ASSIGNMENTS},
+    }
     if render_cameras:
         result["render"] = {
             cam: {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in m.items()}
