@@ -60,6 +60,24 @@ def test_anchors_are_the_front_cameras_points_inside_the_bounds(batch):
     assert not valid[batch["obs"]["front"]["depth"].reshape(2, -1) > 5].any()
 
 
+def test_more_anchor_cameras_append_their_points(batch):
+    front = build_inputs(batch, InputConfig(voxel_size=20), language=None)
+    both = build_inputs(
+        batch, InputConfig(voxel_size=20, anchor_cameras=("overhead", "front")), language=None
+    )
+    n = RES * RES
+    assert both["anchor_points"].shape == (2, 2 * n, 3)  # front once (deduplicated), then overhead
+    for key in ("anchor_points", "anchor_colors", "anchor_valid"):
+        assert torch.equal(both[key][:, :n], front[key])
+    pts, valid = both["anchor_points"][:, n:], both["anchor_valid"][:, n:]
+    assert valid.float().mean() > 0.3 and in_bounds(pts[valid][None], SCENE_BOUNDS).all()
+    assert not torch.equal(pts, front["anchor_points"])
+    obs = {c: v for c, v in batch["obs"].items() if c != "overhead"}
+    cfg = InputConfig(voxel_size=20, cameras=("front",), anchor_cameras=("overhead",))
+    with pytest.raises(UserError, match="overhead"):
+        build_inputs({**batch, "obs": obs}, cfg, language=None)
+
+
 def test_nan_depth_is_dropped_with_a_count(batch, caplog):
     bad = {**batch, "obs": {**batch["obs"], "front": dict(batch["obs"]["front"])}}
     depth = bad["obs"]["front"]["depth"].clone()

@@ -180,7 +180,7 @@ def run_episode(
     from mgpp.models.inputs import build_inputs
 
     cfg = agent.cfg
-    cams = list(dict.fromkeys((*cfg.inputs.cameras, cfg.inputs.anchor_camera)))
+    cams = list(dict.fromkeys((*cfg.inputs.cameras, *cfg.inputs.anchor_sources)))
     t_start = time.perf_counter()
     t_inf = t_sim = t_ren = 0.0
     t = time.perf_counter()

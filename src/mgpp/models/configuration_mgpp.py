@@ -109,8 +109,8 @@ class AgentConfig:
 
     @property
     def cameras_needed(self) -> list[str]:
-        """Every camera a sample must carry: the inputs', the anchor camera and the supervision ones."""
-        return list(dict.fromkeys((*self.inputs.cameras, self.inputs.anchor_camera, *self.render.cameras)))
+        """Every camera a sample must carry: the inputs', the anchor cameras and the supervision ones."""
+        return list(dict.fromkeys((*self.inputs.cameras, *self.inputs.anchor_sources, *self.render.cameras)))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -32,7 +32,15 @@ class InputConfig:
     voxel_size: int = CPU_VOXEL_SIZE  # grid side S (paper preset: 100)
     bounds: Bounds = SCENE_BOUNDS  # workspace (xmin, ymin, zmin, xmax, ymax, zmax) in metres
     anchor_camera: str = "front"  # Gaussians are anchored at this camera's in-bounds points
+    anchor_cameras: tuple[str, ...] = ()  # more cameras whose in-bounds points anchor Gaussians too: one
+    # camera's points leave what only the others see uncovered (from overhead, front anchors with their
+    # true colours score 11 dB PSNR in bounds, below a constant colour's 12.7; docs/experiments.md, S)
     max_depth: float = 10.0  # farther depth values are background, not points
+
+    @property
+    def anchor_sources(self) -> tuple[str, ...]:
+        """The cameras whose points anchor Gaussians: anchor_camera, then anchor_cameras."""
+        return tuple(dict.fromkeys((self.anchor_camera, *self.anchor_cameras)))
 
 
 def to_device(batch: Any, device: torch.device | str) -> Any:
@@ -82,19 +90,19 @@ def build_inputs(
 ) -> dict[str, Any]:
     """The batch on ``device`` plus:
 
-    voxels [B, 10, S, S, S] (all input cameras merged), anchor_points [B, H*W, 3] / anchor_colors [B, H*W, 3]
-    (in [0, 1]) / anchor_valid [B, H*W]
-    (the anchor camera's points inside the bounds: where Gaussians are placed), lang_tokens [B, L, D],
+    voxels [B, 10, S, S, S] (all input cameras merged), anchor_points [B, P, 3] / anchor_colors [B, P, 3]
+    (in [0, 1]) / anchor_valid [B, P] (the anchor cameras' points inside the bounds: where Gaussians are
+    placed; P = H*W per anchor camera, in the order of `anchor_sources`), lang_tokens [B, L, D],
     lang_mask [B, L], lang_pooled [B, D].
     Non-finite depth values are dropped with one warning giving their count.
     """
     out = to_device(dict(batch), device)
     obs = out["obs"]
-    missing = [c for c in (*cfg.cameras, cfg.anchor_camera) if c not in obs]
+    missing = [c for c in (*cfg.cameras, *cfg.anchor_sources) if c not in obs]
     if missing:
         raise UserError(f"inputs: batch has no camera(s) {sorted(set(missing))}; has {sorted(obs)}")
     clouds = {
-        c: camera_points(obs[c], c, cfg.max_depth) for c in dict.fromkeys((*cfg.cameras, cfg.anchor_camera))
+        c: camera_points(obs[c], c, cfg.max_depth) for c in dict.fromkeys((*cfg.cameras, *cfg.anchor_sources))
     }
     n_bad = sum(int((~torch.isfinite(obs[c]["depth"])).sum()) for c in clouds)
     if n_bad:
@@ -103,7 +111,9 @@ def build_inputs(
     colors = torch.cat([clouds[c][1] for c in cfg.cameras], 1)
     valid = torch.cat([clouds[c][2] for c in cfg.cameras], 1)
     out["voxels"] = voxelize(points, colors, cfg.bounds, cfg.voxel_size, valid=valid)
-    anchor, anchor_colors, anchor_valid = clouds[cfg.anchor_camera]
+    anchor, anchor_colors, anchor_valid = (
+        torch.cat([clouds[c][i] for c in cfg.anchor_sources], 1) for i in range(3)
+    )
     out["anchor_points"] = anchor
     out["anchor_colors"] = anchor_colors
     out["anchor_valid"] = anchor_valid & in_bounds(anchor, cfg.bounds)
