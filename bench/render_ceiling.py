@@ -1,13 +1,15 @@
 """Render ceiling: the PSNR Gaussians at the anchor points reach with nothing learned.
 
 .venv/bin/python bench/render_ceiling.py --data data/lift_tray_val [--samples 3] [--points 4096 16384]
+    [--anchors front front+overhead] [--scales 0.002 0.005 0.01] [--opacities 0.5 0.9]
 
 Every Gaussian sits exactly at its anchor (a back-projected pixel of an anchor camera inside the scene
 bounds) with that pixel's true colour, an isotropic scale and one opacity for all; the set is rendered
 into the front and overhead cameras and scored like `mgpp diagnose`'s ``current_psnr_inbounds`` (PSNR
 on the pixels whose depth lies inside the bounds). A regressor that predicts colours, scales and
-opacities can do better than a uniform setting, but it cannot cover pixels no anchor reaches: this
-measures what the anchor set (which cameras, how many points) allows, before any training.
+opacities can do better than one uniform setting (and its offsets, up to 4 cm, and scales, up to 5 cm,
+can blur over pixels no anchor reaches), so this is not a strict bound: it measures what the anchor
+set (which cameras, how many points) allows sharply, before any training.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import itertools
 
 import torch
 
+from _machine import machine
 from mgpp.data.samples import SampleDataset, build_samples, collate
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.gaussians import Gaussians, render_gaussians, select_anchor_index
@@ -44,6 +47,7 @@ def main() -> None:
         index, cfg.cameras_needed, cfg.inputs.voxel_size, cfg.inputs.bounds, classes=cfg.classes
     )
     picks = torch.linspace(0, len(ds) - 1, args.samples).round().long().tolist()
+    print(f"machine: {machine()}")
     print(f"{len(picks)} samples of {args.data}; PSNR (dB) on in-bounds pixels, mean over samples")
     print(f"{'anchors':<16} {'points':>6} {'scale':>6} {'opac':>5}  " + "  ".join(f"{c:>8}" for c in CAMERAS))
     for anchors in args.anchors:

@@ -78,6 +78,7 @@ def test_assignment_one_right_neither_and_too_close() -> None:
     true = np.array([[0.0, -0.2, 1.0], [0.0, 0.2, 1.0]])
     assert assignment(true + 0.01, true) == "both_right"  # 1.7 cm off each
     assert assignment(np.array([true[0], [0.3, 0.0, 1.0]]), true) == "one_right"
+    assert assignment(np.array([true[1], [0.3, 0.0, 1.0]]), true) == "one_other"
     assert assignment(true + 0.1, true) == "neither"
     assert assignment(true, np.array([[0.0, 0.0, 1.0], [0.0, 0.05, 1.0]])) is None  # 5 cm apart: ambiguous
 

@@ -71,7 +71,9 @@ def test_more_anchor_cameras_append_their_points(batch):
         assert torch.equal(both[key][:, :n], front[key])
     pts, valid = both["anchor_points"][:, n:], both["anchor_valid"][:, n:]
     assert valid.float().mean() > 0.3 and in_bounds(pts[valid][None], SCENE_BOUNDS).all()
-    assert not torch.equal(pts, front["anchor_points"])
+    overhead = build_inputs(batch, InputConfig(voxel_size=20, anchor_camera="overhead"), language=None)
+    for key in ("anchor_points", "anchor_colors", "anchor_valid"):
+        assert torch.equal(both[key][:, n:], overhead[key])
     obs = {c: v for c, v in batch["obs"].items() if c != "overhead"}
     cfg = InputConfig(voxel_size=20, cameras=("front",), anchor_cameras=("overhead",))
     with pytest.raises(UserError, match="overhead"):

@@ -273,7 +273,19 @@ def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() ->
     assert coords.shape == (3, 4, 4, 4) and coords[:, 3, 1, 2].tolist() == [0.75, 0.25, 0.5]
     feats, lang, mask, proprio = _inputs(b=2)
     assert not hasattr(_tiny(), "condition")
-    model = _tiny(arm_conditioning=True).eval()
+    with pytest.raises(ValueError, match="arm_exclusion"):
+        _tiny(arm_conditioning=True, arm_exclusion=True)
+    fresh = _tiny(arm_conditioning=True, local_features=True).eval()
+    assert "voxel_coords" not in fresh.state_dict()
+    with torch.no_grad():  # the zero-initialized last layer: training starts from the unconditioned heads
+        torch.testing.assert_close(
+            fresh(feats, lang, mask, proprio).trans,
+            _tiny(local_features=True).eval()(feats, lang, mask, proprio).trans,
+        )
+    model = _tiny(arm_conditioning=True, local_features=True).eval()
+    torch.manual_seed(1)
+    for layer in model.condition[::2]:  # as after some training
+        torch.nn.init.normal_(layer.weight)
     here = torch.tensor([[[1, 2, 3], [4, 5, 6]]] * 2)
     there = here.clone()
     there[:, 0] = torch.tensor([15, 12, 9])  # the right arm's voxel moves, the left arm's does not
@@ -288,9 +300,9 @@ def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() ->
     # the left arm's loss trains the conditioning weights, the right arm's does not reach them
     model.train()
     model(feats, lang, mask, proprio, here).trans[:, 0].sum().backward()
-    assert model.condition.weight.grad is None or model.condition.weight.grad.abs().max() == 0
+    assert all(p.grad is None or p.grad.abs().max() == 0 for p in model.condition.parameters())
     model(feats, lang, mask, proprio, here).trans[:, 1].sum().backward()
-    assert model.condition.weight.grad.abs().max() > 0
+    assert all(p.grad.abs().max() > 0 for p in model.condition.parameters())
 
 
 def test_fit_single_target() -> None:

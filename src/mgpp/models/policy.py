@@ -71,10 +71,13 @@ class PolicyConfig:
     # EXCLUSION_INIT) times the other arm's heatmap (softmax, detached, scaled to peak 1): the two targets are
     # not the same place. Run M's left arm took the right arm's button on 25% of held-out samples; with this
     # (run P) the heads learned to outbid the penalty and the arms shared a button more often, not less.
-    arm_conditioning: bool = False  # the left arm's translation head also reads, at every voxel, its offset
-    # from the right arm's target (the expert's in training, the right arm's predicted peak at inference), so
-    # it can learn a relation between the two targets ("of the two named buttons, the one with the larger y
-    # is mine"), which run M's left arm had not: it took the right arm's button on 25% of held-out samples.
+    arm_conditioning: bool = (
+        False  # the left arm's hidden volume (its translation head, and through the pools
+    )
+    # its rotation/gripper MLP) also reads a learned function of each voxel's offset from the right arm's
+    # target: the expert's in training, the right arm's predicted peak at inference. A relation between the
+    # two targets ("of the two named buttons, the one with the larger y is mine"), which run M's left arm had
+    # not learned: it took the right arm's button on 25% of held-out samples. Not with arm_exclusion.
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -209,8 +212,15 @@ class BimanualPerceiver(nn.Module):
         self.trans_head = nn.Conv3d(NUM_ARMS * fd, NUM_ARMS, k, padding=k // 2, groups=NUM_ARMS)  # per arm
         if cfg.arm_exclusion:
             self.exclusion = nn.Parameter(torch.full((NUM_ARMS,), EXCLUSION_INIT))
-        if cfg.arm_conditioning:  # voxel offsets (3 channels, in units of the grid) -> the left arm's hidden
-            self.condition = nn.Conv3d(3, fd, 1)
+        if cfg.arm_conditioning:
+            if cfg.arm_exclusion:  # exclusion would move the right arm's peak after the left arm read it
+                raise UserError("policy: arm_conditioning and arm_exclusion cannot both be on")
+            # offsets (3 channels, fractions of S) -> fd channels added to the left arm's pre-activation. Two
+            # layers, not one: a linear map of (coords - target) would also hand the arm absolute coordinates.
+            # The last layer starts at zero, so training starts from the unconditioned heads.
+            self.condition = nn.Sequential(nn.Conv3d(3, fd, 1), nn.ReLU(inplace=True), nn.Conv3d(fd, fd, 1))
+            nn.init.zeros_(self.condition[2].weight)
+            nn.init.zeros_(self.condition[2].bias)
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
@@ -302,11 +312,14 @@ class BimanualPerceiver(nn.Module):
         if cfg.arm_conditioning:  # arm 0's logits do not depend on arm 1's hidden (grouped conv), so its peak
             # can be read before arm 1 is conditioned on it
             if trans_index is None:
-                lead = translation_argmax(self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S)))[:, 0]
+                w, b = self.trans_head.weight[:1], self.trans_head.bias[:1]  # arm 0's group
+                right = F.conv3d(hid[:, 0], w, b, padding=self.trans_head.padding)  # [B, 1, S, S, S]
+                lead = translation_argmax(right.expand(-1, NUM_ARMS, -1, -1, -1))[:, 0]
             else:
                 lead = trans_index[:, 0]  # [B, 3]
-            offsets = self.voxel_coords - lead[:, :, None, None, None].to(pre.dtype) / S  # [B, 3, S, S, S]
-            hid = torch.stack([hid[:, 0], F.relu(pre[:, 1] + self.condition(offsets))], 1)
+            coords = self.voxel_coords
+            offsets = coords - lead[:, :, None, None, None].to(coords.dtype) / S  # [B, 3, S, S, S]
+            hid = torch.stack([hid[:, 0], F.relu(pre[:, 1] + self.condition(offsets).to(pre.dtype))], 1)
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)

@@ -36,12 +36,13 @@ RENDER_CAMERAS = ("front", "overhead")  # the cameras the render metrics use by 
 # Assignment: a decoded position within this distance (cm) of an expert target is "at" that target. Only
 # samples whose two expert targets lie more than twice this apart are counted, so "at" is never ambiguous.
 ASSIGN_CM = 3.0
-ASSIGNMENTS = ("both_right", "shared", "swapped", "one_right", "neither")
+ASSIGNMENTS = ("both_right", "shared", "swapped", "one_right", "one_other", "neither")
 
 
 def assignment(pred: np.ndarray, true: np.ndarray) -> str | None:
     """How two arms' decoded positions ``pred`` [2, 3] (m) sit on the expert's targets ``true`` [2, 3]: each
-    on its own, both on one, each on the other's, one on its own (the other on neither), or neither;
+    on its own, both on one, each on the other's, one on its own or one on the other's (the other arm on
+    neither target), or neither on any;
     None where the targets are too close to tell (see ASSIGN_CM). A bimanual error that per-arm medians
     hide: run M's left arm took the right arm's button on 25% of held-out samples."""
     if 100.0 * np.linalg.norm(true[0] - true[1]) <= 2 * ASSIGN_CM:
@@ -53,7 +54,9 @@ def assignment(pred: np.ndarray, true: np.ndarray) -> str | None:
         return "shared"
     if at[0, 1] and at[1, 0]:
         return "swapped"
-    return "one_right" if at[0, 0] or at[1, 1] else "neither"
+    if at[0, 0] or at[1, 1]:
+        return "one_right"
+    return "one_other" if at[0, 1] or at[1, 0] else "neither"
 
 
 def _psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
