@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -104,6 +105,28 @@ def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(
     assert [s for s, _ in list_checkpoints(run)] == [2]
     state = load_checkpoint(resolve_checkpoint(run), MGPPAgent(tiny_config("mgpp")), restore_rng=False)
     assert state["step"] == 2
+
+
+def test_nan_gradient_stops_before_the_update(tmp_path, tiny_config, tiny_dataset, monkeypatch):
+    from mgpp.models.modeling_mgpp import MGPPAgent
+
+    real = MGPPAgent.forward
+
+    def poisoned(self, batch, step=0):  # a finite loss whose gradient is NaN at step 3
+        loss, info = real(self, batch, step)
+        if step == 3:
+            loss.register_hook(lambda g: g * float("nan"))
+        return loss, info
+
+    monkeypatch.setattr(MGPPAgent, "forward", poisoned)
+    run = tmp_path / "run"
+    tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=6, save_every=2, num_workers=0,
+                     image_every=0, progress=False, log_every=1)  # fmt: skip
+    with pytest.raises(TrainingError, match=r"step 3: gradient norm is nan .*last good checkpoint: .*000002"):
+        Trainer(tiny_config("mgpp"), tc).fit()
+    assert [s for s, _ in list_checkpoints(run)] == [2]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(math.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in rows)
 
 
 def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, config_file, tiny_dataset):

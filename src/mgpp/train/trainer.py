@@ -337,9 +337,13 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             info["lr"] = set_lr(self.optimizer, lr_at(step, tc))
-            if tc.grad_clip > 0:
-                info["grad_norm"] = float(
-                    torch.nn.utils.clip_grad_norm_(self.agent.parameters(), tc.grad_clip)
+            # The global norm, clipped if asked (max_norm inf: measured only, the gradients scaled by 1).
+            clip = tc.grad_clip if tc.grad_clip > 0 else math.inf
+            info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.agent.parameters(), clip))
+            if not math.isfinite(info["grad_norm"]):  # an update now would make every weight NaN (run S)
+                raise TrainingError(
+                    f"step {step}: gradient norm is {info['grad_norm']} with a finite loss; stopped before "
+                    f"the update, without saving; last good checkpoint: {last_ckpt or 'none'}"
                 )
             self.optimizer.step()
             done = step + 1
