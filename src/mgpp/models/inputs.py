@@ -33,8 +33,8 @@ class InputConfig:
     bounds: Bounds = SCENE_BOUNDS  # workspace (xmin, ymin, zmin, xmax, ymax, zmax) in metres
     anchor_camera: str = "front"  # Gaussians are anchored at this camera's in-bounds points
     anchor_cameras: tuple[str, ...] = ()  # more cameras whose in-bounds points anchor Gaussians too: one
-    # camera's points leave what only the others see uncovered (from overhead, front anchors with their
-    # true colours score 11 dB PSNR in bounds, below a constant colour's 12.7; docs/experiments.md, S)
+    # camera's points leave what only the others see uncovered (from overhead, 16k front anchors with
+    # their true colours score ~9 dB PSNR in bounds; docs/experiments.md, "Render ceiling")
     max_depth: float = 10.0  # farther depth values are background, not points
 
     @property

@@ -71,13 +71,12 @@ class PolicyConfig:
     # EXCLUSION_INIT) times the other arm's heatmap (softmax, detached, scaled to peak 1): the two targets are
     # not the same place. Run M's left arm took the right arm's button on 25% of held-out samples; with this
     # (run P) the heads learned to outbid the penalty and the arms shared a button more often, not less.
-    arm_conditioning: bool = (
-        False  # the left arm's hidden volume (its translation head, and through the pools
-    )
-    # its rotation/gripper MLP) also reads a learned function of each voxel's offset from the right arm's
-    # target: the expert's in training, the right arm's predicted peak at inference. A relation between the
-    # two targets ("of the two named buttons, the one with the larger y is mine"), which run M's left arm had
-    # not learned: it took the right arm's button on 25% of held-out samples. Not with arm_exclusion.
+    arm_conditioning: bool = False  # the left arm's hidden volume (its translation head, and through
+    # the pools its rotation/gripper MLP) also reads a learned function of each voxel's offset from the
+    # right arm's target: the expert's in training, the right arm's predicted peak at inference. A relation
+    # between the two targets ("of the two named buttons, the one with the larger y is mine") that run M's
+    # left arm had not learned. Run R: held-out samples with both arms on one button 29 -> 8 of 141, closed
+    # loop 1/25 -> 5/25 on dual_push_buttons. Not with arm_exclusion.
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
