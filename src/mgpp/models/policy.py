@@ -313,7 +313,7 @@ class BimanualPerceiver(nn.Module):
             if trans_index is None:
                 w, b = self.trans_head.weight[:1], self.trans_head.bias[:1]  # arm 0's group
                 right = F.conv3d(hid[:, 0], w, b, padding=self.trans_head.padding)  # [B, 1, S, S, S]
-                lead = translation_argmax(right.expand(-1, NUM_ARMS, -1, -1, -1))[:, 0]
+                lead = translation_argmax(right)[:, 0]
             else:
                 lead = trans_index[:, 0]  # [B, 3]
             coords = self.voxel_coords
