@@ -43,6 +43,27 @@ def _oracle(agent, shift: int = 0, arms: tuple[int, int] = (0, 1)):
     return agent
 
 
+def _refined_oracle(agent):
+    """The oracle with its coarse peaks one voxel off in x and a refine stage that puts them back."""
+    plain = _oracle(agent, shift=1).act
+
+    def act(v, batch):
+        out = plain(v, batch)
+        t = batch["target"]
+        peak = t["trans_index"].clone()
+        peak[..., 0] = (peak[..., 0] + 1).clamp(max=agent.cfg.inputs.voxel_size - 1)
+        origin = peak - 2
+        cell = ((t["trans_coord"] - origin) * 2).floor().long()  # 5-voxel window, 2 cells per voxel
+        fine = torch.zeros(*peak.shape[:2], 10, 10, 10)
+        for b in range(peak.shape[0]):
+            for a in range(2):
+                fine[b, a, cell[b, a, 0], cell[b, a, 1], cell[b, a, 2]] = 1.0
+        return PolicyOutput(out.trans, out.rot, out.gripper, out.collision, fine, origin, 2)
+
+    agent.act = act
+    return agent
+
+
 @pytest.fixture(scope="module")
 def trained(quickstart):
     agent, _, _, _ = load_agent(quickstart / "train")
@@ -72,6 +93,12 @@ def test_oracle_policy_is_exact_and_a_one_voxel_shift_is_not(quickstart, trained
         a = open_loop(_oracle(agent, arms=arms), language, data, render_cameras=())["assignment"]
         assert a[kind] == n and sum(a[k] for k in ASSIGNMENTS) == n, (arms, a)
     assert "swapped 0" in format_open_loop(perfect)
+    assert "exact_voxel_coarse" not in m and "refine stage" not in format_open_loop(perfect)
+    refined = open_loop(_refined_oracle(agent), language, data, render_cameras=())
+    r = refined["all"]
+    assert r["exact_voxel"] == 1.0 and r["exact_voxel_coarse"] < 0.2
+    assert r["trans_err_cm_median"] < m["trans_err_cm_median"]  # a cell centre is closer than a voxel's
+    assert "refine stage: exact voxel 100% (its coarse peaks: " in format_open_loop(refined)
 
 
 def test_assignment_one_right_neither_and_too_close() -> None:

@@ -8,7 +8,7 @@ import torch
 
 from mgpp.data.samples import SampleDataset, build_samples, collate
 from mgpp.eval.rollout import observation_batch
-from mgpp.geometry.voxel import SCENE_BOUNDS
+from mgpp.geometry.voxel import SCENE_BOUNDS, world_to_grid
 from mgpp.models.configuration_mgpp import METHODS, AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
@@ -67,6 +67,33 @@ def test_each_method_at_the_cpu_preset_runs_a_step_with_its_own_losses(method, d
         assert g.logits.shape[-1] == 4  # background, stabilizing arm, acting arm, task objects
     assert ("next" in out) == (cfg.spec.world_model != "none")
     assert (out.get("leader") is not None) == (cfg.spec.world_model == "hierarchical")
+
+
+def test_refine_stage_trains_on_real_samples_and_moves_the_decoded_targets(dataset, language):
+    import dataclasses
+
+    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.policy import translation_argmax
+
+    cfg = make_config("peract2", "cpu")
+    cfg.policy = dataclasses.replace(cfg.policy, local_features=True, refine_factor=2)
+    agent = MGPPAgent(cfg)
+    batch = _inputs(dataset, cfg, language, rows=(0, 3))
+    loss, info = agent(batch, step=0)
+    loss.backward()
+    assert torch.isfinite(loss) and "loss_refine" in info and 0 <= info["refine_acc"] <= 1
+    assert all(p.grad is not None and p.grad.abs().max() > 0 for p in agent.policy.refine.parameters())
+    agent.eval()
+    out = agent.scene(batch)["policy"]
+    peak = translation_argmax(out.trans)
+    torch.testing.assert_close(out.fine_origin, peak - 2)  # at inference the window is on the peak
+    refined = decode_actions(out, cfg)
+    coarse = decode_actions(dataclasses.replace(out, fine=None), cfg)
+    assert any(
+        not np.allclose(r.arms[a].pos, c.arms[a].pos)
+        for r, c in zip(refined, coarse, strict=True)
+        for a in ARMS
+    )
 
 
 @pytest.mark.slow
@@ -263,6 +290,19 @@ def test_the_agents_decoder_round_trips_discretized_expert_actions():
             angle = (Rotation.from_quat(got.quat).inv() * Rotation.from_quat(a.quat)).magnitude()
             assert np.degrees(angle) <= 3 * 2.5 + 1e-6  # at most half a 5-degree bin on each Euler axis
             assert (got.gripper_open, got.ignore_collisions) == (a.gripper_open, a.ignore_collisions)
+    # with a refine stage the position is its best cell's centre: half a cell (a quarter voxel) from the truth
+    F = 5 * 2
+    fine, origin = torch.zeros(B, 2, F, F, F), torch.zeros(B, 2, 3, dtype=torch.int64)
+    for b in range(B):
+        for j, a in enumerate(truth[b]):
+            coord = world_to_grid(a.pos, bounds, S)
+            origin[b, j] = torch.as_tensor(np.floor(coord) - 2)
+            cell = np.floor((coord - origin[b, j].numpy()) * 2).astype(int)
+            fine[b, j, cell[0], cell[1], cell[2]] = 1
+    refined = decode_actions(PolicyOutput(trans, rot, grip, coll, fine, origin, 2), cfg)
+    for b, action in enumerate(refined):
+        for j, arm in enumerate(ARMS):
+            assert np.all(np.abs(action.arms[arm].pos - truth[b][j].pos) <= half_voxel / 2 + 1e-9)
 
 
 def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the_rest(

@@ -11,12 +11,15 @@ from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyConfig,
     PolicyOutput,
+    cell_offsets,
     exclude_other_arm,
     gaussian_voxel_target,
     local_cubes,
     policy_losses,
     pose_features,
+    refine_centre,
     translation_argmax,
+    translation_coords,
     voxel_coords,
 )
 
@@ -459,3 +462,73 @@ def test_gripper_head_reads_proprio() -> None:
     with torch.no_grad():
         a, b = model(feats, lang, mask, proprio), model(feats, lang, mask, other)
     assert not torch.allclose(a.gripper, b.gripper)
+
+
+def test_local_cubes_of_a_per_arm_volume_read_each_arms_own_channels() -> None:
+    vol = torch.randn(2, 2, 3, 6, 6, 6)
+    idx = torch.tensor([[[2, 3, 4], [1, 1, 1]], [[4, 4, 4], [3, 2, 1]]])
+    cubes = local_cubes(vol, idx, 3)
+    for b in range(2):
+        for a in range(2):
+            x, y, z = idx[b, a].tolist()
+            torch.testing.assert_close(cubes[b, a], vol[b, a, :, x - 1 : x + 2, y - 1 : y + 2, z - 1 : z + 2])
+
+
+def test_refine_centre_follows_the_peak_only_within_the_window() -> None:
+    target = torch.tensor([[[10, 10, 10], [5, 5, 5]]])
+    peak = torch.tensor([[[12, 8, 11], [5, 8, 5]]])  # arm 0 two voxels off (inside +-2), arm 1 three
+    got = refine_centre(peak, target, 5)
+    torch.testing.assert_close(got, torch.tensor([[[12, 8, 11], [5, 5, 5]]]))
+    torch.testing.assert_close(refine_centre(peak, target, 3), target)  # +-1: both too far
+
+
+def test_cell_offsets_are_cell_centres_around_the_centre_voxel() -> None:
+    off = cell_offsets(3, 2)  # 6 cells per axis over voxels -1, 0, +1 of the centre
+    assert off.shape == (3, 6, 6, 6)
+    # cell centres at -1.25, -0.75, ..., 1.25 voxels from the centre voxel's centre, over window // 2 = 1
+    torch.testing.assert_close(off[0, :, 0, 0], torch.tensor([-1.25, -0.75, -0.25, 0.25, 0.75, 1.25]))
+    torch.testing.assert_close(off[2, 0, 0], off[0, :, 0, 0])
+
+
+def test_refine_stage_decodes_the_cell_it_picks_and_is_trained_towards_the_expert_cell() -> None:
+    s = 10
+    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0, refine_factor=2, refine_window=3)
+    inputs = _inputs(b=1, s=s)
+    tgt = _target(1, s, TINY.rotation_bins)
+    tgt["trans_index"] = torch.tensor([[[4, 5, 6], [2, 7, 3]]])
+    tgt["trans_coord"] = tgt["trans_index"].float() + torch.tensor([[[0.1, 0.6, 0.9], [0.7, 0.2, 0.4]]])
+    out = model(*inputs, tgt["trans_index"])
+    assert out.fine.shape == (1, 2, 6, 6, 6) and out.fine_factor == 2
+    # decoding: the window starts one voxel before its centre; the best cell's centre is the target
+    fine = torch.zeros_like(out.fine)
+    fine[0, 0, 3, 1, 5] = 1.0
+    fine[0, 1, 0, 0, 0] = 1.0
+    origin = torch.tensor([[[3, 5, 4], [1, 1, 1]]])
+    coords = translation_coords(PolicyOutput(out.trans, out.rot, out.gripper, out.collision, fine, origin, 2))
+    torch.testing.assert_close(coords, torch.tensor([[[4.75, 5.75, 6.75], [1.25, 1.25, 1.25]]]))
+    # training: the loss reaches the refine convs and fitting it puts both arms' refined voxel on the target
+    with pytest.raises(ValueError, match="trans_coord"):
+        policy_losses(out, {k: v for k, v in tgt.items() if k != "trans_coord"})
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss, info = policy_losses(model(*inputs, tgt["trans_index"]), tgt)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert "loss_refine" in info and info["refine_acc"] == 1.0
+    model.eval()
+    with torch.no_grad():
+        out = model(*inputs)
+    got = translation_coords(out)
+    assert (got.floor().long() == tgt["trans_index"]).all()
+    assert (got - tgt["trans_coord"]).abs().max() <= 0.25 + 1e-6  # within half a cell
+    with pytest.raises(ValueError, match="refine"):
+        _tiny(refine_factor=2, refine_window=4)
+
+
+def test_refine_off_leaves_the_output_and_the_weights_as_before() -> None:
+    model = _tiny()
+    assert not any(k.startswith("refine") for k in model.state_dict())
+    out = model(*_inputs())
+    assert out.fine is None
+    torch.testing.assert_close(translation_coords(out), translation_argmax(out.trans).float() + 0.5)

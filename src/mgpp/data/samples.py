@@ -24,7 +24,7 @@ from mgpp.data.dataset import check_belongs, entry_path, load_manifest
 from mgpp.data.episode import IMAGE_FIELDS, READ_ERRORS, EpisodeError, EpisodeRecord, read_episode
 from mgpp.data.labels import DEFAULT_CLASSES, instance_labels
 from mgpp.geometry.discretize import ROTATION_RESOLUTION, discretize_arm
-from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, world_to_grid
 from mgpp.sim.types import ARMS, ArmAction
 
 log = logging.getLogger(__name__)
@@ -308,8 +308,13 @@ class SampleDataset(Dataset):
             ]
         except ValueError as e:
             raise EpisodeError(file, f"keyframe {step}: {e}") from e
+        index = np.stack([x.trans_index for x in disc])  # [2, 3] int64
+        # the same targets as continuous grid coordinates (for the refine stage), kept inside their voxel
+        coord = world_to_grid(np.asarray(action["pos"], np.float64), self.bounds, self.voxel_size)
+        coord = np.clip(coord, index, index + 1 - 1e-4).astype(np.float32)
         return {
-            "trans_index": np.stack([x.trans_index for x in disc]),  # [2, 3] int64
+            "trans_index": index,
+            "trans_coord": coord,  # [2, 3] float32, floor() = trans_index
             "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
             "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]
             "ignore_collisions": np.array([x.ignore_collisions for x in disc], np.int64),  # [2]

@@ -88,6 +88,21 @@ def world_to_voxel(points: Tensor | np.ndarray, bounds: Bounds | Tensor, size: i
     return idx.numpy() if is_np else idx
 
 
+def world_to_grid(points: np.ndarray, bounds: Bounds, size: int) -> np.ndarray:
+    """Continuous grid coordinates [..., 3] (float64) of world points [..., 3]: voxel i spans [i, i + 1), so
+    floor() of an in-bounds point's coordinates is its `world_to_voxel` index. Not clamped."""
+    size = _check_size(size)
+    lo, hi = (np.asarray(b, np.float64) for b in (bounds[:3], bounds[3:]))
+    return (np.asarray(points, np.float64) - lo) * (size / (hi - lo))
+
+
+def grid_to_world(coords: np.ndarray, bounds: Bounds, size: int) -> np.ndarray:
+    """World points [..., 3] of continuous grid coordinates [..., 3] (the inverse of `world_to_grid`)."""
+    size = _check_size(size)
+    lo, hi = (np.asarray(b, np.float64) for b in (bounds[:3], bounds[3:]))
+    return lo + np.asarray(coords, np.float64) * ((hi - lo) / size)
+
+
 def voxel_to_world(indices: Tensor | np.ndarray, bounds: Bounds | Tensor, size: int) -> Tensor | np.ndarray:
     """World coordinates [..., 3] of the centres of voxels [..., 3] (int). Numpy in, numpy out."""
     size = _check_size(size)

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
-from mgpp.geometry.voxel import voxel_to_world
+from mgpp.geometry.voxel import grid_to_world
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -34,7 +34,7 @@ from mgpp.models.policy import (
     PolicyOutput,
     policy_losses,
     pose_features,
-    translation_argmax,
+    translation_coords,
 )
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
@@ -291,18 +291,19 @@ class MGPPAgent(nn.Module):
 
 
 def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:
-    """Argmax of every head -> continuous per-arm actions at the bin centres, positions clipped into the
-    executor's workspace (the grid's border voxels lie up to 2 cm outside it)."""
-    idx = translation_argmax(out.trans).cpu().numpy()  # [B, 2, 3]
+    """Argmax of every head -> continuous per-arm actions at the bin centres (the refine stage's cell centre
+    when it is on), positions clipped into the executor's workspace (the grid's border voxels lie up to 2
+    cm outside it)."""
+    coords = translation_coords(out).cpu().numpy()  # [B, 2, 3] grid coordinates
     rot = out.rot.argmax(-1).cpu().numpy()  # [B, 2, 3]
     grip = out.gripper.argmax(-1).cpu().numpy()  # [B, 2]
     coll = out.collision.argmax(-1).cpu().numpy()
     size, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
     actions = []
-    for b in range(idx.shape[0]):
+    for b in range(coords.shape[0]):
         arms = {
             arm: ArmAction(
-                pos=clip_to_bounds(voxel_to_world(idx[b, j], bounds, size), WORKSPACE_BOUNDS),
+                pos=clip_to_bounds(grid_to_world(coords[b, j], bounds, size), WORKSPACE_BOUNDS),
                 quat=euler_bins_to_quat(rot[b, j]),
                 gripper_open=float(grip[b, j]),
                 ignore_collisions=float(coll[b, j]),

@@ -77,6 +77,15 @@ class PolicyConfig:
     # between the two targets ("of the two named buttons, the one with the larger y is mine") that run M's
     # left arm had not learned. Run R: held-out samples with both arms on one button 29 -> 8 of 141, closed
     # loop 1/25 -> 5/25 on dual_push_buttons. Not with arm_exclusion.
+    refine_factor: int = 0  # > 0: a second translation stage around the coarse peak (C2F-ARM's and RVT-2's
+    # zoom, here on the same features): a small conv net reads d0 and the arm's hidden volume over a
+    # refine_window^3 cube centred on the peak, upsampled this many times per axis, and picks one sub-voxel
+    # cell; the action goes to that cell's centre. Trained on the coarse peak where it lies within the
+    # window of the target's voxel (the crops it will see at inference), else on the target's voxel, so it
+    # learns to correct one- and two-voxel misses. Run R's arms were within one voxel of the target on 67%
+    # of held-out samples but on it on 38%, and a one-voxel error halves dual_push_buttons (replay). 0 = off
+    refine_window: int = 5  # with refine_factor: odd side of the cube in coarse voxels (5 = +-2 voxels)
+    refine_hidden: int = 32  # with refine_factor: channels of its two 3x3x3 convolutions
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -88,6 +97,9 @@ class PolicyOutput:
     rot: Tensor  # [B, 2, 3, R] Euler-bin logits per arm and axis
     gripper: Tensor  # [B, 2, 2] gripper (closed, open) logits per arm
     collision: Tensor  # [B, 2, 2] ignore_collisions (no, yes) logits per arm
+    fine: Tensor | None = None  # [B, 2, F, F, F] refine-stage logits over the window's sub-voxel cells
+    fine_origin: Tensor | None = None  # [B, 2, 3] int64 grid coordinates of the window's first corner
+    fine_factor: int = 1  # cells per voxel and axis of `fine` (F = refine_window * fine_factor)
 
 
 def pose_features(pos: Tensor, quat: Tensor, bounds: tuple[float, ...]) -> Tensor:
@@ -221,6 +233,22 @@ class BimanualPerceiver(nn.Module):
             nn.init.zeros_(self.condition[2].weight)
             nn.init.zeros_(self.condition[2].bias)
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
+        if cfg.refine_factor:
+            if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
+                raise UserError(
+                    f"policy: refine_factor must be >= 0 and refine_window a positive odd number, got "
+                    f"{cfg.refine_factor} and {cfg.refine_window}"
+                )
+            h = cfg.refine_hidden
+            self.refine = nn.Sequential(  # cube of (d0, hidden, cell offset) -> one logit per cell
+                nn.Conv3d(feature_channels + fd + 3, h, 3, padding=1),
+                nn.LeakyReLU(0.02, inplace=True),
+                nn.Conv3d(h, h, 3, padding=1),
+                nn.LeakyReLU(0.02, inplace=True),
+                nn.Conv3d(h, 1, 1, bias=False),  # a bias would shift every cell's logit alike
+            )
+            offsets = cell_offsets(cfg.refine_window, cfg.refine_factor)
+            self.register_buffer("refine_offsets", offsets, persistent=False)
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
         flat = feature_channels + d_in + fd + d_lat + ic
@@ -322,16 +350,24 @@ class BimanualPerceiver(nn.Module):
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)
+        peak = translation_argmax(trans.detach()) if trans_index is None or cfg.refine_factor else None
+        fine = origin = None
+        if cfg.refine_factor:
+            centre = peak if trans_index is None else refine_centre(peak, trans_index, cfg.refine_window)
+            origin = centre - cfg.refine_window // 2
+            fine = self._refine(features, hid, centre)
 
+        # Full-resolution pools as max over one flattened dim: its backward scatters to the argmax, where
+        # amax's compares the whole volume with the result (~2x the time of the pools at 50^3).
         parts = [
-            features.amax(dim=(2, 3, 4))[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
+            features.flatten(2).max(dim=-1).values[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, C]
             dec.amax(dim=2),  # [B, 2, d_in]
-            hid.amax(dim=(3, 4, 5)),  # [B, 2, fd]
+            hid.flatten(3).max(dim=-1).values,  # [B, 2, fd]
             torch.stack([h.amax(dim=1) for h in arm_latents], 1),  # [B, 2, d_lat]
             prop_vec[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, ic]
         ]
         if cfg.local_features:
-            idx = translation_argmax(trans.detach()) if trans_index is None else trans_index
+            idx = peak if trans_index is None else trans_index
             flat_idx = idx[..., 0] * (S * S) + idx[..., 1] * S + idx[..., 2]  # [B, 2]
             at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
             at_d0 = local_cubes(features, idx, cfg.local_patch).flatten(2)  # [B, 2, C k^3]
@@ -343,7 +379,23 @@ class BimanualPerceiver(nn.Module):
             rot=heads[..., : 3 * R].reshape(B, NUM_ARMS, 3, R),
             gripper=heads[..., 3 * R : 3 * R + 2],
             collision=heads[..., 3 * R + 2 :],
+            fine=fine,
+            fine_origin=origin,
+            fine_factor=max(cfg.refine_factor, 1),
         )
+
+    def _refine(self, features: Tensor, hid: Tensor, centre: Tensor) -> Tensor:
+        """Refine-stage logits [B, 2, F, F, F] in the cube around each arm's voxel ``centre`` [B, 2, 3]."""
+        k, f = self.cfg.refine_window, self.cfg.refine_factor
+        B = features.shape[0]
+        cube = torch.cat(
+            [local_cubes(features, centre, k), local_cubes(hid, centre, k)], 2
+        )  # [B, 2, C+fd, k^3]
+        x = cube.flatten(0, 1)  # [2B, C + fd, k, k, k]
+        if f > 1:
+            x = F.interpolate(x, scale_factor=f, mode="trilinear", align_corners=False)
+        x = torch.cat([x, self.refine_offsets.to(x.dtype).expand(x.shape[0], -1, -1, -1, -1)], 1)
+        return self.refine(x).view(B, NUM_ARMS, k * f, k * f, k * f)
 
 
 def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
@@ -356,10 +408,10 @@ def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
 
 
 def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
-    """The k^3 cube of ``volume`` [B, C, S, S, S] centred on each arm's voxel ``idx`` [B, 2, 3] (x, y, z)
-    -> [B, 2, C, k, k, k]; voxels beyond the grid read as zeros. One gather (no host sync): the same
-    path serves k = 1, the voxel alone."""
-    B, C = volume.shape[0], volume.shape[1]
+    """The k^3 cube of ``volume`` [B, C, S, S, S] (shared by the arms) or [B, 2, C, S, S, S] (one per arm)
+    centred on each arm's voxel ``idx`` [B, 2, 3] (x, y, z) -> [B, 2, C, k, k, k]; voxels beyond the grid
+    read as zeros. One gather (no host sync): the same path serves k = 1, the voxel alone."""
+    B, C = volume.shape[0], volume.shape[-4]
     r = k // 2
     P = volume.shape[-1] + 2 * r  # padded grid size
     padded = F.pad(volume, (r, r) * 3) if r else volume
@@ -368,7 +420,8 @@ def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
     # the cube's first corner is the centre voxel in padded coordinates (centre + r) minus r
     flat = (idx[..., 0, None] + ox.flatten()) * (P * P) + (idx[..., 1, None] + oy.flatten()) * P
     flat = flat + idx[..., 2, None] + oz.flatten()  # [B, 2, k^3]
-    src = padded.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)  # [B, 2, C, P^3]
+    per_arm = volume.dim() == 6
+    src = padded.flatten(3) if per_arm else padded.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
     out = src.gather(3, flat[:, :, None, :].expand(-1, -1, C, -1))  # [B, 2, C, k^3]
     return out.view(B, NUM_ARMS, C, k, k, k)
 
@@ -377,6 +430,31 @@ def voxel_coords(size: int) -> Tensor:
     """[3, S, S, S]: each voxel's (x, y, z) index divided by S, so offsets between voxels lie in (-1, 1)."""
     axis = torch.arange(size, dtype=torch.float32) / size
     return torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))
+
+
+def cell_offsets(window: int, factor: int) -> Tensor:
+    """[3, F, F, F] (F = window * factor): each refine cell's centre relative to the window's centre voxel's
+    centre, in voxels divided by window // 2 (+-1 at the border cells' outer edges; 0 for window 1)."""
+    n = window * factor
+    axis = (torch.arange(n, dtype=torch.float32) + 0.5) / factor - window / 2
+    axis = axis / max(window // 2, 1)
+    return torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"))
+
+
+def refine_centre(peak: Tensor, target: Tensor, window: int) -> Tensor:
+    """The voxel [B, 2, 3] a training step's refine window is centred on: the coarse ``peak`` where it lies
+    within the window of the ``target`` voxel (Chebyshev distance <= window // 2), else the target."""
+    near = (peak - target).abs().amax(-1, keepdim=True) <= window // 2
+    return torch.where(near, peak, target)
+
+
+def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid coordinates
+    """Each arm's decoded target in continuous grid coordinates (voxel i spans [i, i + 1)): the centre of
+    the refine stage's best cell when it is on, else of the coarse peak's voxel."""
+    if out.fine is None:
+        return translation_argmax(out.trans).float() + 0.5
+    cell = translation_argmax(out.fine).float()
+    return out.fine_origin.float() + (cell + 0.5) / out.fine_factor
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
@@ -429,8 +507,11 @@ def policy_losses(
     int64. Each term is summed over arms (and rotation axes) and averaged over the batch; the loss is their
     sum. With ``trans_sigma`` > 0 the translation term is the cross-entropy against
     `gaussian_voxel_target` instead of the one-hot voxel (its floor is then that target's entropy, not 0).
-    info: the four terms, `loss_bc`, and accuracies (trans_acc: exact voxel; rot_acc: per axis bin;
-    rot_acc_all: all three axes right; grip_acc, coll_acc), averaged over batch and arms.
+    With a refine stage (``out.fine``) a fifth term, loss_refine, is the cross-entropy over the window's
+    cells against the cell holding target["trans_coord"] [B, 2, 3] (continuous grid coordinates).
+    info: the terms, `loss_bc`, and accuracies (trans_acc: exact voxel of the coarse peak; refine_acc: of
+    the refined target; rot_acc: per axis bin; rot_acc_all: all three axes right; grip_acc, coll_acc),
+    averaged over batch and arms.
     """
     _check_target(out, target)
     B, S = out.trans.shape[0], out.trans.shape[-1]
@@ -447,13 +528,23 @@ def policy_losses(
         loss_trans = -(soft * F.log_softmax(out.trans.flatten(2), dim=-1)).sum(-1).sum(1).mean()
     else:
         loss_trans = ce(out.trans.flatten(2), flat_t)
+    if out.fine is not None:
+        if "trans_coord" not in target:
+            raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
+        n = out.fine.shape[-1]
+        rel = (target["trans_coord"].to(out.fine.dtype) - out.fine_origin) * out.fine_factor  # in cells
+        cell = rel.floor().long().clamp(0, n - 1)  # inside by construction (refine_centre)
+        flat_f = cell[..., 0] * (n * n) + cell[..., 1] * n + cell[..., 2]
+        loss_refine = ce(out.fine.flatten(2), flat_f)
     terms = {
         "loss_trans": loss_trans,
         "loss_rot": ce(out.rot, rb),
         "loss_grip": ce(out.gripper, grip),
         "loss_coll": ce(out.collision, coll),
     }
-    loss = terms["loss_trans"] + terms["loss_rot"] + terms["loss_grip"] + terms["loss_coll"]
+    if out.fine is not None:
+        terms["loss_refine"] = loss_refine
+    loss = sum(terms.values())
     with torch.no_grad():
         rot_ok = out.rot.argmax(-1) == rb  # [B, 2, 3]
         info = {k: float(v.detach()) for k, v in terms.items()}
@@ -463,4 +554,6 @@ def policy_losses(
         info["rot_acc_all"] = float(rot_ok.all(-1).float().mean())
         info["grip_acc"] = float((out.gripper.argmax(-1) == grip).float().mean())
         info["coll_acc"] = float((out.collision.argmax(-1) == coll).float().mean())
+        if out.fine is not None:  # the refined target's voxel is the expert's (trans_acc: the coarse peak's)
+            info["refine_acc"] = float((translation_coords(out).floor().long() == ti).all(-1).float().mean())
     return loss, info
