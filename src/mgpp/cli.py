@@ -133,6 +133,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if summary["checkpoint"] is not None:  # rank 0 (other ranks return without writing)
         print(f"trained {summary['steps']} steps in {summary['seconds']:.0f} s ({shown})")
         print(f"checkpoint: {summary['checkpoint']}")
+        if summary["new_weights"] is not None:
+            new = summary["new_weights"]
+            shown = f": {', '.join(new[:4])}{', ...' if len(new) > 4 else ''}" if new else ""
+            print(f"initialized from {tc.init_from}; {len(new)} tensors started from their init{shown}")
         fell_back, drawn = summary["augment_fallback"]
         if drawn:
             print(
@@ -410,6 +414,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="M",
         help="one action step per run of keyframes within M metres, no gripper change (default 0.01; 0 = PerAct2's)",
+    )
+    s.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CHECKPOINT",
+        help="start from this checkpoint's weights (RUN, RUN/checkpoints/STEP or a release): fine-tuning, or "
+        "adding a module (e.g. the refine stage via --config) to a trained network; weights the checkpoint "
+        "lacks start from their init, the optimizer and schedule from step 0",
     )
     s.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
     s.add_argument(

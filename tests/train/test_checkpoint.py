@@ -18,6 +18,7 @@ from mgpp.train.checkpoint import (
     keep_last,
     list_checkpoints,
     load_checkpoint,
+    load_weights,
     read_config,
     resolve_checkpoint,
     save_checkpoint,
@@ -306,6 +307,34 @@ def test_missing_and_unexpected_keys_listed(tmp_path):
     msg = str(e.value)
     assert "missing keys [" in msg and "extra.weight" in msg and "hidden2.bias" in msg
     assert "unexpected keys [hidden.bias, hidden.weight]" in msg
+
+
+def test_load_weights_keeps_new_modules_at_init_and_refuses_what_does_not_fit(tmp_path):
+    model, opt = make(0)
+    train_steps(model, opt, 3)
+    save_checkpoint(tmp_path, 3, model, None, {})
+
+    class Extended(Tiny):
+        def __init__(self) -> None:
+            super().__init__()
+            self.extra = nn.Linear(2, 2)
+
+    torch.manual_seed(1)
+    grown = Extended()
+    init = grown.extra.weight.detach().clone()
+    assert load_weights(tmp_path, grown) == ["extra.weight", "extra.bias"]
+    torch.testing.assert_close(grown.hidden.weight, model.hidden.weight)
+    torch.testing.assert_close(grown.extra.weight, init)  # the new module keeps its init
+    with pytest.raises(CheckpointError, match="hidden.weight: checkpoint"):
+        load_weights(tmp_path, make(0, width=6)[0])
+
+    class Smaller(Tiny):
+        def __init__(self) -> None:
+            super().__init__()
+            del self.hidden
+
+    with pytest.raises(CheckpointError, match=r"unexpected keys \[hidden.bias, hidden.weight\]"):
+        load_weights(tmp_path, Smaller())
 
 
 def test_bad_arguments(tmp_path):

@@ -139,6 +139,18 @@ def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, con
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert again.returncode == 1
     assert "already holds checkpoints; pass --resume" in again.stderr
+    # a new run from its weights with a refine stage added: that stage starts from its init, the rest loads
+    grown = json.loads(config_file.read_text())
+    grown["policy"]["refine_factor"] = 2
+    grown_file = tmp_path / "grown.json"
+    grown_file.write_text(json.dumps(grown))
+    init = subprocess.run([*MGPP, *_train_args(grown_file, tiny_dataset, tmp_path / "grown", 1, "--workers", "0",
+                                                "--init-from", str(run))],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert init.returncode == 0, init.stderr[-2000:]
+    assert f"initialized from {run}; 5 tensors started from their init: policy.refine.0.weight" in init.stdout
+    saved = json.loads((tmp_path / "grown" / "config.json").read_text())
+    assert saved["train"]["init_from"] == str(run) and saved["agent"]["policy"]["refine_factor"] == 2
 
 
 def test_resume_refuses_flags_that_differ_from_the_run_and_names_each(tmp_path, config_file, tiny_dataset):

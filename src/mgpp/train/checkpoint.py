@@ -368,6 +368,24 @@ def _check_fit(file: Path, state: dict[str, torch.Tensor], expected: dict[str, A
         raise CheckpointError(f"{file} does not fit the model: " + "; ".join(problems))
 
 
+def load_weights(path: Path, model: nn.Module) -> list[str]:
+    """Load a checkpoint's (or a release's) weights into ``model`` to start a new run from them; returns the
+    model's keys the checkpoint lacks (modules the new config adds, left at their init). Keys the model
+    lacks and shape mismatches are refused: the two networks must agree wherever both have weights."""
+    folder = resolve_checkpoint(path)
+    file = folder / MODEL_FILE
+    try:
+        state = load_file(file, device="cpu")
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"corrupt checkpoint file {file}: {e}") from None
+    target = unwrap_model(model)
+    expected = target.state_dict()
+    missing = [k for k in expected if k not in state]
+    _check_fit(file, {**state, **{k: expected[k] for k in missing}}, expected)
+    target.load_state_dict(state, strict=False)  # fp16 releases are copied into the model's dtype
+    return missing
+
+
 def load_checkpoint(
     path: Path,
     model: nn.Module,

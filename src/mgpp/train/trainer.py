@@ -38,6 +38,7 @@ from mgpp.train.checkpoint import (
     keep_last,
     list_checkpoints,
     load_checkpoint,
+    load_weights,
     read_config,
     resolve_checkpoint,
     save_checkpoint,
@@ -82,6 +83,8 @@ class TrainConfig:
     val_data: list[str] = field(default_factory=list)  # held-out dataset folders for open-loop validation
     val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never
     val_samples: int = 48  # evenly spaced held-out samples per validation
+    init_from: str = ""  # start from this checkpoint's weights (RUN, RUN/checkpoints/STEP or a release);
+    # weights the config adds (e.g. a refine stage) start from their init; optimizer and schedule start anew
 
 
 # Settings a resumed run may change: how long, where, and what is logged; none changes the training itself.
@@ -266,6 +269,9 @@ class Trainer:
         )
         self.agent = MGPPAgent(cfg)
         self.agent.rank = dist.rank
+        self.new_weights: list[str] | None = None  # with init_from: the keys that started from their init
+        if tc.init_from and self._resume_from is None:
+            self.new_weights = load_weights(Path(tc.init_from), self.agent)
         self.optimizer = make_optimizer(self.agent, tc)
         if self._resume_from is not None:
             state = load_checkpoint(self._resume_from, self.agent, self.optimizer, map_location="cpu")
@@ -381,6 +387,7 @@ class Trainer:
             "metrics": last_info,
             "checkpoint": last_ckpt,
             "augment_fallback": (fell_back, drawn),  # this process's samples left untransformed, of all drawn
+            "new_weights": self.new_weights,  # with init_from: keys that started from their init
         }
 
     def _validate(self, writer: Any, step: int, elapsed: float) -> None:
