@@ -69,7 +69,7 @@ def test_each_method_at_the_cpu_preset_runs_a_step_with_its_own_losses(method, d
     assert (out.get("leader") is not None) == (cfg.spec.world_model == "hierarchical")
 
 
-def test_refine_stage_trains_on_real_samples_and_moves_the_decoded_targets(dataset, language):
+def test_refine_stage_learns_on_real_samples_and_decodes_inside_its_window(dataset, language):
     import dataclasses
 
     from mgpp.models.modeling_mgpp import decode_actions
@@ -79,21 +79,27 @@ def test_refine_stage_trains_on_real_samples_and_moves_the_decoded_targets(datas
     cfg.policy = dataclasses.replace(cfg.policy, local_features=True, refine_factor=2)
     agent = MGPPAgent(cfg)
     batch = _inputs(dataset, cfg, language, rows=(0, 3))
-    loss, info = agent(batch, step=0)
-    loss.backward()
-    assert torch.isfinite(loss) and "loss_refine" in info and 0 <= info["refine_acc"] <= 1
-    assert all(p.grad is not None and p.grad.abs().max() > 0 for p in agent.policy.refine.parameters())
+    opt = torch.optim.Adam(agent.policy.refine.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(6):  # only the refine stage learns: its loss alone must fall
+        loss, info = agent(batch, step=0)
+        opt.zero_grad()
+        loss.backward()
+        assert all(p.grad is not None and p.grad.abs().max() > 0 for p in agent.policy.refine.parameters())
+        opt.step()
+        losses.append(info["loss_refine"])
+    assert torch.isfinite(loss) and 0 <= info["refine_acc"] <= 1
+    assert losses[-1] < 0.8 * losses[0], losses
     agent.eval()
     out = agent.scene(batch)["policy"]
     peak = translation_argmax(out.trans)
     torch.testing.assert_close(out.fine_origin, peak - 2)  # at inference the window is on the peak
     refined = decode_actions(out, cfg)
     coarse = decode_actions(dataclasses.replace(out, fine=None), cfg)
-    assert any(
-        not np.allclose(r.arms[a].pos, c.arms[a].pos)
-        for r, c in zip(refined, coarse, strict=True)
-        for a in ARMS
-    )
+    voxel = (np.array(cfg.inputs.bounds[3:]) - np.array(cfg.inputs.bounds[:3])) / cfg.inputs.voxel_size
+    for r, c in zip(refined, coarse, strict=True):  # the refined target lies in the window around the peak
+        for arm in ARMS:
+            assert np.all(np.abs(r.arms[arm].pos - c.arms[arm].pos) <= 2.5 * voxel + 1e-9)
 
 
 @pytest.mark.slow

@@ -472,14 +472,33 @@ def test_local_cubes_of_a_per_arm_volume_read_each_arms_own_channels() -> None:
         for a in range(2):
             x, y, z = idx[b, a].tolist()
             torch.testing.assert_close(cubes[b, a], vol[b, a, :, x - 1 : x + 2, y - 1 : y + 2, z - 1 : z + 2])
+    corner = local_cubes(vol, torch.tensor([[[0, 0, 0], [5, 5, 5]]] * 2), 3)  # half beyond the grid: zeros
+    assert (corner[0, 0, :, 0] == 0).all() and (corner[1, 1, :, 2] == 0).all()
+    torch.testing.assert_close(corner[0, 0, :, 1:, 1:, 1:], vol[0, 0, :, :2, :2, :2])
+    torch.testing.assert_close(corner[1, 1, :, :2, :2, :2], vol[1, 1, :, 4:, 4:, 4:])
 
 
-def test_refine_centre_follows_the_peak_only_within_the_window() -> None:
+def test_refine_cells_sample_the_cube_at_their_offsets() -> None:
+    """A feature linear in position, upsampled as the refine stage does, equals the cells' offsets."""
+    import torch.nn.functional as F
+
+    k, f = 5, 2
+    pos = torch.arange(k, dtype=torch.float32) - k // 2  # voxel centres relative to the centre voxel
+    x = pos.view(1, 1, k, 1, 1).expand(1, 1, k, k, k)
+    up = F.interpolate(x, scale_factor=f, mode="trilinear", align_corners=False)[0, 0]
+    want = cell_offsets(k, f)[0] * (k // 2)  # in voxels
+    inner = slice(1, k * f - 1)  # the outermost half-cells clamp to the border voxel's value
+    torch.testing.assert_close(up[inner], want[inner])
+
+
+def test_refine_centre_is_the_peak_moved_just_enough_to_hold_the_target() -> None:
     target = torch.tensor([[[10, 10, 10], [5, 5, 5]]])
     peak = torch.tensor([[[12, 8, 11], [5, 8, 5]]])  # arm 0 two voxels off (inside +-2), arm 1 three
     got = refine_centre(peak, target, 5)
-    torch.testing.assert_close(got, torch.tensor([[[12, 8, 11], [5, 5, 5]]]))
-    torch.testing.assert_close(refine_centre(peak, target, 3), target)  # +-1: both too far
+    torch.testing.assert_close(got, torch.tensor([[[12, 8, 11], [5, 7, 5]]]))
+    torch.testing.assert_close(refine_centre(peak, target, 3), torch.tensor([[[11, 9, 11], [5, 6, 5]]]))
+    for w in (1, 3, 5):  # the target always lies in the window
+        assert ((refine_centre(peak, target, w) - target).abs() <= w // 2).all()
 
 
 def test_cell_offsets_are_cell_centres_around_the_centre_voxel() -> None:

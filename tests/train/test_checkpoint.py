@@ -15,6 +15,7 @@ from mgpp.train.checkpoint import (
     CHECKPOINTS,
     LAST,
     CheckpointError,
+    export_release,
     keep_last,
     list_checkpoints,
     load_checkpoint,
@@ -335,6 +336,12 @@ def test_load_weights_keeps_new_modules_at_init_and_refuses_what_does_not_fit(tm
 
     with pytest.raises(CheckpointError, match=r"unexpected keys \[hidden.bias, hidden.weight\]"):
         load_weights(tmp_path, Smaller())
+    # an fp16 release loads into the float32 model, equal to the original to fp16 precision
+    release = export_release(tmp_path, tmp_path.parent / "release")
+    fresh = make(5)[0]
+    assert load_weights(release, fresh) == []
+    assert fresh.hidden.weight.dtype == torch.float32
+    torch.testing.assert_close(fresh.hidden.weight, model.hidden.weight, atol=1e-3, rtol=1e-3)
 
 
 def test_bad_arguments(tmp_path):

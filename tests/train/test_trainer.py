@@ -150,7 +150,15 @@ def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, con
     assert init.returncode == 0, init.stderr[-2000:]
     assert f"initialized from {run}; 5 tensors started from their init: policy.refine.0.weight" in init.stdout
     saved = json.loads((tmp_path / "grown" / "config.json").read_text())
-    assert saved["train"]["init_from"] == str(run) and saved["agent"]["policy"]["refine_factor"] == 2
+    assert (
+        saved["train"]["init_from"] == str(run.resolve()) and saved["agent"]["policy"]["refine_factor"] == 2
+    )
+    # resuming it continues from its own checkpoint and does not load the initial weights again
+    more = subprocess.run([*MGPP, *_train_args(grown_file, tiny_dataset, tmp_path / "grown", 2, "--workers", "0",
+                                                "--resume")],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert "initialized from" not in more.stdout and "trained 1 steps" in more.stdout
 
 
 def test_resume_refuses_flags_that_differ_from_the_run_and_names_each(tmp_path, config_file, tiny_dataset):

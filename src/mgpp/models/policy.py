@@ -80,9 +80,9 @@ class PolicyConfig:
     refine_factor: int = 0  # > 0: a second translation stage around the coarse peak (C2F-ARM's and RVT-2's
     # zoom, here on the same features): a small conv net reads d0 and the arm's hidden volume over a
     # refine_window^3 cube centred on the peak, upsampled this many times per axis, and picks one sub-voxel
-    # cell; the action goes to that cell's centre. Trained on the coarse peak where it lies within the
-    # window of the target's voxel (the crops it will see at inference), else on the target's voxel, so it
-    # learns to correct one- and two-voxel misses. Run R's arms were within one voxel of the target on 67%
+    # cell; the action goes to that cell's centre. Trained on windows around the coarse peak (moved just
+    # enough to hold the target's voxel: `refine_centre`), the crops inference sees, so it learns to
+    # correct one- and two-voxel misses. Run R's arms were within one voxel of the target on 67%
     # of held-out samples but on it on 38%, and a one-voxel error halves dual_push_buttons (replay). 0 = off
     refine_window: int = 5  # with refine_factor: odd side of the cube in coarse voxels (5 = +-2 voxels)
     refine_hidden: int = 32  # with refine_factor: channels of its two 3x3x3 convolutions
@@ -410,19 +410,19 @@ def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
 def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
     """The k^3 cube of ``volume`` [B, C, S, S, S] (shared by the arms) or [B, 2, C, S, S, S] (one per arm)
     centred on each arm's voxel ``idx`` [B, 2, 3] (x, y, z) -> [B, 2, C, k, k, k]; voxels beyond the grid
-    read as zeros. One gather (no host sync): the same path serves k = 1, the voxel alone."""
-    B, C = volume.shape[0], volume.shape[-4]
-    r = k // 2
-    P = volume.shape[-1] + 2 * r  # padded grid size
-    padded = F.pad(volume, (r, r) * 3) if r else volume
-    off = torch.arange(k, device=idx.device)
+    read as zeros. One gather from the unpadded volume (no host sync, no padded copy of the volume): the
+    same path serves k = 1, the voxel alone."""
+    B, C, S = volume.shape[0], volume.shape[-4], volume.shape[-1]
+    off = torch.arange(k, device=idx.device) - k // 2
     ox, oy, oz = torch.meshgrid(off, off, off, indexing="ij")  # x-major, as the cube's layout
-    # the cube's first corner is the centre voxel in padded coordinates (centre + r) minus r
-    flat = (idx[..., 0, None] + ox.flatten()) * (P * P) + (idx[..., 1, None] + oy.flatten()) * P
-    flat = flat + idx[..., 2, None] + oz.flatten()  # [B, 2, k^3]
+    pos = idx[..., None, :] + torch.stack([ox.flatten(), oy.flatten(), oz.flatten()], -1)  # [B, 2, k^3, 3]
+    inside = ((pos >= 0) & (pos < S)).all(-1)  # [B, 2, k^3]
+    pos = pos.clamp(0, S - 1)
+    flat = pos[..., 0] * (S * S) + pos[..., 1] * S + pos[..., 2]  # [B, 2, k^3]
     per_arm = volume.dim() == 6
-    src = padded.flatten(3) if per_arm else padded.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
+    src = volume.flatten(3) if per_arm else volume.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
     out = src.gather(3, flat[:, :, None, :].expand(-1, -1, C, -1))  # [B, 2, C, k^3]
+    out = out * inside[:, :, None, :].to(out.dtype)
     return out.view(B, NUM_ARMS, C, k, k, k)
 
 
@@ -434,7 +434,7 @@ def voxel_coords(size: int) -> Tensor:
 
 def cell_offsets(window: int, factor: int) -> Tensor:
     """[3, F, F, F] (F = window * factor): each refine cell's centre relative to the window's centre voxel's
-    centre, in voxels divided by window // 2 (+-1 at the border cells' outer edges; 0 for window 1)."""
+    centre, in voxels divided by max(window // 2, 1) (+-1 at the border voxels' centres)."""
     n = window * factor
     axis = (torch.arange(n, dtype=torch.float32) + 0.5) / factor - window / 2
     axis = axis / max(window // 2, 1)
@@ -442,10 +442,12 @@ def cell_offsets(window: int, factor: int) -> Tensor:
 
 
 def refine_centre(peak: Tensor, target: Tensor, window: int) -> Tensor:
-    """The voxel [B, 2, 3] a training step's refine window is centred on: the coarse ``peak`` where it lies
-    within the window of the ``target`` voxel (Chebyshev distance <= window // 2), else the target."""
-    near = (peak - target).abs().amax(-1, keepdim=True) <= window // 2
-    return torch.where(near, peak, target)
+    """The voxel [B, 2, 3] a training step's refine window is centred on: the coarse ``peak``, moved per
+    axis just far enough towards the ``target`` voxel that the window holds it. Near peaks give the crops
+    inference sees; far ones (early in training) put the target at the window's side facing the peak,
+    not always at its centre, which would teach the stage that the centre is right."""
+    r = window // 2
+    return target + (peak - target).clamp(-r, r)
 
 
 def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid coordinates
@@ -468,6 +470,16 @@ def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B
 
 def _check_target(out: PolicyOutput, target: dict) -> None:
     B, A, S, R = out.trans.shape[0], out.trans.shape[1], out.trans.shape[-1], out.rot.shape[-1]
+    if out.fine is not None:
+        if "trans_coord" not in target:
+            raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
+        tc = target["trans_coord"]
+        if tuple(tc.shape) != (B, A, 3) or not tc.is_floating_point():
+            raise ValueError(
+                f"target['trans_coord']: expected float [{B}, {A}, 3], got {tc.dtype} {list(tc.shape)}"
+            )
+        if "trans_index" in target and not bool((tc.float().floor().long() == target["trans_index"]).all()):
+            raise ValueError("target['trans_coord']: must lie in the voxels of target['trans_index']")
     spec = {
         "trans_index": ((B, A, 3), S),
         "rot_bins": ((B, A, 3), R),
@@ -529,11 +541,10 @@ def policy_losses(
     else:
         loss_trans = ce(out.trans.flatten(2), flat_t)
     if out.fine is not None:
-        if "trans_coord" not in target:
-            raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
         n = out.fine.shape[-1]
-        rel = (target["trans_coord"].to(out.fine.dtype) - out.fine_origin) * out.fine_factor  # in cells
-        cell = rel.floor().long().clamp(0, n - 1)  # inside by construction (refine_centre)
+        # float32 whatever the logits' dtype: fp16 / bf16 grid coordinates lose the sub-voxel position
+        rel = (target["trans_coord"].float() - out.fine_origin) * out.fine_factor  # in cells
+        cell = rel.floor().long()  # inside the window by construction (refine_centre, _check_target)
         flat_f = cell[..., 0] * (n * n) + cell[..., 1] * n + cell[..., 2]
         loss_refine = ce(out.fine.flatten(2), flat_f)
     terms = {

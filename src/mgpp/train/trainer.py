@@ -236,7 +236,8 @@ class Trainer:
                 f"{self.run} already holds checkpoints; pass --resume to continue it or choose another --out"
             )
         else:
-            self.tc = replace(train_cfg, data=data, val_data=val_data)
+            init = _absolute([train_cfg.init_from])[0] if train_cfg.init_from else ""
+            self.tc = replace(train_cfg, data=data, val_data=val_data, init_from=init)
         if not self.tc.data:
             raise TrainingError("no dataset folders given (--data DIR [DIR ...])")
 
@@ -271,6 +272,13 @@ class Trainer:
         self.agent.rank = dist.rank
         self.new_weights: list[str] | None = None  # with init_from: the keys that started from their init
         if tc.init_from and self._resume_from is None:
+            src = read_config(Path(tc.init_from)).get("agent", {})  # same shapes can still mean other things
+            theirs = (tuple(src.get("inputs", {}).get("bounds", ())), src.get("classes"))
+            if theirs != (tuple(cfg.inputs.bounds), cfg.classes):
+                raise UserError(
+                    f"--init-from {tc.init_from}: its scene bounds or instance classes differ from this run's "
+                    f"({theirs[0]} {theirs[1]} vs {tuple(cfg.inputs.bounds)} {cfg.classes})"
+                )
             self.new_weights = load_weights(Path(tc.init_from), self.agent)
         self.optimizer = make_optimizer(self.agent, tc)
         if self._resume_from is not None:
@@ -401,6 +409,7 @@ class Trainer:
             "train_minutes": (self._train_s0 + elapsed - self._val_s) / 60.0,
             **{k: m[k] for k in ("trans_err_cm_median", "exact_voxel", "within_1_voxel", "within_2_cm")},
             **{k: m[k] for k in ("rot_err_deg_median", "rot_within_10_deg", "gripper_acc", "collision_acc")},
+            **({"exact_voxel_coarse": m["exact_voxel_coarse"]} if "exact_voxel_coarse" in m else {}),
         }
         a = res["assignment"]
         if a["samples"]:  # fractions of the samples whose two targets are apart (see validation.assignment)
