@@ -135,8 +135,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"checkpoint: {summary['checkpoint']}")
         if summary["new_weights"] is not None:
             new = summary["new_weights"]
-            shown = f": {', '.join(new[:4])}{', ...' if len(new) > 4 else ''}" if new else ""
-            print(f"initialized from {tc.init_from}; {len(new)} tensors started from their init{shown}")
+            listed = f": {', '.join(new[:4])}{', ...' if len(new) > 4 else ''}" if new else ""
+            print(f"initialized from {tc.init_from}; {len(new)} tensors started from their init{listed}")
         fell_back, drawn = summary["augment_fallback"]
         if drawn:
             print(

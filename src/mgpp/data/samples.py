@@ -310,7 +310,7 @@ class SampleDataset(Dataset):
             raise EpisodeError(file, f"keyframe {step}: {e}") from e
         index = np.stack([x.trans_index for x in disc])  # [2, 3] int64
         # the same targets as continuous grid coordinates (for the refine stage), kept inside their voxel
-        coord = world_to_grid(np.asarray(action["pos"], np.float64), self.bounds, self.voxel_size)
+        coord = world_to_grid(action["pos"], self.bounds, self.voxel_size)
         coord = np.clip(coord, index, index + 1 - 1e-4).astype(np.float32)
         return {
             "trans_index": index,

@@ -470,16 +470,6 @@ def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B
 
 def _check_target(out: PolicyOutput, target: dict) -> None:
     B, A, S, R = out.trans.shape[0], out.trans.shape[1], out.trans.shape[-1], out.rot.shape[-1]
-    if out.fine is not None:
-        if "trans_coord" not in target:
-            raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
-        tc = target["trans_coord"]
-        if tuple(tc.shape) != (B, A, 3) or not tc.is_floating_point():
-            raise ValueError(
-                f"target['trans_coord']: expected float [{B}, {A}, 3], got {tc.dtype} {list(tc.shape)}"
-            )
-        if "trans_index" in target and not bool((tc.float().floor().long() == target["trans_index"]).all()):
-            raise ValueError("target['trans_coord']: must lie in the voxels of target['trans_index']")
     spec = {
         "trans_index": ((B, A, 3), S),
         "rot_bins": ((B, A, 3), R),
@@ -496,6 +486,16 @@ def _check_target(out: PolicyOutput, target: dict) -> None:
             raise ValueError(
                 f"target[{key!r}]: values must lie in 0..{n - 1}, got {int(t.min())}..{int(t.max())}"
             )
+    if out.fine is not None:
+        if "trans_coord" not in target:
+            raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
+        tc = target["trans_coord"]
+        if tuple(tc.shape) != (B, A, 3) or not tc.is_floating_point():
+            raise ValueError(
+                f"target['trans_coord']: expected float [{B}, {A}, 3], got {tc.dtype} {list(tc.shape)}"
+            )
+        if not bool((tc.float().floor().long() == target["trans_index"]).all()):
+            raise ValueError("target['trans_coord']: must lie in the voxels of target['trans_index']")
 
 
 def gaussian_voxel_target(index: Tensor, size: int, sigma: float) -> Tensor:
@@ -540,13 +540,6 @@ def policy_losses(
         loss_trans = -(soft * F.log_softmax(out.trans.flatten(2), dim=-1)).sum(-1).sum(1).mean()
     else:
         loss_trans = ce(out.trans.flatten(2), flat_t)
-    if out.fine is not None:
-        n = out.fine.shape[-1]
-        # float32 whatever the logits' dtype: fp16 / bf16 grid coordinates lose the sub-voxel position
-        rel = (target["trans_coord"].float() - out.fine_origin) * out.fine_factor  # in cells
-        cell = rel.floor().long()  # inside the window by construction (refine_centre, _check_target)
-        flat_f = cell[..., 0] * (n * n) + cell[..., 1] * n + cell[..., 2]
-        loss_refine = ce(out.fine.flatten(2), flat_f)
     terms = {
         "loss_trans": loss_trans,
         "loss_rot": ce(out.rot, rb),
@@ -554,7 +547,12 @@ def policy_losses(
         "loss_coll": ce(out.collision, coll),
     }
     if out.fine is not None:
-        terms["loss_refine"] = loss_refine
+        n = out.fine.shape[-1]
+        # float32 whatever the logits' dtype: fp16 / bf16 grid coordinates lose the sub-voxel position
+        rel = (target["trans_coord"].float() - out.fine_origin) * out.fine_factor  # in cells
+        cell = rel.floor().long()  # inside the window by construction (refine_centre, _check_target)
+        flat_f = cell[..., 0] * (n * n) + cell[..., 1] * n + cell[..., 2]
+        terms["loss_refine"] = ce(out.fine.flatten(2), flat_f)
     loss = sum(terms.values())
     with torch.no_grad():
         rot_ok = out.rot.argmax(-1) == rb  # [B, 2, 3]
