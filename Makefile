@@ -11,8 +11,10 @@ $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
+# The install is ~7 GB (torch's PyPI wheel pulls its CUDA libraries) and CI once ran out of disk here:
+# --no-cache-dir keeps pip from storing a second copy of what it downloads.
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q --no-cache-dir -e ".[dev]"
 	$(PY) -m mgpp.sim.gl
 	$(PY) -m mgpp.render.build
 	touch $(STAMP)

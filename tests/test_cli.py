@@ -63,6 +63,15 @@ def test_non_positive_counts(tmp_path, args):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("value", ["-0.1", "nan", "inf", "ten"])
+def test_min_arm_separation_must_be_a_distance(tmp_path, value):
+    res = _run("eval", "--checkpoint", "c", "--task", "bimanual_push_box", "--min-arm-separation", value,
+               "--out", str(tmp_path / "o"))  # fmt: skip
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.splitlines()[-1].startswith("mgpp eval: error: argument --min-arm-separation: ")
+    assert not (tmp_path / "o").exists()
+
+
 def test_unknown_key_in_a_checkpoint_config_names_file_and_key(tmp_path, tiny_config):
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import save_checkpoint

@@ -24,6 +24,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _metres(text: str) -> float:
+    """argparse type: a finite distance >= 0 in metres."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of metres, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite distance >= 0, got {text}")
+    return value
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from mgpp.sim.tasks import task_info, task_names
 
@@ -163,6 +174,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         video_cameras=tuple(args.video_cameras),
         workers=args.workers,
         device=args.device,
+        min_arm_separation=args.min_arm_separation,
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -538,6 +550,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-steps", type=_positive_int, default=25, help="keyframe steps per episode (default 25)"
     )
     s.add_argument("--out", required=True, help="output folder")
+    s.add_argument(
+        "--min-arm-separation",
+        type=_metres,
+        default=None,
+        metavar="M",
+        help="decode the two arms' targets jointly when their peaks lie closer than M metres (two grippers "
+        "cannot share one grasp); default: the checkpoint's policy.min_arm_separation (0 = off)",
+    )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
     s.add_argument("--workers", type=_positive_int, default=1, help="parallel episode processes (default 1)")

@@ -105,6 +105,29 @@ def test_interrupted_evaluation_skips_finished_episodes(quickstart, tmp_path):
     assert [e["seed"] for e in more["per_episode"]] == [1000, 1001]
 
 
+def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun(quickstart, tmp_path):
+    out = tmp_path / "ev"
+    cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=1)
+    plain = evaluate(cfg, progress=False)
+    assert plain["min_arm_separation"] == 0.0  # the checkpoint's own value
+    apart = evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
+    assert apart["min_arm_separation"] == 0.1
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["min_arm_separation"] for r in records] == [0.0, 0.1]  # rerun, not reused
+    evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # same decoding: reused
+
+
+def test_episodes_logged_before_min_arm_separation_count_as_decoded_without_it(tmp_path):
+    from mgpp.eval.rollout import EpisodeResult, _done_episodes
+
+    ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0, 0, 0)
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps({**ok.__dict__, "checkpoint": "C", "max_steps": 25}) + "\n")  # an older line
+    assert list(_done_episodes(log, "C", 25, 0.0)) == [(TASK, 1000)]
+    assert _done_episodes(log, "C", 25, 0.1) == {}
+
+
 def _info(method: str, seed: int, rates: dict[str, float]) -> dict:
     per_task = {t: {"pc_success": r, "n_episodes": 25, "successes": round(r / 4)} for t, r in rates.items()}
     return {"method": method, "train_seed": seed, "step": 100, "checkpoint": f"runs/{method}{seed}",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -18,6 +19,7 @@ from mgpp.models.policy import (
     policy_losses,
     pose_features,
     refine_centre,
+    separated_peaks,
     translation_argmax,
     translation_coords,
     voxel_coords,
@@ -551,3 +553,56 @@ def test_refine_off_leaves_the_output_and_the_weights_as_before() -> None:
     out = model(*_inputs())
     assert out.fine is None
     torch.testing.assert_close(translation_coords(out), translation_argmax(out.trans).float() + 0.5)
+
+
+def test_separated_peaks_moves_the_less_costly_arm_off_a_shared_voxel() -> None:
+    s, m = 10, (0.02, 0.03, 0.01)  # non-cubic voxels: separation is measured in metres
+    trans = torch.zeros(1, 2, s, s, s)
+    trans[0, 0, 5, 5, 5] = 8.0  # right arm: sure of (5, 5, 5) ...
+    trans[0, 0, 5, 1, 5] = 6.0  # ... its second choice 12 cm away in y
+    trans[0, 1, 5, 5, 5] = 9.0  # left arm: surer still of the same voxel
+    trans[0, 1, 5, 8, 5] = 3.0  # its second choice is weak
+    assert translation_argmax(trans)[0].tolist() == [[5, 5, 5], [5, 5, 5]]
+    # moving the right arm costs 2 nats, moving the left 6: the right arm moves
+    got = separated_peaks(trans, m, 0.1)
+    assert got[0].tolist() == [[5, 1, 5], [5, 5, 5]]
+    # peaks already far enough apart, or no separation asked: each arm's own argmax
+    far = trans.clone()
+    far[0, 1, 5, 9, 5] = 20.0  # 12 cm from the right arm's peak
+    assert separated_peaks(far, m, 0.1).tolist() == translation_argmax(far).tolist()
+    assert separated_peaks(trans, m, 0.0).tolist() == translation_argmax(trans).tolist()
+    # a row of a batch is repaired on its own: the other keeps its argmax
+    both = torch.cat([far, trans])
+    assert separated_peaks(both, m, 0.1).tolist() == [
+        far_peaks := translation_argmax(far)[0].tolist(),
+        got[0].tolist(),
+    ]
+    assert far_peaks == [[5, 5, 5], [5, 9, 5]]
+    # every repaired pair lies at least the separation apart (random heatmaps)
+    rand = torch.randn(4, 2, s, s, s) * 3
+    pair = separated_peaks(rand, m, 0.05)
+    gap = ((pair[:, 0] - pair[:, 1]).float() * torch.tensor(m)).norm(dim=-1)
+    assert (gap >= 0.05).all()
+
+
+def test_min_arm_separation_decodes_the_arms_apart_at_inference_only() -> None:
+    s = 10
+    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0).eval()
+    model.voxel_metres = (0.02, 0.02, 0.02)
+    inputs = _inputs(b=1, s=s)
+    with torch.no_grad():
+        model.trans_head.weight.zero_()
+        model.trans_head.bias.zero_()  # flat heatmaps: both arms' argmax is voxel (0, 0, 0)
+        out = model(*inputs)
+        assert out.peak.tolist() == [[[0, 0, 0], [0, 0, 0]]]
+        model.cfg = replace(model.cfg, min_arm_separation=0.05)
+        out = model(*inputs)
+    assert out.peak is not None
+    gap = ((out.peak[0, 0] - out.peak[0, 1]).float() * 0.02).norm()
+    assert gap >= 0.05
+    torch.testing.assert_close(translation_coords(out), out.peak.float() + 0.5)  # the action uses it
+    # training reads the expert's voxels: no decoded peak
+    tgt = torch.tensor([[[1, 2, 3], [4, 5, 6]]])
+    assert model(*inputs, tgt).peak is None
+    with pytest.raises(ValueError, match="min_arm_separation"):
+        _tiny(min_arm_separation=float("nan"))

@@ -14,7 +14,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,8 @@ class EvalConfig:
     video_every: int = 2  # control steps between video frames
     workers: int = 1  # parallel episode processes
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
+    min_arm_separation: float | None = None  # metres between the arms' decoded targets
+    # (policy.min_arm_separation, inference only); None = the checkpoint's own value
 
 
 @dataclass
@@ -63,8 +65,11 @@ class EpisodeResult:
     crashed: bool = False
 
 
-def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
-    """(agent in eval mode, the run's full config dict, checkpoint folder, its training step)."""
+def load_agent(
+    checkpoint: str | Path, device: str = "cpu", min_arm_separation: float | None = None
+) -> tuple[Any, dict, Path, int]:
+    """(agent in eval mode, the run's full config dict, checkpoint folder, its training step);
+    ``min_arm_separation`` (metres) replaces the checkpoint's inference-only policy setting."""
     from mgpp.models.configuration_mgpp import AgentConfig
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
@@ -75,6 +80,8 @@ def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, 
         cfg = AgentConfig.from_dict(full["agent"])
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{path / 'config.json'}: {e}") from None
+    if min_arm_separation is not None:
+        cfg = replace(cfg, policy=replace(cfg.policy, min_arm_separation=float(min_arm_separation)))
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
@@ -250,7 +257,7 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
     torch.set_num_threads(threads)
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device)
+    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, cfg.min_arm_separation)
     language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
     _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
 
@@ -285,7 +292,11 @@ def _drop_torn_tail(path: Path) -> None:
             f.truncate(data.rfind(b"\n") + 1)
 
 
-def _done_episodes(path: Path, checkpoint: str, max_steps: int) -> dict[tuple[str, int], EpisodeResult]:
+def _done_episodes(
+    path: Path, checkpoint: str, max_steps: int, separation: float = 0.0
+) -> dict[tuple[str, int], EpisodeResult]:
+    """Episodes of episodes.jsonl run with this checkpoint, step budget and decoding (records from before
+    `min_arm_separation` existed decoded with 0)."""
     done = {}
     if not path.exists():
         return done
@@ -297,7 +308,8 @@ def _done_episodes(path: Path, checkpoint: str, max_steps: int) -> dict[tuple[st
             d = json.loads(line)
         except json.JSONDecodeError:  # a line cut by a kill: that episode is simply redone
             continue
-        if d.pop("checkpoint", None) == checkpoint and d.pop("max_steps", None) == max_steps:
+        same = (d.pop("checkpoint", None), d.pop("max_steps", None), d.pop("min_arm_separation", 0.0))
+        if same == (checkpoint, max_steps, separation):
             r = EpisodeResult(**d)
             if not r.crashed:  # a crashed episode is run again
                 done[(r.task, r.seed)] = r
@@ -318,15 +330,18 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
-    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
+    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", cfg.min_arm_separation)
+    separation = agent.cfg.policy.min_arm_separation  # the value every worker decodes with
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)
     # workers load exactly this folder, on the resolved device
-    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device})
+    cfg = EvalConfig(
+        **{**asdict(cfg), "checkpoint": str(ckpt), "device": device, "min_arm_separation": separation}
+    )
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
-    done = _done_episodes(log_path, str(ckpt), cfg.max_steps)
+    done = _done_episodes(log_path, str(ckpt), cfg.max_steps, separation)
     jobs = [
         (task, i, cfg.start_seed + i)
         for task in cfg.tasks
@@ -351,7 +366,15 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         def record(r: EpisodeResult) -> None:
             results.append(r)
             log_file.write(
-                json.dumps({**asdict(r), "checkpoint": str(ckpt), "max_steps": cfg.max_steps}) + "\n"
+                json.dumps(
+                    {
+                        **asdict(r),
+                        "checkpoint": str(ckpt),
+                        "max_steps": cfg.max_steps,
+                        "min_arm_separation": separation,
+                    }
+                )
+                + "\n"
             )
             log_file.flush()
             if bar is not None:
@@ -413,6 +436,7 @@ def eval_info(
         "preset": full["agent"].get("preset"),
         "train_seed": full.get("train", {}).get("seed"),
         "max_steps": cfg.max_steps,
+        "min_arm_separation": cfg.min_arm_separation or 0.0,
         "start_seed": cfg.start_seed,
         "per_task": per_task,
         "aggregated": {

@@ -78,7 +78,9 @@ class MGPPAgent(nn.Module):
         torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
         feat = cfg.encoder.out_channels
         self.encoder = VoxelEncoder3D(cfg.encoder)
-        self.policy = BimanualPerceiver(cfg.policy, feat, cfg.inputs.voxel_size, cfg.lang_dim)
+        lo, hi, S = cfg.inputs.bounds[:3], cfg.inputs.bounds[3:], cfg.inputs.voxel_size
+        voxel_metres = tuple((h - low) / S for low, h in zip(lo, hi, strict=True))
+        self.policy = BimanualPerceiver(cfg.policy, feat, S, cfg.lang_dim, voxel_metres)
         self.regressor = (
             GaussianRegressor(cfg.gaussians, feat, cfg.num_classes if spec.instance_logits else 0)
             if spec.gaussians

@@ -86,6 +86,11 @@ class PolicyConfig:
     # of held-out samples but on it on 38%, and a one-voxel error halves dual_push_buttons (replay). 0 = off
     refine_window: int = 5  # with refine_factor: odd side of the cube in coarse voxels (5 = +-2 voxels)
     refine_hidden: int = 32  # with refine_factor: channels of its two 3x3x3 convolutions
+    min_arm_separation: float = 0.0  # metres, inference only (no weights; `mgpp eval --min-arm-separation`
+    # sets it for a trained checkpoint): when the two arms' peaks are closer than this, the pair is decoded
+    # jointly instead (`separated_peaks`): two grippers cannot share one grasp. lift_tray's first-move
+    # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning the left
+    # arm stays conditioned on the right arm's own argmax. 0 = each arm's own argmax
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -100,6 +105,8 @@ class PolicyOutput:
     fine: Tensor | None = None  # [B, 2, F, F, F] refine-stage logits over the window's sub-voxel cells
     fine_origin: Tensor | None = None  # [B, 2, 3] int64 grid coordinates of the window's first corner
     fine_factor: int = 1  # cells per voxel and axis of `fine` (F = refine_window * fine_factor)
+    peak: Tensor | None = None  # [B, 2, 3] int64 coarse voxels decoded at inference (argmax, or
+    # `separated_peaks` with min_arm_separation); None in training
 
 
 def pose_features(pos: Tensor, quat: Tensor, bounds: tuple[float, ...]) -> Tensor:
@@ -170,13 +177,22 @@ class _SelfBlock(nn.Module):
 class BimanualPerceiver(nn.Module):
     """PerceiverIO bimanual policy: (features, language, proprio) -> PolicyOutput of per-arm logits."""
 
-    def __init__(self, cfg: PolicyConfig, feature_channels: int, voxel_size: int, lang_dim: int) -> None:
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        feature_channels: int,
+        voxel_size: int,
+        lang_dim: int,
+        voxel_metres: tuple[float, float, float] = (1.0, 1.0, 1.0),  # a voxel's extent per axis (x, y, z):
+        # the scale of min_arm_separation
+    ) -> None:
         super().__init__()
         p = cfg.patch_size
         if voxel_size < p or voxel_size % p != 0:
             raise UserError(f"voxel_size: must be a positive multiple of patch_size={p}, got {voxel_size}")
         if cfg.num_latents < 2 or cfg.num_latents % NUM_ARMS != 0:
             raise UserError(f"num_latents: must be even (one half per arm), got {cfg.num_latents}")
+        self.voxel_metres = tuple(float(m) for m in voxel_metres)
         self.cfg, self.feature_channels, self.voxel_size, self.lang_dim = (
             cfg,
             feature_channels,
@@ -233,6 +249,8 @@ class BimanualPerceiver(nn.Module):
             nn.init.zeros_(self.condition[2].weight)
             nn.init.zeros_(self.condition[2].bias)
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
+        if not cfg.min_arm_separation >= 0:  # also refuses NaN
+            raise UserError(f"min_arm_separation: must be >= 0 metres, got {cfg.min_arm_separation}")
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
                 raise UserError(
@@ -350,7 +368,11 @@ class BimanualPerceiver(nn.Module):
         trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)
-        peak = translation_argmax(trans.detach()) if trans_index is None or cfg.refine_factor else None
+        peak = None
+        if trans_index is None and cfg.min_arm_separation > 0:
+            peak = separated_peaks(trans.detach(), self.voxel_metres, cfg.min_arm_separation)
+        elif trans_index is None or cfg.refine_factor:
+            peak = translation_argmax(trans.detach())
         fine = origin = None
         if cfg.refine_factor:
             centre = peak if trans_index is None else refine_centre(peak, trans_index, cfg.refine_window)
@@ -382,6 +404,7 @@ class BimanualPerceiver(nn.Module):
             fine=fine,
             fine_origin=origin,
             fine_factor=max(cfg.refine_factor, 1),
+            peak=peak if trans_index is None else None,
         )
 
     def _refine(self, features: Tensor, hid: Tensor, centre: Tensor) -> Tensor:
@@ -454,9 +477,49 @@ def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid 
     """Each arm's decoded target in continuous grid coordinates (voxel i spans [i, i + 1)): the centre of
     the refine stage's best cell when it is on, else of the coarse peak's voxel."""
     if out.fine is None:
-        return translation_argmax(out.trans).float() + 0.5
+        peak = translation_argmax(out.trans) if out.peak is None else out.peak
+        return peak.float() + 0.5
     cell = translation_argmax(out.fine).float()
     return out.fine_origin.float() + (cell + 0.5) / out.fine_factor
+
+
+def separated_peaks(
+    trans: Tensor, voxel_metres: tuple[float, float, float], min_dist: float
+) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64
+    """Each arm's argmax voxel, unless the two lie closer than ``min_dist`` metres: then the better of two
+    repairs by joint log-probability (each arm's log-softmax over the grid), one arm kept at its peak and
+    the other moved to its best voxel at least ``min_dist`` from it."""
+    peak = translation_argmax(trans)
+    S = trans.shape[-1]
+    scale = trans.new_tensor(voxel_metres)
+
+    def dist(a: Tensor, b: Tensor) -> Tensor:  # metres between voxel indices
+        return ((a - b).to(trans.dtype) * scale).norm(dim=-1)
+
+    close = dist(peak[:, 0], peak[:, 1]) < min_dist  # [B]
+    if not bool(close.any()):
+        return peak
+    logp = trans.flatten(2).log_softmax(-1)  # [B, 2, S^3]
+    axis = torch.arange(S, device=trans.device)
+    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).view(
+        -1, 3
+    )  # [S^3, 3], flat order
+    flat = (peak[..., 0] * S + peak[..., 1]) * S + peak[..., 2]  # [B, 2]
+    best_score, best_pair = None, None
+    for keep in range(2):  # keep arm `keep` at its peak, move the other
+        other = 1 - keep
+        far = dist(grid[None], peak[:, keep, None]) >= min_dist  # [B, S^3]
+        moved_score, moved = logp[:, other].masked_fill(~far, float("-inf")).max(-1)  # [B]
+        score = logp[:, keep].gather(1, flat[:, keep, None])[:, 0] + moved_score
+        pair = peak.clone()
+        pair[:, other] = grid[moved]
+        if best_score is None:
+            best_score, best_pair = score, pair
+        else:
+            better = score > best_score
+            best_score = torch.where(better, score, best_score)
+            best_pair = torch.where(better[:, None, None], pair, best_pair)
+    return torch.where(close[:, None, None], best_pair, peak)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
