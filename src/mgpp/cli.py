@@ -556,7 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="M",
         help="decode the two arms' targets jointly when their peaks lie closer than M metres (two grippers "
-        "cannot share one grasp); default: the checkpoint's policy.min_arm_separation (0 = off)",
+        "cannot share one grasp; at most half the grid's diagonal); default: the checkpoint's "
+        "policy.min_arm_separation (0 = off)",
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")

@@ -566,6 +566,11 @@ def test_separated_peaks_moves_the_less_costly_arm_off_a_shared_voxel() -> None:
     # moving the right arm costs 2 nats, moving the left 6: the right arm moves
     got = separated_peaks(trans, m, 0.1)
     assert got[0].tolist() == [[5, 1, 5], [5, 5, 5]]
+    # only the left arm may move (arm_conditioning read the right arm's peak): it moves, at 6 nats, to
+    # its best voxel 10 cm away ((5, 8, 5) is 9 cm away)
+    left_far = trans.clone()
+    left_far[0, 1, 5, 9, 5] = 3.0
+    assert separated_peaks(left_far, m, 0.1, movable=(1,))[0].tolist() == [[5, 5, 5], [5, 9, 5]]
     # peaks already far enough apart, or no separation asked: each arm's own argmax
     far = trans.clone()
     far[0, 1, 5, 9, 5] = 20.0  # 12 cm from the right arm's peak
@@ -606,3 +611,31 @@ def test_min_arm_separation_decodes_the_arms_apart_at_inference_only() -> None:
     assert model(*inputs, tgt).peak is None
     with pytest.raises(ValueError, match="min_arm_separation"):
         _tiny(min_arm_separation=float("nan"))
+
+
+def test_min_arm_separation_beyond_half_the_grid_is_refused() -> None:
+    # at 1 m voxels a 10^3 grid's half diagonal is 4.5 * sqrt(3) ~ 7.79 m: every peak has a voxel that far
+    _tiny(10, min_arm_separation=7.7)
+    with pytest.raises(ValueError, match=r"min_arm_separation: must be between 0 and 7\.794 metres"):
+        _tiny(10, min_arm_separation=7.9)
+    # at that limit a repair still separates a peak in the grid's centre
+    trans = torch.zeros(1, 2, 10, 10, 10)
+    trans[0, :, 5, 5, 5] = 5.0
+    pair = separated_peaks(trans, (1.0, 1.0, 1.0), 7.79)
+    assert ((pair[0, 0] - pair[0, 1]).float().norm() >= 7.79).item()
+
+
+def test_min_arm_separation_with_arm_conditioning_keeps_the_right_arms_peak() -> None:
+    s = 10
+    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0, arm_conditioning=True, min_arm_separation=0.05)
+    model.eval().voxel_metres = (0.02, 0.02, 0.02)
+    with torch.no_grad():
+        model.trans_head.weight.zero_()
+        model.trans_head.bias.zero_()  # the right arm's heatmap, read for the conditioning, is flat: (0, 0, 0)
+    heat = torch.zeros(1, 2, s, s, s)
+    heat[0, 1, 0, 0, 0] = 9.0  # the left arm is sure of the same voxel: moving the right arm would cost less
+    model.trans_head.register_forward_hook(lambda module, args, out: heat)
+    with torch.no_grad():
+        out = model(*_inputs(b=1, s=s))
+    assert out.peak[0, 0].tolist() == [0, 0, 0]  # the peak the left arm was conditioned on stays
+    assert ((out.peak[0, 0] - out.peak[0, 1]).float() * 0.02).norm() >= 0.05

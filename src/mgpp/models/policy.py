@@ -89,8 +89,9 @@ class PolicyConfig:
     min_arm_separation: float = 0.0  # metres, inference only (no weights; `mgpp eval --min-arm-separation`
     # sets it for a trained checkpoint): when the two arms' peaks are closer than this, the pair is decoded
     # jointly instead (`separated_peaks`): two grippers cannot share one grasp. lift_tray's first-move
-    # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning the left
-    # arm stays conditioned on the right arm's own argmax. 0 = each arm's own argmax
+    # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
+    # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
+    # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -249,8 +250,14 @@ class BimanualPerceiver(nn.Module):
             nn.init.zeros_(self.condition[2].weight)
             nn.init.zeros_(self.condition[2].bias)
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
-        if not cfg.min_arm_separation >= 0:  # also refuses NaN
-            raise UserError(f"min_arm_separation: must be >= 0 metres, got {cfg.min_arm_separation}")
+        # every voxel has a grid corner at least half the (voxel-centre) diagonal away, so up to that
+        # distance each arm kept at its peak leaves the other somewhere to go
+        reach = 0.5 * (voxel_size - 1) * sum(m * m for m in self.voxel_metres) ** 0.5
+        if not 0 <= cfg.min_arm_separation <= reach:  # also refuses NaN
+            raise UserError(
+                f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
+                f"got {cfg.min_arm_separation}"
+            )
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
                 raise UserError(
@@ -370,7 +377,8 @@ class BimanualPerceiver(nn.Module):
             trans = exclude_other_arm(trans, self.exclusion)
         peak = None
         if trans_index is None and cfg.min_arm_separation > 0:
-            peak = separated_peaks(trans.detach(), self.voxel_metres, cfg.min_arm_separation)
+            movable = (1,) if cfg.arm_conditioning else (0, 1)
+            peak = separated_peaks(trans.detach(), self.voxel_metres, cfg.min_arm_separation, movable)
         elif trans_index is None or cfg.refine_factor:
             peak = translation_argmax(trans.detach())
         fine = origin = None
@@ -390,7 +398,7 @@ class BimanualPerceiver(nn.Module):
         ]
         if cfg.local_features:
             idx = peak if trans_index is None else trans_index
-            flat_idx = idx[..., 0] * (S * S) + idx[..., 1] * S + idx[..., 2]  # [B, 2]
+            flat_idx = ravel_voxel(idx, S)  # [B, 2]
             at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
             at_d0 = local_cubes(features, idx, cfg.local_patch).flatten(2)  # [B, 2, C k^3]
             parts += [at_hid[..., 0], at_d0]  # [B, 2, fd], [B, 2, C k^3]
@@ -441,7 +449,7 @@ def local_cubes(volume: Tensor, idx: Tensor, k: int) -> Tensor:
     pos = idx[..., None, :] + torch.stack([ox.flatten(), oy.flatten(), oz.flatten()], -1)  # [B, 2, k^3, 3]
     inside = ((pos >= 0) & (pos < S)).all(-1)  # [B, 2, k^3]
     pos = pos.clamp(0, S - 1)
-    flat = pos[..., 0] * (S * S) + pos[..., 1] * S + pos[..., 2]  # [B, 2, k^3]
+    flat = ravel_voxel(pos, S)  # [B, 2, k^3]
     per_arm = volume.dim() == 6
     src = volume.flatten(3) if per_arm else volume.flatten(2)[:, None].expand(-1, NUM_ARMS, -1, -1)
     out = src.gather(3, flat[:, :, None, :].expand(-1, -1, C, -1))  # [B, 2, C, k^3]
@@ -484,11 +492,14 @@ def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid 
 
 
 def separated_peaks(
-    trans: Tensor, voxel_metres: tuple[float, float, float], min_dist: float
+    trans: Tensor,
+    voxel_metres: tuple[float, float, float],
+    min_dist: float,
+    movable: tuple[int, ...] = (0, 1),  # arms a repair may move (arm_conditioning: the left arm only)
 ) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64
-    """Each arm's argmax voxel, unless the two lie closer than ``min_dist`` metres: then the better of two
-    repairs by joint log-probability (each arm's log-softmax over the grid), one arm kept at its peak and
-    the other moved to its best voxel at least ``min_dist`` from it."""
+    """Each arm's argmax voxel, unless the two lie closer than ``min_dist`` metres: then the best repair by
+    joint log-probability (each arm's log-softmax over the grid), one arm kept at its peak and the other,
+    one of ``movable``, moved to its best voxel at least ``min_dist`` from it. Ties keep arm 0."""
     peak = translation_argmax(trans)
     S = trans.shape[-1]
     scale = trans.new_tensor(voxel_metres)
@@ -500,35 +511,39 @@ def separated_peaks(
     if not bool(close.any()):
         return peak
     logp = trans.flatten(2).log_softmax(-1)  # [B, 2, S^3]
-    axis = torch.arange(S, device=trans.device)
-    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).view(
-        -1, 3
-    )  # [S^3, 3], flat order
-    flat = (peak[..., 0] * S + peak[..., 1]) * S + peak[..., 2]  # [B, 2]
-    best_score, best_pair = None, None
-    for keep in range(2):  # keep arm `keep` at its peak, move the other
-        other = 1 - keep
-        far = dist(grid[None], peak[:, keep, None]) >= min_dist  # [B, S^3]
-        moved_score, moved = logp[:, other].masked_fill(~far, float("-inf")).max(-1)  # [B]
-        score = logp[:, keep].gather(1, flat[:, keep, None])[:, 0] + moved_score
+    grid = unravel_voxel(torch.arange(S**3, device=trans.device), S)  # [S^3, 3], flat order
+    at_peak = logp.gather(2, ravel_voxel(peak, S)[..., None])[..., 0]  # [B, 2]
+    pairs, scores = [], []
+    for kept in (0, 1):  # arm 0 kept first: argmax's first-max rule keeps it on ties
+        moved = 1 - kept
+        if moved not in movable:
+            continue
+        far = dist(grid[None], peak[:, kept, None]) >= min_dist  # [B, S^3]
+        best, where = logp[:, moved].masked_fill(~far, float("-inf")).max(-1)  # [B]
         pair = peak.clone()
-        pair[:, other] = grid[moved]
-        if best_score is None:
-            best_score, best_pair = score, pair
-        else:
-            better = score > best_score
-            best_score = torch.where(better, score, best_score)
-            best_pair = torch.where(better[:, None, None], pair, best_pair)
-    return torch.where(close[:, None, None], best_pair, peak)
+        pair[:, moved] = grid[where]
+        pairs.append(pair)
+        scores.append(at_peak[:, kept] + best)
+    choice = torch.stack(scores, 1).argmax(1)  # [B]
+    repaired = torch.stack(pairs, 1)[torch.arange(peak.shape[0], device=peak.device), choice]  # [B, 2, 3]
+    return torch.where(close[:, None, None], repaired, peak)
+
+
+def ravel_voxel(idx: Tensor, size: int) -> Tensor:  # idx: [..., 3] (x, y, z) -> [...] flat x*S*S + y*S + z
+    """Flat index of voxel (x, y, z) in a flattened [S, S, S] grid (the layout of ``volume.flatten``)."""
+    return (idx[..., 0] * size + idx[..., 1]) * size + idx[..., 2]
+
+
+def unravel_voxel(flat: Tensor, size: int) -> Tensor:  # flat: [...] -> [..., 3] int64 (x, y, z)
+    """Inverse of ``ravel_voxel``."""
+    return torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
     """Voxel index (x, y, z) of each arm's heatmap peak, in the grid layout [b, arm, x, y, z]."""
     if trans.dim() != 5 or not trans.shape[2] == trans.shape[3] == trans.shape[4]:
         raise shape_error("translation_argmax", "trans", "[B, 2, S, S, S]", trans)
-    S = trans.shape[-1]
-    flat = trans.flatten(2).argmax(dim=-1)  # [B, 2], index = x*S*S + y*S + z
-    return torch.stack([flat // (S * S), (flat // S) % S, flat % S], dim=-1)
+    return unravel_voxel(trans.flatten(2).argmax(dim=-1), trans.shape[-1])  # [B, 2]
 
 
 def _check_target(out: PolicyOutput, target: dict) -> None:
@@ -592,7 +607,7 @@ def policy_losses(
     B, S = out.trans.shape[0], out.trans.shape[-1]
     ti, rb = target["trans_index"], target["rot_bins"]
     grip, coll = target["gripper_open"], target["ignore_collisions"]
-    flat_t = ti[..., 0] * (S * S) + ti[..., 1] * S + ti[..., 2]  # [B, 2]
+    flat_t = ravel_voxel(ti, S)  # [B, 2]
 
     def ce(logits: Tensor, labels: Tensor) -> Tensor:  # logits [..., K], labels [...] -> batch mean of sums
         nll = F.cross_entropy(logits.flatten(0, -2), labels.flatten(), reduction="none")
