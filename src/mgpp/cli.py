@@ -172,6 +172,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         video=args.video,
         video_cameras=tuple(args.video_cameras),
+        trace=args.trace,
         workers=args.workers,
         device=args.device,
         min_arm_separation=args.min_arm_separation,
@@ -561,6 +562,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
+    s.add_argument(
+        "--trace",
+        action="store_true",
+        help="write OUT/traces/<task>_<index>_seed<seed>.json per episode: each keyframe step's decoded target, "
+        "gripper and collision flag per arm, where the arm was before it, and the executor's outcome",
+    )
     s.add_argument("--workers", type=_positive_int, default=1, help="parallel episode processes (default 1)")
     s.add_argument(
         "--device",

@@ -64,7 +64,7 @@ def test_seeds_of_training_demos_are_refused(quickstart):
         check_seeds(full, [TASK], 2, 1)
 
 
-def test_executor_failure_is_a_recorded_failure_not_a_crash(quickstart):
+def test_executor_failure_is_a_recorded_failure_not_a_crash_and_traced(quickstart, tmp_path):
     from mgpp.models.language import LanguageEncoder
     from mgpp.sim.env import BimanualEnv
     from mgpp.sim.types import CAMERAS, ArmAction, BimanualAction
@@ -87,9 +87,17 @@ def test_executor_failure_is_a_recorded_failure_not_a_crash(quickstart):
     try:
         for expected, arms in cases.items():
             agent.select_action = lambda batch, arms=arms: [BimanualAction(arms)]
-            r = run_episode(agent, LanguageEncoder(), env, seed=1005, index=0, max_steps=3)
+            trace = tmp_path / f"{len(expected)}.json"
+            r = run_episode(agent, LanguageEncoder(), env, seed=1005, index=0, max_steps=3, trace_path=trace)
             assert not r.success and r.steps == 1
             assert r.failure.startswith(expected), r.failure
+            # the trace holds the one step: the actions as decoded, where the arms were, the executor's error
+            assert r.trace == str(trace)
+            (step,) = json.loads(trace.read_text())["steps"]
+            assert step["step"] == 0 and not step["success"] and r.failure.endswith(step["error"])
+            for arm, act in arms.items():
+                assert step["arms"][arm]["target"] == pytest.approx(act.pos.tolist())
+                assert step["arms"][arm]["gripper_open"] == 1.0 and len(step["arms"][arm]["from"]) == 3
     finally:
         env.close()
 

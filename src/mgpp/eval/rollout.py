@@ -42,6 +42,8 @@ class EvalConfig:
     video: bool = False  # write videos/<task>_<index>_seed<seed>.mp4 per episode
     video_cameras: tuple[str, ...] = ("front",)  # cameras side by side in the video
     video_every: int = 2  # control steps between video frames
+    trace: bool = False  # write traces/<task>_<index>_seed<seed>.json: each keyframe step's decoded action
+    # per arm (target, gripper, collisions), where the arm was before it and the executor's outcome
     workers: int = 1  # parallel episode processes
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
     min_arm_separation: float | None = None  # metres between the arms' decoded targets
@@ -61,6 +63,7 @@ class EpisodeResult:
     simulation_s: float  # executor (physics and control)
     rendering_s: float  # camera images for the policy (and video frames)
     video: str | None = None
+    trace: str | None = None  # path of the per-step trace (`EvalConfig.trace`)
     # the episode raised inside mgpp (a bug, not a policy failure): left out of pc_success, rerun next time
     crashed: bool = False
 
@@ -182,6 +185,7 @@ def run_episode(
     video_path: Path | None = None,
     video_cameras: Sequence[str] = ("front",),
     video_every: int = 2,
+    trace_path: Path | None = None,  # write the per-step trace (`EvalConfig.trace`) here
 ) -> EpisodeResult:
     """One closed-loop episode; never raises for what the policy does (errors become failure reasons)."""
     from mgpp.models.inputs import build_inputs
@@ -201,6 +205,7 @@ def run_episode(
     if video is not None:
         video.grab()
     success, failure, steps = False, None, 0
+    trace: list[dict[str, Any]] = []
     for k in range(max_steps):
         t = time.perf_counter()
         with torch.no_grad():
@@ -214,6 +219,8 @@ def run_episode(
         in_step_video = (video.seconds - grabbed) if video else 0.0  # frames grabbed inside the control loop
         t_sim += time.perf_counter() - t - in_step_video
         steps = k + 1
+        if trace_path is not None:
+            trace.append(_trace_step(k, obs, action, res))
         if res.error is not None:
             failure = f"executor: {res.error}"
             break
@@ -230,6 +237,8 @@ def run_episode(
         video.grab()
         video.write(video_path)
         t_ren += video.seconds  # grabbing and encoding the video frames count as rendering
+    if trace_path is not None:
+        _write_json(trace_path, {"task": env.task, "seed": seed, "instruction": instruction, "steps": trace})
     return EpisodeResult(
         task=env.task,
         index=index,
@@ -242,7 +251,32 @@ def run_episode(
         simulation_s=t_sim,
         rendering_s=t_ren,
         video=str(video_path) if video_path is not None else None,
+        trace=str(trace_path) if trace_path is not None else None,
     )
+
+
+def _trace_step(k: int, obs: Observation, action: Any, res: Any) -> dict[str, Any]:
+    """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached."""
+    arms = {}
+    for a in ARMS:
+        act = action.arms[a]
+        arms[a] = {
+            "from": np.round(np.asarray(obs.arms[a].eef_pos, float), 4).tolist(),
+            "target": np.round(np.asarray(act.pos, float), 4).tolist(),
+            "quat": np.round(np.asarray(act.quat, float), 4).tolist(),
+            "gripper_open": float(act.gripper_open),
+            "ignore_collisions": float(act.ignore_collisions),
+            "reached_error_cm": round(100 * float(res.pos_error.get(a, float("nan"))), 2),
+        }
+    return {"step": k, "arms": arms, "error": res.error, "success": bool(res.success)}
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Write via a temporary file and os.replace, so a kill never leaves a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def agent_device(agent: Any) -> torch.device:
@@ -271,11 +305,13 @@ def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
     envs = _WORKER["envs"]
     if task not in envs:
         envs[task] = BimanualEnv(task, resolution=_WORKER["resolution"], cameras=list(CAMERAS))
-    video = Path(cfg.out) / "videos" / f"{task}_{index:03d}_seed{seed}.mp4" if cfg.video else None
+    name = f"{task}_{index:03d}_seed{seed}"
+    video = Path(cfg.out) / "videos" / f"{name}.mp4" if cfg.video else None
+    trace = Path(cfg.out) / "traces" / f"{name}.json" if cfg.trace else None
     try:
         return run_episode(
             _WORKER["agent"], _WORKER["language"], envs[task], seed, index, cfg.max_steps, video,
-            cfg.video_cameras, cfg.video_every,
+            cfg.video_cameras, cfg.video_every, trace,
         )  # fmt: skip
     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded, the evaluation goes on
         log.exception("episode %s/%d (seed %d) crashed", task, index, seed)
@@ -402,9 +438,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     if bar is not None:
         bar.close()
     info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0)
-    tmp = out / "eval_info.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2) + "\n")
-    os.replace(tmp, out / "eval_info.json")
+    _write_json(out / "eval_info.json", info)
     return info
 
 
