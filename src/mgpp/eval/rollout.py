@@ -259,14 +259,14 @@ def _trace_step(k: int, obs: Observation, action: Any, res: Any) -> dict[str, An
     """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached."""
     arms = {}
     for a in ARMS:
-        act = action.arms[a]
+        act, err = action.arms[a], res.pos_error.get(a)
         arms[a] = {
             "from": np.round(np.asarray(obs.arms[a].eef_pos, float), 4).tolist(),
             "target": np.round(np.asarray(act.pos, float), 4).tolist(),
             "quat": np.round(np.asarray(act.quat, float), 4).tolist(),
             "gripper_open": float(act.gripper_open),
             "ignore_collisions": float(act.ignore_collisions),
-            "reached_error_cm": round(100 * float(res.pos_error.get(a, float("nan"))), 2),
+            "reached_error_cm": None if err is None else round(100 * float(err), 2),  # None: not measured
         }
     return {"step": k, "arms": arms, "error": res.error, "success": bool(res.success)}
 

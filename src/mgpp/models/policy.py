@@ -543,7 +543,7 @@ def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B
     """Voxel index (x, y, z) of each arm's heatmap peak, in the grid layout [b, arm, x, y, z]."""
     if trans.dim() != 5 or not trans.shape[2] == trans.shape[3] == trans.shape[4]:
         raise shape_error("translation_argmax", "trans", "[B, 2, S, S, S]", trans)
-    return unravel_voxel(trans.flatten(2).argmax(dim=-1), trans.shape[-1])  # [B, 2]
+    return unravel_voxel(trans.flatten(2).argmax(dim=-1), trans.shape[-1])  # flat [B, 2] -> [B, 2, 3]
 
 
 def _check_target(out: PolicyOutput, target: dict) -> None:
