@@ -63,6 +63,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         cameras=tuple(args.cameras or _cameras()),
         keep_failed=args.keep_failed,
         fast_render=not args.no_fast_render,
+        expert_jitter=args.expert_jitter,
     )
     t0 = time.time()
     try:
@@ -349,6 +350,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cameras", nargs="+", default=None, help="cameras to store (default: all six)")
     s.add_argument("--keep-failed", action="store_true", help="also store failed attempts under failed/")
     s.add_argument("--no-fast-render", action="store_true", help="render full-detail meshes (slower)")
+    s.add_argument(
+        "--expert-jitter",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="DART-style noise: the expert offsets the waypoints its task marks as tolerant by up to M metres "
+        "(bimanual_lift_tray: pregrasp in x, y and grasp along the bar, at most 0.02), so the demos also show "
+        "states a little off the exact path and the way on from there (default 0: exact demos)",
+    )
     s.set_defaults(func=_cmd_collect)
 
     s = sub.add_parser(
@@ -427,6 +437,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="M",
         help="one action step per run of keyframes within M metres, no gripper change (default 0.01; 0 = PerAct2's)",
+    )
+    s.add_argument(
+        "--skip-actuating",
+        action="store_true",
+        default=None,
+        help="no samples that start mid gripper actuation (the command flipped, the fingers not yet moved: a "
+        "closing gripper still looks open there), a state the keyframe executor never stops in",
     )
     s.add_argument(
         "--init-from",

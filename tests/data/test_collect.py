@@ -113,6 +113,18 @@ def test_collect_refuses_an_incompatible_folder(tmp_path):
     assert res.returncode == 2 and "resolution" in res.stderr and "another --out" in res.stderr
 
 
+def test_collect_records_expert_jitter_and_refuses_to_mix_it(tmp_path):
+    from mgpp.errors import UserError
+
+    cfg = CollectConfig("bimanual_lift_tray", 1, tmp_path, resolution=16, cameras=("front",), progress=False)
+    cfg.expert_jitter = 0.02
+    collect(cfg)
+    assert load_manifest(tmp_path)["expert_jitter"] == 0.02
+    cfg.expert_jitter, cfg.episodes = 0.0, 2
+    with pytest.raises(UserError, match="holds expert_jitter=0.02 but this collection asks for 0.0"):
+        collect(cfg)
+
+
 def test_unlisted_episode_is_adopted_and_strays_set_aside(tmp_path):
     cfg = CollectConfig("bimanual_push_box", 1, tmp_path, resolution=RES, cameras=CAMS, progress=False)
     collect(cfg)

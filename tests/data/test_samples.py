@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mgpp.data.collect import CollectConfig, collect
+from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError, read_episode
 from mgpp.data.samples import (
     Sample,
@@ -338,3 +339,27 @@ def test_nan_depth_warns_once_naming_file_and_camera(datasets, tmp_path, caplog)
             ds[i]
     lines = [r.getMessage() for r in caplog.records if "non-finite depth" in r.getMessage()]
     assert len(lines) == 1 and str(path.resolve()) in lines[0] and "camera front" in lines[0]
+
+
+def test_skip_actuating_drops_exactly_the_frames_inside_a_gripper_actuation(tmp_path):
+    from mgpp.data.samples import actuating_steps, episode_samples, keyframe_runs
+
+    collect(
+        CollectConfig("bimanual_lift_tray", 1, tmp_path, resolution=16, cameras=("front",), progress=False)
+    )
+    path = tmp_path / load_manifest(tmp_path)["episodes"][0]["file"]
+    rec = read_episode(path, load_images=False)
+    grip = rec.dense["gripper_open"] > 0.5
+    inside = actuating_steps(rec, keyframe_runs(rec))
+    # the grasp: the command has flipped to closed while the fingers are still (nearly) open
+    assert inside and all(not grip[t].any() for t in inside)
+    first = min(inside)
+    assert grip[first - 1].all() and np.allclose(
+        rec.dense["finger_joints"][first], rec.dense["finger_joints"][first - 1], atol=2e-3
+    )
+    every = episode_samples(path, rec)
+    kept = episode_samples(path, rec, skip_actuating=True)
+    assert {s.start_step for s in every} - {s.start_step for s in kept} == inside & set(
+        rec.frame_index.tolist()
+    )
+    assert len(kept) < len(every)

@@ -59,3 +59,46 @@ def test_expert_succeeds_and_success_is_false_at_reset(env):
         run = run_expert(env)
         assert run.error is None, run.error
         assert run.success, f"{env.task} seed {seed}: expert failed"
+
+
+def _expert_positions(env: BimanualEnv, seed: int) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """Per waypoint and arm (right, left) target positions [W, 2, 3], the object poses and tray yaw at
+    reset, and success."""
+    env.reset(seed, images=False)
+    objects, yaw = object_poses(env), env.env.handle_poses()["right"][1]
+    run = run_expert(env)
+    pos = np.array([[wp.action.arms[a].pos for a in ("right", "left")] for wp in run.waypoints])
+    return pos, objects, yaw, run.success
+
+
+def test_expert_jitter_moves_only_the_tolerant_waypoints_and_still_succeeds():
+    exact_env = BimanualEnv("bimanual_lift_tray", resolution=16, cameras=["front"])
+    jitter_env = BimanualEnv("bimanual_lift_tray", resolution=16, cameras=["front"], expert_jitter=0.02)
+    try:
+        exact, tray, _, _ = _expert_positions(exact_env, 3)
+        noisy, noisy_tray, bar, ok = _expert_positions(jitter_env, 3)  # bar: the tray yaw, bars run along it
+        again, _, _, _ = _expert_positions(jitter_env, 3)
+    finally:
+        exact_env.close()
+        jitter_env.close()
+    assert ok, "the expert must still succeed with jitter"
+    np.testing.assert_array_equal(noisy_tray, tray)  # same scene: the jitter has its own random stream
+    np.testing.assert_array_equal(noisy, again)  # and is fixed by the seed
+    shift = noisy - exact  # [3 waypoints (above, grasp, lift), 2 arms, 3]
+    pregrasp = shift[0, :, :2] - shift[1, :, :2]  # the pregrasp's own offset, beside its grasp's slide
+    assert np.all(np.abs(pregrasp) <= 0.02) and np.abs(pregrasp).max() > 1e-3
+    np.testing.assert_allclose(shift[:, :, 2], 0, atol=1e-12)  # heights are exact
+    along = np.array((np.cos(bar), np.sin(bar)))
+    slide = shift[1, :, :2] @ along  # the grasp only slides along its bar, and the lift keeps that slide
+    np.testing.assert_allclose(shift[1, :, :2], slide[:, None] * along, atol=1e-12)
+    assert np.all(np.abs(slide) <= 0.02)
+    np.testing.assert_allclose(shift[2], shift[1], atol=1e-12)
+
+
+def test_expert_jitter_is_refused_where_the_task_takes_none_or_less():
+    from mgpp.errors import UserError
+
+    with pytest.raises(UserError, match="bimanual_push_box: this task takes none"):
+        BimanualEnv("bimanual_push_box", resolution=16, cameras=["front"], expert_jitter=0.01)
+    with pytest.raises(UserError, match="at most 0.02 m"):
+        BimanualEnv("bimanual_lift_tray", resolution=16, cameras=["front"], expert_jitter=0.05)

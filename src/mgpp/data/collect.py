@@ -59,6 +59,7 @@ class CollectConfig:
     frame_every: int = 10  # PerAct2 demo augmentation: store every 10th control step besides keyframes
     max_attempts_factor: int = 3  # give up after episodes * factor + 5 attempts (an expert that fails a lot)
     fast_render: bool = True  # decimated meshes, no shadows/MSAA
+    expert_jitter: float = 0.0  # metres of DART-style noise on the expert's tolerant waypoints (0 = exact)
     progress: bool = True
 
 
@@ -135,15 +136,18 @@ def _new_manifest(cfg: CollectConfig, env) -> dict:
         "episodes": [],
         "attempts": [],  # every expert attempt: seed, success, error (failed ones are not stored)
         "first_seed": cfg.seed,
+        "expert_jitter": cfg.expert_jitter,
     }
 
 
 def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
     want = {"task": cfg.task, "resolution": cfg.resolution, "cameras": list(cfg.cameras)}
+    want["expert_jitter"] = cfg.expert_jitter
+    held = {"expert_jitter": 0.0, **manifest}  # datasets from before the option hold exact demos
     for key, value in want.items():
-        if manifest[key] != value:
+        if held[key] != value:
             raise UserError(
-                f"{out}: holds {key}={manifest[key]!r} but this collection asks for {value!r}; use another --out"
+                f"{out}: holds {key}={held[key]!r} but this collection asks for {value!r}; use another --out"
             )
     if manifest.get("first_seed", cfg.seed) != cfg.seed:
         raise UserError(
@@ -206,7 +210,13 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
     (out / EPISODES).mkdir(parents=True, exist_ok=True)
     for tmp in leftover_tmp_files(out):  # leftovers of a killed write: the episode is simply redone
         tmp.unlink(missing_ok=True)
-    env = BimanualEnv(cfg.task, resolution=cfg.resolution, cameras=cfg.cameras, fast_render=cfg.fast_render)
+    env = BimanualEnv(
+        cfg.task,
+        resolution=cfg.resolution,
+        cameras=cfg.cameras,
+        fast_render=cfg.fast_render,
+        expert_jitter=cfg.expert_jitter,
+    )
     try:
         if (out / "manifest.json").exists():
             manifest = load_manifest(out)

@@ -17,6 +17,7 @@ import numpy as np
 
 from mgpp.data.episode import SCHEMA_VERSION, EpisodeError, EpisodeRecord, read_episode, validate_episode
 from mgpp.errors import UserError
+from mgpp.fileio import atomic_write_json
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
@@ -118,13 +119,7 @@ def write_manifest(dataset_dir: Path, manifest: dict) -> None:
     missing = [k for k in MANIFEST_FIELDS if k not in manifest]
     if missing:
         raise UserError(f"manifest: missing fields {missing}")
-    path = Path(dataset_dir) / MANIFEST
-    tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(manifest, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(Path(dataset_dir) / MANIFEST, manifest, indent=1)
 
 
 class DatasetBusy(UserError):

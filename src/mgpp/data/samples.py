@@ -104,19 +104,39 @@ def action_keyframes(
     return np.asarray([last for _, last in keyframe_runs(rec, pos_m, rot_deg)], np.int64)
 
 
-def episode_samples(path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_POS_M) -> list[Sample]:
+def actuating_steps(rec: EpisodeRecord, runs: list[tuple[int, int]]) -> set[int]:
+    """Control steps inside a gripper actuation: from a run's first keyframe, where a gripper command
+    flipped, up to (not including) its last, settled one. The fingers are still where they were (a
+    closing gripper still looks open) while the command says otherwise; the keyframe executor finishes
+    every actuation before it observes again, so a policy is never asked from these states."""
+    grip = rec.dense["gripper_open"] > 0.5  # [T, 2]
+    return {
+        step
+        for first, last in runs
+        if first > 0 and (grip[first] != grip[first - 1]).any()
+        for step in range(first, last)
+    }
+
+
+def episode_samples(
+    path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_POS_M, skip_actuating: bool = False
+) -> list[Sample]:
     """Samples of one episode: every stored frame before the last action keyframe, targeting the next one.
 
     A run of near-duplicate keyframes (`keyframe_runs`) counts as reached at its *first* keyframe: a frame
     inside a run already holds that pose, so it targets the next run (the action a policy must take from
     there), never "stay where you are". The target is a run's last, settled keyframe; the time feature's
     k is the number of runs reached by the start frame. ``merge_pos_m`` 0 = PerAct2's raw keyframes.
+    ``skip_actuating``: no start frames inside a gripper actuation (`actuating_steps`).
     """
     runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
     grip = rec.dense["gripper_open"] > 0.5  # [T, 2]
+    skip = actuating_steps(rec, runs) if skip_actuating else set()
     out = []
     for pos, step in enumerate(rec.frame_index.tolist()):
+        if step in skip:
+            continue
         later = [r for r in runs if r[0] > step]
         if not later:
             continue
@@ -134,11 +154,13 @@ def build_samples(
     dataset_dirs: Path | str | Sequence[Path | str],
     cameras: Sequence[str] | None = None,
     merge_pos_m: float = MERGE_POS_M,
+    skip_actuating: bool = False,
 ) -> SampleIndex:
     """Index the samples of one or more dataset folders (one task each, as ``collect`` writes them).
 
     ``cameras``: raise now (one line naming the file and camera) if an episode lacks one of them.
     ``merge_pos_m``: keyframe merge distance (`action_keyframes`); 0 keeps PerAct2's raw keyframes.
+    ``skip_actuating``: leave out start frames inside a gripper actuation (`actuating_steps`).
     """
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
@@ -151,7 +173,7 @@ def build_samples(
             for cam in cameras or ():
                 if cam not in rec.cameras:
                     raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
-            samples.extend(episode_samples(path, rec, merge_pos_m))
+            samples.extend(episode_samples(path, rec, merge_pos_m, skip_actuating))
     return SampleIndex(samples)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from mgpp.errors import UserError
+from mgpp.fileio import atomic_write_json
 from mgpp.sim.types import ARMS, Observation
 
 log = logging.getLogger(__name__)
@@ -238,7 +239,9 @@ def run_episode(
         video.write(video_path)
         t_ren += video.seconds  # grabbing and encoding the video frames count as rendering
     if trace_path is not None:
-        _write_json(trace_path, {"task": env.task, "seed": seed, "instruction": instruction, "steps": trace})
+        atomic_write_json(
+            trace_path, {"task": env.task, "seed": seed, "instruction": instruction, "steps": trace}
+        )
     return EpisodeResult(
         task=env.task,
         index=index,
@@ -269,14 +272,6 @@ def _trace_step(k: int, obs: Observation, action: Any, res: Any) -> dict[str, An
             "reached_error_cm": None if err is None else round(100 * float(err), 2),  # None: not measured
         }
     return {"step": k, "arms": arms, "error": res.error, "success": bool(res.success)}
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    """Write via a temporary file and os.replace, so a kill never leaves a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def agent_device(agent: Any) -> torch.device:
@@ -438,7 +433,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     if bar is not None:
         bar.close()
     info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0)
-    _write_json(out / "eval_info.json", info)
+    atomic_write_json(out / "eval_info.json", info)
     return info
 
 

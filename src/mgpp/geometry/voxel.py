@@ -96,11 +96,16 @@ def world_to_grid(points: np.ndarray, bounds: Bounds, size: int) -> np.ndarray:
     return (np.asarray(points, np.float64) - lo) * (size / (hi - lo))
 
 
+def voxel_extent(bounds: Bounds, size: int) -> tuple[float, float, float]:
+    """Metres one voxel spans along x, y, z: (hi - lo) / size per axis."""
+    size = _check_size(size)
+    return tuple(float(h - low) / size for low, h in zip(bounds[:3], bounds[3:], strict=True))
+
+
 def grid_to_world(coords: np.ndarray, bounds: Bounds, size: int) -> np.ndarray:
     """World points [..., 3] of continuous grid coordinates [..., 3] (the inverse of `world_to_grid`)."""
-    size = _check_size(size)
-    lo, hi = (np.asarray(b, np.float64) for b in (bounds[:3], bounds[3:]))
-    return lo + np.asarray(coords, np.float64) * ((hi - lo) / size)
+    lo = np.asarray(bounds[:3], np.float64)
+    return lo + np.asarray(coords, np.float64) * np.asarray(voxel_extent(bounds, size))
 
 
 def voxel_to_world(indices: Tensor | np.ndarray, bounds: Bounds | Tensor, size: int) -> Tensor | np.ndarray:

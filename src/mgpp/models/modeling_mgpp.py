@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
-from mgpp.geometry.voxel import grid_to_world
+from mgpp.geometry.voxel import grid_to_world, voxel_extent
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -78,8 +78,8 @@ class MGPPAgent(nn.Module):
         torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
         feat = cfg.encoder.out_channels
         self.encoder = VoxelEncoder3D(cfg.encoder)
-        lo, hi, S = cfg.inputs.bounds[:3], cfg.inputs.bounds[3:], cfg.inputs.voxel_size
-        voxel_metres = tuple((h - low) / S for low, h in zip(lo, hi, strict=True))
+        S = cfg.inputs.voxel_size
+        voxel_metres = voxel_extent(cfg.inputs.bounds, S)
         self.policy = BimanualPerceiver(cfg.policy, feat, S, cfg.lang_dim, voxel_metres)
         self.regressor = (
             GaussianRegressor(cfg.gaussians, feat, cfg.num_classes if spec.instance_logits else 0)

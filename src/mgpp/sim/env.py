@@ -32,7 +32,11 @@ class BimanualEnv:
         cameras: tuple[str, ...] | list[str] = CAMERAS,
         executor: ExecutorConfig | None = None,
         fast_render: bool = True,
+        expert_jitter: float = 0.0,
     ):
+        """``expert_jitter`` (metres): the scripted expert offsets the waypoints its task marks as tolerant
+        by up to this much, drawn per episode from the seed, so demos also show states a little off the
+        exact path and what to do from there (DART-style noise injection; 0 = exact demos)."""
         if not 8 <= int(resolution) <= MAX_RESOLUTION:
             raise UserError(f"resolution {resolution} is outside 8..{MAX_RESOLUTION}")
         unknown = [c for c in cameras if c not in CAMERAS]
@@ -43,6 +47,12 @@ class BimanualEnv:
         self.resolution = int(resolution)
         self.cameras = list(cameras)
         self.env = make_task_env(task, fast_render=fast_render)
+        limit = self.env.max_expert_jitter
+        if not 0.0 <= expert_jitter <= limit:
+            takes = f"at most {limit:g} m" if limit > 0 else "none (its expert has no tolerant waypoints)"
+            raise UserError(f"expert jitter {expert_jitter:g} m for {task}: this task takes {takes}")
+        self.expert_jitter = float(expert_jitter)
+        self.expert_rng = np.random.default_rng(0)
         self.executor = KeyframeExecutor(self.env, self.eef_pose, executor)
         self._renderer: CameraRenderer | None = None
         self.instance_names, self._geom_instance = self._instance_map()
@@ -55,6 +65,7 @@ class BimanualEnv:
         self.seed = int(seed)
         # robosuite's samplers hold a reference to env.rng, so reseed that generator in place.
         self.env.rng.bit_generator.state = np.random.default_rng(self.seed).bit_generator.state
+        self.expert_rng = np.random.default_rng([self.seed, 11])  # its own stream: scenes stay the seed's
         if variation is None:
             variation = int(np.random.default_rng([self.seed, 7]).integers(self.info.variations))
         self.env.set_variation(variation)

@@ -43,6 +43,13 @@ def hold(env, arm: str, gripper_open: float | None = None) -> ArmAction:
     return arm_action(pos, Rotation.from_matrix(mat).as_quat(), grip)
 
 
+def jitter(env, *shape: int) -> np.ndarray:
+    """Uniform noise in +-``env.expert_jitter`` metres (zeros, drawing nothing, when it is 0)."""
+    if env.expert_jitter <= 0:
+        return np.zeros(shape)
+    return env.expert_rng.uniform(-env.expert_jitter, env.expert_jitter, shape)
+
+
 def waypoint(right: ArmAction, left: ArmAction, arm: str, note: str = "", max_steps=None) -> Waypoint:
     return Waypoint(BimanualAction({"right": right, "left": left}), arm, note, max_steps)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 import trimesh
 
 from mgpp.cache import cache_root
+from mgpp.fileio import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -104,15 +104,8 @@ def _decimate_file(src: Path, ratio: float, min_faces: int, cache_dir: Path) -> 
     points, faces = fast_simplification.simplify(mesh.vertices, mesh.faces, target_reduction=1.0 - ratio)
     if len(faces) == 0:
         raise ValueError("decimation produced no faces")
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp")  # tmp + rename: concurrent writers are safe
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(trimesh.Trimesh(points, faces, process=False).export(file_type="stl"))
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # a cache (rebuilt if lost): atomic, so concurrent writers are safe, but not fsynced
+    atomic_write(out, trimesh.Trimesh(points, faces, process=False).export(file_type="stl"), durable=False)
     return str(out)
 
 

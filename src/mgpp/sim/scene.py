@@ -118,6 +118,8 @@ class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):
     table_full_size = (0.8, 1.2, 0.05)
     table_offset = np.array((0.0, 0.0, 0.8))
     robot_y_offset = 0.25  # robots at y = -/+ this (right, left)
+    max_expert_jitter = 0.0  # metres: the largest `BimanualEnv(expert_jitter=...)` this task's expert
+    # can absorb and still succeed (0: its expert takes no jitter)
 
     def __init__(self, seed: int | None = None, fast_render: bool = True, **kwargs):
         self.placement_initializer = None

@@ -73,6 +73,7 @@ class TrainConfig:
     aug_shift: float = 1.0  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC)
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
+    skip_actuating: bool = False  # no start frames mid gripper actuation (data.samples.actuating_steps)
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
     image_every: int = 200  # steps between TensorBoard image grids; 0 = never
@@ -253,7 +254,7 @@ class Trainer:
     def _setup(self, dist: DistInfo) -> None:
         cfg, tc = self.cfg, self.tc
         cams = cfg.cameras_needed
-        index = build_samples(tc.data, cams, tc.merge_keyframes_m)
+        index = build_samples(tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating)
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index

@@ -11,7 +11,7 @@ import numpy as np
 from robosuite.models.objects import BoxObject, PotWithHandlesObject
 from robosuite.utils.transform_utils import axisangle2quat, convert_quat
 
-from mgpp.sim.experts import arm_action, topdown_quat, waypoint
+from mgpp.sim.experts import arm_action, jitter, topdown_quat, waypoint
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TRAY_HALF = (0.09, 0.11, 0.02)  # tray body half size (x, y, z): 18 x 22 cm, 4 cm tall rim
@@ -30,6 +30,8 @@ LIFT_HEIGHT = 0.10  # success: tray bottom and item bottom this far above the ta
 GRASP_DEPTH = 0.0  # grip site this far below the handle bar centre (fingertips ~1 cm lower)
 PREGRASP_HEIGHT = 0.10  # approach this far above the grasp point
 LIFT = 0.16  # lift both hands this far (margin over LIFT_HEIGHT for the tray sagging in the grip)
+MAX_JITTER = 0.02  # --expert-jitter limit: the pregrasp moves in x, y and each grasp slides along its bar
+# (8 cm long) by up to this, which keeps the fingers on the bar
 
 
 class LiftTray(BimanualTaskEnv):
@@ -45,6 +47,8 @@ class LiftTray(BimanualTaskEnv):
             "the left arm takes the +y handle (handle0), the right arm the -y handle (handle1)",
         ],
     )
+
+    max_expert_jitter = MAX_JITTER
 
     # --- model -------------------------------------------------------------------------------------
     def _make_objects(self):
@@ -114,14 +118,21 @@ class LiftTray(BimanualTaskEnv):
 
     def expert(self, env):
         handles = self.handle_poses()
-        grasp = {arm: p - np.array((0, 0, GRASP_DEPTH)) for arm, (p, _) in handles.items()}
+        arms = ("right", "left")
+        # expert jitter (0 by default): each grasp slides along its bar (tray x), the pregrasp moves in x, y
+        along = {
+            arm: np.array((np.cos(yaw), np.sin(yaw), 0.0)) * jitter(env, 1)
+            for arm, (_, yaw) in handles.items()
+        }
+        grasp = {arm: p - np.array((0, 0, GRASP_DEPTH)) + along[arm] for arm, (p, _) in handles.items()}
         quat = {arm: topdown_quat(yaw) for arm, (_, yaw) in handles.items()}
         up = np.array((0.0, 0.0, PREGRASP_HEIGHT))
+        above = {arm: up + np.append(jitter(env, 2), 0.0) for arm in arms}
 
         def both(offset, grip, note, max_steps=None):
-            acts = {arm: arm_action(grasp[arm] + offset, quat[arm], grip) for arm in ("right", "left")}
+            acts = {arm: arm_action(grasp[arm] + offset[arm], quat[arm], grip) for arm in arms}
             return waypoint(acts["right"], acts["left"], "both", note, max_steps)
 
-        yield both(up, 1.0, "above handles")
-        yield both(np.zeros(3), 0.0, "grasp handles")
-        yield both(np.array((0.0, 0.0, LIFT)), 0.0, "lift tray")
+        yield both(above, 1.0, "above handles")
+        yield both(dict.fromkeys(arms, np.zeros(3)), 0.0, "grasp handles")
+        yield both(dict.fromkeys(arms, np.array((0.0, 0.0, LIFT))), 0.0, "lift tray")
