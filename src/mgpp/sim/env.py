@@ -47,7 +47,8 @@ class BimanualEnv:
         self.resolution = int(resolution)
         self.cameras = list(cameras)
         self.env = make_task_env(task, fast_render=fast_render)
-        limit = self.env.max_expert_jitter
+        # robosuite's own tasks (robosuite_tasks.py) are not BimanualTaskEnvs: their experts take no jitter
+        limit = getattr(self.env, "max_expert_jitter", 0.0)
         if not 0.0 <= expert_jitter <= limit:
             takes = f"at most {limit:g} m" if limit > 0 else "none (its expert has no tolerant waypoints)"
             raise UserError(f"expert jitter {expert_jitter:g} m for {task}: this task takes {takes}")
