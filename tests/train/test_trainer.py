@@ -342,3 +342,24 @@ def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path
         len(lines) == 1 and lines[0].startswith("mgpp train: error: ") and ".h5: read failed" in lines[0]
     ), lines
     assert not (tmp_path / "r2" / "checkpoints").exists()
+
+
+def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dataset, monkeypatch):
+    # the flag's path from TrainConfig to build_samples: a run with it indexes fewer samples, none mid-actuation
+    import mgpp.train.trainer as trainer_mod
+    from mgpp.data.samples import build_samples
+
+    seen: dict[bool, int] = {}
+
+    def recording(dirs, cams, merge_m, skip_actuating):
+        seen[skip_actuating] = len(build_samples(dirs, cams, merge_m, skip_actuating))
+        raise TrainingError("stop after indexing")
+
+    monkeypatch.setattr(trainer_mod, "build_samples", recording)
+    for skip in (False, True):
+        tc = TrainConfig(
+            data=[str(tiny_dataset)], out=str(tmp_path / f"r{skip}"), steps=1, skip_actuating=skip
+        )
+        with pytest.raises(TrainingError, match="stop after indexing"):
+            Trainer(tiny_config("mgpp"), tc).fit()
+    assert set(seen) == {False, True} and 0 < seen[True] < seen[False], seen

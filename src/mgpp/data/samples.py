@@ -104,12 +104,17 @@ def action_keyframes(
     return np.asarray([last for _, last in keyframe_runs(rec, pos_m, rot_deg)], np.int64)
 
 
+def grippers_open(rec: EpisodeRecord) -> np.ndarray:
+    """[T, 2] bool: each arm's gripper commanded open at each control step."""
+    return rec.dense["gripper_open"] > 0.5
+
+
 def actuating_steps(rec: EpisodeRecord, runs: list[tuple[int, int]]) -> set[int]:
     """Control steps inside a gripper actuation: from a run's first keyframe, where a gripper command
     flipped, up to (not including) its last, settled one. The fingers are still where they were (a
     closing gripper still looks open) while the command says otherwise; the keyframe executor finishes
     every actuation before it observes again, so a policy is never asked from these states."""
-    grip = rec.dense["gripper_open"] > 0.5  # [T, 2]
+    grip = grippers_open(rec)
     return {
         step
         for first, last in runs
@@ -131,7 +136,7 @@ def episode_samples(
     """
     runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
-    grip = rec.dense["gripper_open"] > 0.5  # [T, 2]
+    grip = grippers_open(rec)
     skip = actuating_steps(rec, runs) if skip_actuating else set()
     out = []
     for pos, step in enumerate(rec.frame_index.tolist()):

@@ -11,8 +11,6 @@ discretized replay fails cannot be solved by a policy that predicts the right bi
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from mgpp.errors import UserError
+from mgpp.fileio import atomic_write_json
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
 
 
@@ -159,9 +158,5 @@ def replay(cfg: ReplayConfig, progress: bool = True) -> dict[str, Any]:
         },
         "episodes": [asdict(r) for r in results],
     }
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "replay_info.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2) + "\n")
-    os.replace(tmp, out / "replay_info.json")
+    atomic_write_json(Path(cfg.out) / "replay_info.json", info)
     return info

@@ -19,6 +19,7 @@ removed by the next save.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import random
@@ -35,7 +36,7 @@ from torch import nn
 from torch.optim import Optimizer
 
 from mgpp.errors import UserError
-from mgpp.fileio import fsync_dir, fsync_file
+from mgpp.fileio import atomic_write, fsync_dir, fsync_file
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -135,17 +136,13 @@ def _write_json(path: Path, obj: Any, what: str) -> None:
         text = json.dumps(obj, indent=2)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{what}: must be json-serializable ({e})") from None
-    with open(path, "w") as f:
-        f.write(text + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    atomic_write(path, (text + "\n").encode())
 
 
 def _torch_save(obj: Any, path: Path) -> None:
-    with open(path, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write(path, buf.getvalue())
 
 
 def _pid_alive(pid: int) -> bool:

@@ -30,6 +30,7 @@ from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError
 from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
 from mgpp.errors import UserError
+from mgpp.fileio import atomic_write, atomic_write_json
 from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
@@ -149,7 +150,7 @@ def _metrics_truncate(path: Path, before_step: int) -> list[dict]:
         return []
     keep = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
     keep = [r for r in keep if r["step"] < before_step]
-    path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+    atomic_write(path, "".join(json.dumps(r) + "\n" for r in keep).encode())  # a kill here loses nothing
     return keep
 
 
@@ -324,7 +325,7 @@ class Trainer:
         writer = None
         if main:
             self.run.mkdir(parents=True, exist_ok=True)
-            (self.run / "config.json").write_text(json.dumps(self.config_dict(), indent=2) + "\n")
+            atomic_write_json(self.run / "config.json", self.config_dict())
             _metrics_truncate(self.run / "metrics.jsonl", self.start_step)
             kept = _metrics_truncate(self.run / "val.jsonl", self.start_step)
             self._train_s0 = 60.0 * kept[-1]["train_minutes"] if kept else 0.0
