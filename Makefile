@@ -22,10 +22,13 @@ $(STAMP): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(VENV)/bin/mgpp quickstart
 
+# Two pytest workers with one OpenMP thread each: most tests run one core (MuJoCo, subprocess start-up),
+# and two 2-thread torch jobs on 2 cores collapse (the rasterizer: 13 ms -> 238 ms). `$(PY) -m pytest`: serial.
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench
 	$(VENV)/bin/ruff format --check src tests bench
-	$(PY) -m pytest
+	OMP_NUM_THREADS=1 $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench

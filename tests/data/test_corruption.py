@@ -61,9 +61,12 @@ def _damaged(src: Path, dst: Path, cut: int | None, flips: list[tuple[float, int
     dst.write_bytes(bytes(data if cut is None else data[: cut % len(data)]))
 
 
+# where in the file a flip lands; no subnormals: a library loaded earlier in the same test process may
+# set flush-to-zero (seen under pytest-xdist), and hypothesis then refuses to draw them
+fraction = st.floats(0, 1, allow_subnormal=False)
 damage = st.one_of(
     st.tuples(st.integers(0, 10**9), st.just([])),  # truncation
-    st.tuples(st.none(), st.lists(st.tuples(st.floats(0, 1), st.integers(1, 255)), min_size=1, max_size=4)),
+    st.tuples(st.none(), st.lists(st.tuples(fraction, st.integers(1, 255)), min_size=1, max_size=4)),
 )
 
 
