@@ -345,7 +345,7 @@ def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path
 
 
 def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dataset, monkeypatch):
-    # the flag's path from TrainConfig to build_samples: a run with it indexes fewer samples, none mid-actuation
+    # the flag's path from TrainConfig to build_samples: with it, the run indexes fewer samples
     import mgpp.train.trainer as trainer_mod
     from mgpp.data.samples import build_samples
 
