@@ -141,8 +141,12 @@ def _new_manifest(cfg: CollectConfig, env) -> dict:
 
 
 def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
-    want = {"task": cfg.task, "resolution": cfg.resolution, "cameras": list(cfg.cameras)}
-    want["expert_jitter"] = cfg.expert_jitter
+    want = {
+        "task": cfg.task,
+        "resolution": cfg.resolution,
+        "cameras": list(cfg.cameras),
+        "expert_jitter": cfg.expert_jitter,
+    }
     held = {"expert_jitter": 0.0, **manifest}  # datasets from before the option hold exact demos
     for key, value in want.items():
         if held[key] != value:

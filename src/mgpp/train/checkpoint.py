@@ -19,7 +19,6 @@ removed by the next save.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import random
@@ -36,7 +35,7 @@ from torch import nn
 from torch.optim import Optimizer
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write, fsync_dir, fsync_file
+from mgpp.fileio import atomic_file, atomic_write, fsync_dir, fsync_file
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -140,9 +139,8 @@ def _write_json(path: Path, obj: Any, what: str) -> None:
 
 
 def _torch_save(obj: Any, path: Path) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write(path, buf.getvalue())
+    with atomic_file(path) as f:
+        torch.save(obj, f)
 
 
 def _pid_alive(pid: int) -> bool:

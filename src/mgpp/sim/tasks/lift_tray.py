@@ -13,6 +13,7 @@ from robosuite.utils.transform_utils import axisangle2quat, convert_quat
 
 from mgpp.sim.experts import arm_action, jitter, topdown_quat, waypoint
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
+from mgpp.sim.types import ARMS
 
 TRAY_HALF = (0.09, 0.11, 0.02)  # tray body half size (x, y, z): 18 x 22 cm, 4 cm tall rim
 TRAY_WALL = 0.008  # rim and floor thickness
@@ -118,7 +119,6 @@ class LiftTray(BimanualTaskEnv):
 
     def expert(self, env):
         handles = self.handle_poses()
-        arms = ("right", "left")
         # expert jitter (0 by default): each grasp slides along its bar (tray x), the pregrasp moves in x, y
         along = {
             arm: np.array((np.cos(yaw), np.sin(yaw), 0.0)) * jitter(env, 1)
@@ -127,12 +127,12 @@ class LiftTray(BimanualTaskEnv):
         grasp = {arm: p - np.array((0, 0, GRASP_DEPTH)) + along[arm] for arm, (p, _) in handles.items()}
         quat = {arm: topdown_quat(yaw) for arm, (_, yaw) in handles.items()}
         up = np.array((0.0, 0.0, PREGRASP_HEIGHT))
-        above = {arm: up + np.append(jitter(env, 2), 0.0) for arm in arms}
+        above = {arm: up + np.append(jitter(env, 2), 0.0) for arm in ARMS}
 
         def both(offset, grip, note, max_steps=None):
-            acts = {arm: arm_action(grasp[arm] + offset[arm], quat[arm], grip) for arm in arms}
+            acts = {arm: arm_action(grasp[arm] + offset[arm], quat[arm], grip) for arm in ARMS}
             return waypoint(acts["right"], acts["left"], "both", note, max_steps)
 
         yield both(above, 1.0, "above handles")
-        yield both(dict.fromkeys(arms, np.zeros(3)), 0.0, "grasp handles")
-        yield both(dict.fromkeys(arms, np.array((0.0, 0.0, LIFT))), 0.0, "lift tray")
+        yield both(dict.fromkeys(ARMS, np.zeros(3)), 0.0, "grasp handles")
+        yield both(dict.fromkeys(ARMS, np.array((0.0, 0.0, LIFT))), 0.0, "lift tray")
