@@ -100,12 +100,16 @@ class CameraRigMixin:
         xml_str = super().edit_model_xml(xml_str)
         root = ET.fromstring(xml_str)
         add_fixed_cameras(root.find("worldbody"))
+        self._edit_model_root(root)
         xml_str = ET.tostring(root, encoding="unicode")
         if self.fast_render:
             from mgpp.sim.meshes import fast_render_xml
 
             xml_str = fast_render_xml(xml_str)
         return xml_str
+
+    def _edit_model_root(self, root: ET.Element) -> None:
+        """Edit the final MJCF root: for what robosuite's model merge drops (e.g. `<extension>`)."""
 
 
 class BimanualTaskEnv(CameraRigMixin, TwoArmEnv):

@@ -1,0 +1,96 @@
+"""bimanual_straighten_rope: seeded curls, visible parts, success both ways, expert, same seed same demo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mgpp.data.collect import record_episode
+from mgpp.sim.env import BimanualEnv
+from mgpp.sim.experts import run_expert
+from mgpp.sim.rope import planar_qpos
+from mgpp.sim.tasks.straighten_rope import ROPE, TARGET_Y, TEMPLATES
+
+TASK = "bimanual_straighten_rope"
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = BimanualEnv(TASK, resolution=64, cameras=["front", "overhead"], fast_render=False)
+    yield env
+    env.close()
+
+
+def rope_state(env) -> np.ndarray:
+    bodies = [ROPE.body(k) for k in range(ROPE.segments)] + ["success_head", "success_tail"]
+    return np.concatenate([env.env.body_pos(b) for b in bodies])
+
+
+def test_reset_is_deterministic_and_curls_vary(env):
+    env.reset(3)
+    first = rope_state(env)
+    env.reset(4)
+    other = rope_state(env)
+    env.reset(3)
+    np.testing.assert_allclose(rope_state(env), first, atol=1e-9)
+    assert np.abs(other - first).max() > 0.01
+
+
+def test_every_named_part_is_visible_at_reset(env):
+    for seed in (0, 1):
+        obs = env.reset(seed)
+        for inst, name in env.instance_names.items():
+            if inst >= 3:
+                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
+                assert seen > 0, f"seed {seed}: {name} in no camera"
+    assert set(env.instance_names.values()) >= {"rope", "head", "tail", "success_head", "success_tail"}
+
+
+def test_success_false_at_reset_and_true_for_a_rope_laid_straight_across_the_squares(env):
+    for seed in range(6):
+        env.reset(seed)
+        assert not env.success(), f"seed {seed}: solved at reset"
+    centres = env.env.target_centres()
+    head = (*centres["head"], env.env.table_top_z + ROPE.radius)
+    straight = planar_qpos(ROPE, head, np.full(ROPE.segments, -np.pi / 2))  # along -y: head to tail
+    sim = env.env.sim
+    sim.data.set_joint_qpos(ROPE.free_joint, straight[:7])
+    for k in range(1, ROPE.segments):
+        sim.data.set_joint_qpos(ROPE.joint(k), straight[7 + 4 * (k - 1) : 11 + 4 * (k - 1)])
+    sim.forward()
+    tail_y = env.env.body_pos(ROPE.tail_block)[1]
+    assert tail_y == pytest.approx(TARGET_Y - ROPE.length, abs=1e-6)  # inside the tail square
+    assert env.success()
+    shifted = straight.copy()
+    shifted[1] += 0.12  # the same straight rope moved 12 cm along +y: the tail leaves its square
+    sim.data.set_joint_qpos(ROPE.free_joint, shifted[:7])
+    sim.forward()
+    assert not env.success()
+
+
+def test_instruction_is_rlbench2s_first_description(env):
+    env.reset(0)
+    assert env.instruction() == TEMPLATES[0] == "straighten rope"
+    assert env.info.stabilizing_arm == "left" and env.info.acting_arm == "right"
+
+
+@pytest.mark.parametrize("seed", [21])  # one seed here: bench/experts.py runs 50
+def test_expert_straightens_the_rope_with_rlbench2s_arm_labels(env, seed):
+    env.reset(seed, images=False)
+    run = run_expert(env)
+    assert run.error is None, run.error
+    assert run.success
+    arms = [wp.arm for wp in run.waypoints]
+    assert arms[:3] == ["left"] * 3 and "right" in arms[3:]
+
+
+def test_same_seed_same_demo():
+    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
+    try:
+        a, _ = record_episode(env, seed=5)
+        b, _ = record_episode(env, seed=5)
+    finally:
+        env.close()
+    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
+    assert np.array_equal(a.keyframes, b.keyframes)
+    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
