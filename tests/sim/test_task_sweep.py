@@ -1,0 +1,90 @@
+"""bimanual_sweep_to_dustpan: seeded scenes, visible parts, success both ways, expert and its arm labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mgpp.data.collect import record_episode
+from mgpp.sim.env import BimanualEnv
+from mgpp.sim.experts import run_expert
+from mgpp.sim.tasks.sweep_to_dustpan import DIRT_COUNT, DIRT_RADIUS, TEMPLATES
+
+TASK = "bimanual_sweep_to_dustpan"
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = BimanualEnv(TASK, resolution=64, cameras=["front", "overhead"], fast_render=False)
+    yield env
+    env.close()
+
+
+def scene_state(env) -> np.ndarray:
+    return np.concatenate([env.env.body_pos(b) for bodies in env.env.task_objects().values() for b in bodies])
+
+
+def test_reset_is_deterministic_per_seed(env):
+    env.reset(3)
+    first = scene_state(env)
+    env.reset(4)
+    other = scene_state(env)
+    env.reset(3)
+    np.testing.assert_allclose(scene_state(env), first, atol=1e-9)
+    assert np.abs(other - first).max() > 0.005
+
+
+def test_every_object_is_visible_at_reset(env):
+    names = {"dustpan", "broom", *(f"dirt{i}" for i in range(DIRT_COUNT))}
+    assert set(env.instance_names.values()) >= names
+    for seed in (0, 1):
+        obs = env.reset(seed)
+        for inst, name in env.instance_names.items():
+            if inst >= 3:
+                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
+                assert seen > 0, f"seed {seed}: {name} in no camera"
+
+
+def test_success_false_at_reset_and_true_with_the_dirt_placed_in_the_pan(env):
+    for seed in range(6):
+        env.reset(seed)
+        assert not env.success(), f"seed {seed}: solved at reset"
+    task = env.env
+    origin, _ = task.pan_frame()
+    for i, ball in enumerate(task.dirt):
+        spot = origin + (0.03 * (i - 2), 0.0, 0.002 + DIRT_RADIUS)  # a row across the pan's floor
+        task.sim.data.set_joint_qpos(ball.joints[0], np.r_[spot, 1.0, 0.0, 0.0, 0.0])
+    task.sim.forward()
+    assert env.success()
+    last = task.dirt[-1]
+    task.sim.data.set_joint_qpos(last.joints[0], np.r_[origin + (0.0, 0.12, DIRT_RADIUS), 1.0, 0, 0, 0])
+    task.sim.forward()  # one particle just outside the mouth
+    assert not env.success()
+
+
+def test_instruction_and_roles(env):
+    env.reset(0)
+    assert env.instruction() == TEMPLATES[0] == "sweep dirt to dustpan"
+    assert env.info.stabilizing_arm == "right" and env.info.acting_arm == "left"
+
+
+@pytest.mark.parametrize("seed", [29])  # one seed here: bench/experts.py runs 50
+def test_expert_sweeps_all_dirt_in_with_rlbench2s_arm_labels(env, seed):
+    env.reset(seed, images=False)
+    run = run_expert(env)
+    assert run.error is None, run.error
+    assert run.success
+    arms = [wp.arm for wp in run.waypoints]
+    assert arms[5:8] == ["right"] * 3 and set(arms[:5] + arms[8:]) == {"left"}
+
+
+def test_same_seed_same_demo():
+    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
+    try:
+        a, _ = record_episode(env, seed=5)
+        b, _ = record_episode(env, seed=5)
+    finally:
+        env.close()
+    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
+    assert np.array_equal(a.keyframes, b.keyframes)
+    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
