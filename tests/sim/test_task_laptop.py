@@ -1,0 +1,85 @@
+"""bimanual_pick_laptop: seeded scenes, visible parts, success both ways, the tip-up, expert, same demo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mgpp.data.collect import record_episode
+from mgpp.sim.env import BimanualEnv
+from mgpp.sim.tasks.pick_laptop import LAPTOP_HALF_Z, STAND_HEIGHT, TEMPLATES, TILT
+
+TASK = "bimanual_pick_laptop"
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = BimanualEnv(TASK, resolution=64, cameras=["front", "overhead"], fast_render=False)
+    yield env
+    env.close()
+
+
+def test_reset_is_deterministic_and_the_laptop_lies_flat_on_its_stand(env):
+    env.reset(3)
+    first = env.env.body_pos("laptop_base")
+    env.reset(4)
+    other = env.env.body_pos("laptop_base")
+    env.reset(3)
+    np.testing.assert_allclose(env.env.body_pos("laptop_base"), first, atol=1e-9)
+    assert np.abs(other - first).max() > 1e-3
+    _, mat = env.env.laptop_frame()
+    assert mat[2, 2] > 0.9999  # flat
+    assert first[2] == pytest.approx(env.env.table_top_z + STAND_HEIGHT + LAPTOP_HALF_Z, abs=1e-3)
+
+
+def test_every_part_is_visible_at_reset(env):
+    assert set(env.instance_names.values()) >= {"laptop_base", "laptop_lid", "laptop_stand"}
+    for seed in (0, 1):
+        obs = env.reset(seed)
+        for inst, name in env.instance_names.items():
+            if inst >= 3:
+                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
+                assert seen > 0, f"seed {seed}: {name} in no camera"
+
+
+def test_success_needs_height_and_the_left_grasp(env):
+    env.reset(0)
+    assert not env.success()
+    sim = env.env.sim
+    x, y, z = env.env.body_pos("laptop_base")
+    sim.data.set_joint_qpos("laptop_joint", np.array((x, y, z + 0.2, 1.0, 0.0, 0.0, 0.0)))
+    sim.forward()
+    assert not env.success()  # high enough, but nobody holds it
+
+
+def test_pressing_the_overhang_tips_the_laptop_and_the_expert_lifts_it(env):
+    env.reset(21, images=False)
+    steps = env.env.expert(env)
+    for _ in range(2):  # right: above the edge, press it down
+        wp = next(steps)
+        assert wp.arm == "right"
+        assert env.step(wp.action, images=False).error is None
+    _, mat = env.env.laptop_frame()
+    tilt = np.arcsin(mat[2, 1])
+    assert tilt == pytest.approx(TILT, abs=np.radians(5))  # the +y edge rose ~30 deg
+    for wp in steps:
+        assert env.step(wp.action, images=False).error is None, wp.note
+    assert env.success()
+
+
+def test_instruction_and_roles(env):
+    env.reset(0)
+    assert env.instruction() == TEMPLATES[0] == "pick up the laptop"
+    assert env.info.stabilizing_arm == "right" and env.info.acting_arm == "left"
+
+
+def test_same_seed_same_demo():
+    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
+    try:
+        a, _ = record_episode(env, seed=5)
+        b, _ = record_episode(env, seed=5)
+    finally:
+        env.close()
+    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
+    assert np.array_equal(a.keyframes, b.keyframes)
+    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
