@@ -14,6 +14,11 @@ _REGISTRY = {
     "bimanual_push_box": "push_box:PushBox",
     "bimanual_dual_push_buttons": "dual_push_buttons:DualPushButtons",
     "bimanual_handover_item": "handover_item:HandoverItem",
+    "bimanual_straighten_rope": "straighten_rope:StraightenRope",
+    "bimanual_sweep_to_dustpan": "sweep_to_dustpan:SweepToDustpan",
+    "bimanual_pick_laptop": "pick_laptop:PickLaptop",
+    "bimanual_put_bottle_in_fridge": "put_bottle_in_fridge:PutBottleInFridge",
+    "bimanual_take_tray_out_of_oven": "take_tray_out_of_oven:TakeTrayOutOfOven",
     "robosuite_two_arm_lift": "robosuite_tasks:RobosuiteTwoArmLift",
     "robosuite_two_arm_handover": "robosuite_tasks:RobosuiteTwoArmHandover",
 }
