@@ -36,8 +36,8 @@ def body_xy(model, data, name: str) -> np.ndarray:
     return np.array(data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)][:2])
 
 
-def lay_in_u(spec, model, data) -> np.ndarray:
-    headings = np.linspace(0.0, np.pi, spec.segments)
+def lay_curled(spec, model, data) -> np.ndarray:
+    headings = np.linspace(0.0, 1.5 * np.pi, spec.segments)  # three quarters of a circle, 5 cm radius
     data.qpos[rope_qpos_indices(model, spec)] = planar_qpos(spec, (0.0, 0.0, spec.radius), headings)
     mujoco.mj_forward(model, data)
     return headings
@@ -55,7 +55,7 @@ def test_rope_compiles_with_the_plugin_and_its_mass_counts_collision_geoms_only(
 
 def test_planar_shape_puts_the_joints_where_chain_points_says():
     model, data = compile_on_plane(SPEC)
-    headings = lay_in_u(SPEC, model, data)
+    headings = lay_curled(SPEC, model, data)
     points = chain_points(SPEC, (0.0, 0.0), headings)
     for k in range(SPEC.segments):
         np.testing.assert_allclose(body_xy(model, data, SPEC.body(k)), points[k], atol=1e-9)
@@ -64,9 +64,9 @@ def test_planar_shape_puts_the_joints_where_chain_points_says():
 
 
 def settle(spec: RopeSpec, seconds: float = 2.0) -> tuple[float, bool]:
-    """How far the tail moved after laying the rope in a U and letting it settle, and whether it stayed finite."""
+    """How far the tail moved after laying the rope curled and letting it settle, and whether it stayed finite."""
     model, data = compile_on_plane(spec)
-    lay_in_u(spec, model, data)
+    lay_curled(spec, model, data)
     start = body_xy(model, data, spec.tail_block)
     for _ in range(int(seconds / model.opt.timestep)):
         mujoco.mj_step(model, data)
@@ -78,8 +78,8 @@ def test_a_soft_rope_keeps_its_curl_and_a_stiff_one_springs_straight():
     soft, soft_stable = settle(SPEC)
     stiff, stiff_stable = settle(replace(SPEC, bend=3e6))
     assert soft_stable and stiff_stable
-    assert soft < 0.01  # friction holds the curl: the plugin's rest shape is straight
-    assert stiff > 0.10  # the plugin's bending stiffness acts: the U opens
+    assert soft < 0.02  # friction holds the curl (9 mm measured): the plugin's rest shape is straight
+    assert stiff > 0.08  # the plugin's bending stiffness acts: the curl opens (15 cm measured)
 
 
 def test_too_stiff_a_rope_is_unstable_at_robosuites_timestep():

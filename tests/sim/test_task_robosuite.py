@@ -87,3 +87,18 @@ def test_expert_succeeds(env, seed):
     assert run.success
     moved = object_pose(env)[:3] - start
     assert moved[2] > 0.1 and np.linalg.norm(moved) < 0.7, f"object moved implausibly: {moved}"
+
+
+def test_mgpp_tasks_lists_the_papers_ten_rlbench2_tasks_and_robosuites_two(capsys):
+    from mgpp import cli
+
+    assert cli.main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    listed = [line.split()[0] for line in out.splitlines() if line and not line.startswith(" ")]
+    paper = {  # the ten tasks of the paper's main table
+        "bimanual_lift_tray", "bimanual_push_box", "bimanual_dual_push_buttons", "bimanual_handover_item",
+        "bimanual_handover_item_easy", "bimanual_pick_laptop", "bimanual_straighten_rope",
+        "bimanual_put_bottle_in_fridge", "bimanual_sweep_to_dustpan", "bimanual_take_tray_out_of_oven",
+    }  # fmt: skip
+    assert set(listed) == paper | {"robosuite_two_arm_lift", "robosuite_two_arm_handover"}
+    assert len(listed) == 12

@@ -34,8 +34,9 @@ def test_reset_is_deterministic_per_seed(env):
     assert np.abs(other - first).max() > 0.005
 
 
-def test_every_object_is_visible_at_reset(env):
+def test_every_object_is_visible_at_reset():
     names = {"dustpan", "broom", *(f"dirt{i}" for i in range(DIRT_COUNT))}
+    env = BimanualEnv(TASK, resolution=128)  # the collection default: a 7 mm particle is under a pixel at 64
     assert set(env.instance_names.values()) >= names
     for seed in (0, 1):
         obs = env.reset(seed)
@@ -43,6 +44,7 @@ def test_every_object_is_visible_at_reset(env):
             if inst >= 3:
                 seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
                 assert seen > 0, f"seed {seed}: {name} in no camera"
+    env.close()
 
 
 def test_success_false_at_reset_and_true_with_the_dirt_placed_in_the_pan(env):

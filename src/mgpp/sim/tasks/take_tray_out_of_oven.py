@@ -41,7 +41,8 @@ DOOR_HEIGHT = CAVITY_HEIGHT + WALL  # its top edge level with the roof
 DOOR_DENSITY = 300.0
 ROOF_WINDOW_HALF = (0.04, 0.07)  # the roof's window over the tray: 8 x 14 cm (the tray: 12 x 20)
 DOOR_DAMPING = 0.05  # N m s / rad
-DOOR_SPRING = 0.6  # N m / rad toward shut: it swings back once let go
+DOOR_SPRING = 1.0  # N m / rad toward shut: it swings back once let go (gravity pulls an open door
+# further open with ~0.6 N m at 90 deg; at 0.6 the two balanced at 6 deg)
 DOOR_OPEN_MAX = np.radians(95)
 HANDLE_RISE = 0.04  # the bar's axis this far above the door's top edge (in the door's plane)
 HANDLE_RADIUS = 0.01
@@ -63,7 +64,9 @@ LEFT_CLEAR = np.array((-0.20, 0.30, 1.15))  # the left hand waits here (world, a
 # door swings down: its rest pose is in the door's way
 TAB_DEPTH = 0.015  # the left grip site this far into the tab from its front edge
 LINE_UP = 0.08  # line up this far in front of the tab before reaching in
-PULL_OUT = 0.175  # pull the tray this far toward the robots: clear of the cavity, short of the right hand
+PULL_OUT = 0.175  # pull the tray this far toward the robots: clear of the cavity, short of the right hand ...
+PULL_ASIDE = 0.03  # ... and this far toward the left arm (+y): straight back, the left forearm met the right
+# wrist in 10 of 50 seeds
 OVER_ROOF = 0.05  # carry the tray's bottom this far over the roof: the lower finger clears it too
 ROOF_GRIP_X = -0.02  # then move it back over the roof until the grip is this far in front of the oven's
 # front face (the lower finger goes down in front of it) ...
@@ -163,8 +166,17 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
         handle = ET.SubElement(door, "body", name="oven_handle", pos=handle_pos)
         ET.SubElement(handle, "joint", name="oven_handle_swivel", type="hinge", axis="0 1 0", damping="0.002")
         bar = f"{HANDLE_RADIUS:g} {HANDLE_HALF_LENGTH - HANDLE_RADIUS:g}"
-        geom(handle, "oven_handle", "capsule", bar, "0 0 0", "0.8 0.8 0.82 1", quat="0.707107 0.707107 0 0",
-             density=500.0)  # fmt: skip
+        geom(
+            handle,
+            "oven_handle",
+            "capsule",
+            bar,
+            "0 0 0",
+            "0.8 0.8 0.82 1",
+            quat="0.707107 0.707107 0 0",
+            density=500.0,
+            friction="2 0.02 0.0001",
+        )  # fmt: skip  (grippy: see the fridge's handle)
         for k, y in enumerate((-HANDLE_HALF_LENGTH + 0.006, HANDLE_HALF_LENGTH - 0.006)):  # brackets (visual)
             ET.SubElement(
                 handle, "geom", name=f"oven_bracket{k}_vis", type="box", size=f"0.004 0.004 {HANDLE_RISE / 2:g}",
@@ -261,7 +273,7 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
 
         yield left(grip + back, 1.0, "left: line up with the tray's tab")
         yield left(grip, 0.0, "left: pinch the tab")
-        out = grip - (PULL_OUT, 0.0, 0.0)
+        out = grip + (-PULL_OUT, PULL_ASIDE, 0.0)
         yield left(out, 0.0, "left: pull the tray out")
         roof = self.oven_origin()[2] + OVEN_HEIGHT
         lift = roof + OVER_ROOF + TRAY_HALF[2] - tray[2]
