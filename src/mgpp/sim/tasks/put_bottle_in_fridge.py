@@ -136,7 +136,7 @@ class PutBottleInFridge(BimanualTaskEnv):
             quat="0.707107 0.707107 0 0",
         )
         # Grippy (torsional friction too): at robosuite's default the bar crept out of the pinch while
-        # the lid hung on it, and the lid fell on the bottle (6 of 50 seeds).
+        # the lid hung on it, and the lid fell on the bottle (3 of 50 seeds examined; 88% of 50 succeeded).
         grip = dict(density="500", friction="2 0.02 0.0001")
         ET.SubElement(handle, "geom", name="fridge_handle_col", group="0", rgba="0 0 0 0", **grip, **bar)
         ET.SubElement(
