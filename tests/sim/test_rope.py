@@ -82,7 +82,8 @@ def test_a_soft_rope_keeps_its_curl_and_a_stiff_one_springs_straight():
     assert stiff > 0.08  # the plugin's bending stiffness acts: the curl opens (15 cm measured)
 
 
-def test_too_stiff_a_rope_is_unstable_at_robosuites_timestep():
+def test_too_stiff_a_rope_is_unstable_at_robosuites_timestep(tmp_path, monkeypatch):
     # Why RopeSpec.bend stays far below 1e7 Pa: at 2 ms the chain's light segments blow up.
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working folder
     _, stable = settle(replace(SPEC, bend=1e7), seconds=0.1)
     assert not stable
