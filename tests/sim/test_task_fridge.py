@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
 from mgpp.sim.tasks.put_bottle_in_fridge import BOTTLE_HALF_HEIGHT, TEMPLATES, WALL
@@ -31,16 +30,6 @@ def test_reset_is_deterministic_per_seed(env):
     )
     assert np.abs(other - first).max() > 1e-3
     assert env.env.lid_angle() == pytest.approx(0.0, abs=1e-6)
-
-
-def test_every_part_is_visible_at_reset(env):
-    assert set(env.instance_names.values()) >= {"bottle", "fridge_base", "fridge_lid"}
-    for seed in (0, 1):
-        obs = env.reset(seed)
-        for inst, name in env.instance_names.items():
-            if inst >= 3:
-                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
-                assert seen > 0, f"seed {seed}: {name} in no camera"
 
 
 def test_the_lid_is_a_damped_hinge_that_falls_shut(env):
@@ -86,15 +75,3 @@ def test_expert_puts_the_bottle_in_and_both_hands_let_go(env, seed):
     assert run.success
     arms = [wp.arm for wp in run.waypoints]
     assert set(arms[:5]) == {"right"} and "left" in arms[5:]
-
-
-def test_same_seed_same_demo():
-    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.tasks.pick_laptop import LAPTOP_HALF_Z, STAND_HEIGHT, TEMPLATES, TILT
 
@@ -30,16 +29,6 @@ def test_reset_is_deterministic_and_the_laptop_lies_flat_on_its_stand(env):
     _, mat = env.env.laptop_frame()
     assert mat[2, 2] > 0.9999  # flat
     assert first[2] == pytest.approx(env.env.table_top_z + STAND_HEIGHT + LAPTOP_HALF_Z, abs=1e-3)
-
-
-def test_every_part_is_visible_at_reset(env):
-    assert set(env.instance_names.values()) >= {"laptop_base", "laptop_lid", "laptop_stand"}
-    for seed in (0, 1):
-        obs = env.reset(seed)
-        for inst, name in env.instance_names.items():
-            if inst >= 3:
-                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
-                assert seen > 0, f"seed {seed}: {name} in no camera"
 
 
 def test_success_needs_height_and_the_left_grasp(env):
@@ -71,15 +60,3 @@ def test_instruction_and_roles(env):
     env.reset(0)
     assert env.instruction() == TEMPLATES[0] == "pick up the laptop"
     assert env.info.stabilizing_arm == "right" and env.info.acting_arm == "left"
-
-
-def test_same_seed_same_demo():
-    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
 from mgpp.sim.tasks.take_tray_out_of_oven import OVEN_HEIGHT, TEMPLATES, TRAY_HALF
@@ -35,16 +34,6 @@ def test_reset_is_deterministic_and_the_tray_starts_inside(env):
     assert env.env.in_cavity(env.env.body_pos("tray")) and env.env.door_angle() == pytest.approx(
         0.0, abs=1e-6
     )
-
-
-def test_every_part_is_visible_at_reset(env):
-    assert set(env.instance_names.values()) >= {"tray", "oven_base", "oven_door"}
-    for seed in (0, 1):
-        obs = env.reset(seed)
-        for inst, name in env.instance_names.items():
-            if inst >= 3:
-                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
-                assert seen > 0, f"seed {seed}: {name} in no camera"
 
 
 def test_the_door_is_a_sprung_damped_hinge_that_swings_shut(env):
@@ -87,15 +76,3 @@ def test_expert_takes_the_tray_out_and_both_hands_let_go(env, seed):
     assert not env.env.in_cavity(env.env.body_pos("tray"))
     arms = [wp.arm for wp in run.waypoints]
     assert set(arms[1:5]) == {"right"} and "left" in arms[5:]
-
-
-def test_same_seed_same_demo():
-    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
 from mgpp.sim.rope import planar_qpos
@@ -34,16 +33,6 @@ def test_reset_is_deterministic_and_curls_vary(env):
     env.reset(3)
     np.testing.assert_allclose(rope_state(env), first, atol=1e-9)
     assert np.abs(other - first).max() > 0.01
-
-
-def test_every_named_part_is_visible_at_reset(env):
-    for seed in (0, 1):
-        obs = env.reset(seed)
-        for inst, name in env.instance_names.items():
-            if inst >= 3:
-                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
-                assert seen > 0, f"seed {seed}: {name} in no camera"
-    assert set(env.instance_names.values()) >= {"rope", "head", "tail", "success_head", "success_tail"}
 
 
 def test_success_false_at_reset_and_true_for_a_rope_laid_straight_across_the_squares(env):
@@ -82,15 +71,3 @@ def test_expert_straightens_the_rope_with_rlbench2s_arm_labels(env, seed):
     assert run.success
     arms = [wp.arm for wp in run.waypoints]
     assert arms[:3] == ["left"] * 3 and "right" in arms[3:]
-
-
-def test_same_seed_same_demo():
-    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])

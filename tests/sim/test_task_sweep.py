@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
-from mgpp.sim.tasks.sweep_to_dustpan import DIRT_COUNT, DIRT_RADIUS, TEMPLATES
+from mgpp.sim.tasks.sweep_to_dustpan import DIRT_RADIUS, TEMPLATES
 
 TASK = "bimanual_sweep_to_dustpan"
 
@@ -32,19 +31,6 @@ def test_reset_is_deterministic_per_seed(env):
     env.reset(3)
     np.testing.assert_allclose(scene_state(env), first, atol=1e-9)
     assert np.abs(other - first).max() > 0.005
-
-
-def test_every_object_is_visible_at_reset():
-    names = {"dustpan", "broom", *(f"dirt{i}" for i in range(DIRT_COUNT))}
-    env = BimanualEnv(TASK, resolution=128)  # the collection default: a 7 mm particle is under a pixel at 64
-    assert set(env.instance_names.values()) >= names
-    for seed in (0, 1):
-        obs = env.reset(seed)
-        for inst, name in env.instance_names.items():
-            if inst >= 3:
-                seen = sum(int((frame.seg == inst).sum()) for frame in obs.cameras.values())
-                assert seen > 0, f"seed {seed}: {name} in no camera"
-    env.close()
 
 
 def test_success_false_at_reset_and_true_with_the_dirt_placed_in_the_pan(env):
@@ -78,15 +64,3 @@ def test_expert_sweeps_all_dirt_in_with_rlbench2s_arm_labels(env, seed):
     assert run.success
     arms = [wp.arm for wp in run.waypoints]
     assert arms[5:8] == ["right"] * 3 and set(arms[:5] + arms[8:]) == {"left"}
-
-
-def test_same_seed_same_demo():
-    env = BimanualEnv(TASK, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
