@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mgpp.sim.mjcf import fmt, solid
+
 PLUGIN = "mujoco.elasticity.cable"
 
 
@@ -79,45 +81,28 @@ class RopeSpec:
         return self.end_half - self.radius
 
 
-def _fmt(values) -> str:
-    return " ".join(f"{float(v):.6g}" for v in values)
-
-
 def build_rope(spec: RopeSpec, pos) -> ET.Element:
     """The rope's root body (with the whole chain inside), its head at `pos`, lying along world +x."""
-    capsule_quat = "0.707107 0 -0.707107 0"  # capsule axis (local z) onto the chain's x
+    capsule_quat = (0.707107, 0, -0.707107, 0)  # capsule axis (local z) onto the chain's x
     half = spec.segment_length / 2
     root = parent = None
     segments = []
     for k in range(spec.segments):
-        body = ET.Element("body", name=spec.body(k), pos=_fmt(pos if k == 0 else (spec.segment_length, 0, 0)))
+        body = ET.Element("body", name=spec.body(k), pos=fmt(pos if k == 0 else (spec.segment_length, 0, 0)))
         if k == 0:
             ET.SubElement(body, "freejoint", name=spec.free_joint)
         else:
             ET.SubElement(body, "joint", name=spec.joint(k), type="ball", damping=f"{spec.damping:g}")
-        common = dict(
-            type="capsule", size=f"{spec.radius:g} {half:g}", pos=_fmt((half, 0, 0)), quat=capsule_quat
-        )
-        ET.SubElement(
+        collision = dict(density=spec.density, friction=spec.friction)
+        solid(
             body,
-            "geom",
-            name=f"{spec.body(k)}_col",
-            density=f"{spec.density:g}",
-            friction=_fmt(spec.friction),
-            group="0",
-            rgba="0 0 0 0",
-            **common,
-        )
-        # The visual twin: group 1 adds no inertia (robosuite's inertiagrouprange is "0 0").
-        ET.SubElement(
-            body,
-            "geom",
-            name=f"{spec.body(k)}_vis",
-            contype="0",
-            conaffinity="0",
-            group="1",
-            rgba=_fmt(spec.rgba),
-            **common,
+            spec.body(k),
+            "capsule",
+            (spec.radius, half),
+            (half, 0, 0),
+            spec.rgba,
+            capsule_quat,
+            **collision,
         )
         ET.SubElement(body, "plugin", instance=spec.name)
         if parent is None:
@@ -130,30 +115,9 @@ def build_rope(spec: RopeSpec, pos) -> ET.Element:
     # MuJoCo numbers bodies in depth-first order of the tree.
     for tag, body in (("head", segments[0]), ("tail", segments[-1])):
         x = 0.0 if tag == "head" else spec.segment_length
-        block = ET.SubElement(body, "body", name=f"{spec.name}_{tag}", pos=_fmt((x, 0, spec.block_lift)))
-        size = _fmt([spec.end_half] * 3)
-        ET.SubElement(
-            block,
-            "geom",
-            name=f"{spec.name}_{tag}_col",
-            type="box",
-            size=size,
-            density=f"{spec.end_density:g}",
-            friction=_fmt(spec.friction),
-            group="0",
-            rgba="0 0 0 0",
-        )
-        ET.SubElement(
-            block,
-            "geom",
-            name=f"{spec.name}_{tag}_vis",
-            type="box",
-            size=size,
-            contype="0",
-            conaffinity="0",
-            group="1",
-            rgba=_fmt(spec.end_rgba),
-        )
+        block = ET.SubElement(body, "body", name=f"{spec.name}_{tag}", pos=fmt((x, 0, spec.block_lift)))
+        collision = dict(density=spec.end_density, friction=spec.friction)
+        solid(block, f"{spec.name}_{tag}", "box", [spec.end_half] * 3, (0, 0, 0), spec.end_rgba, **collision)
     return root
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from robosuite.models.objects import CylinderObject
 
 from mgpp.sim.experts import arm_action, hold, topdown_quat, waypoint
+from mgpp.sim.mjcf import solid, swivel_bar
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TEMPLATES = [  # RLBench2's four descriptions, in its order (the first is the instruction)
@@ -95,15 +96,8 @@ class PutBottleInFridge(BimanualTaskEnv):
         return [self.bottle], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        def box(parent, name, half, pos, rgba, density=None):
-            size = " ".join(f"{h:g}" for h in half)
-            where = " ".join(f"{p:g}" for p in pos)
-            col = dict(name=f"{name}_col", type="box", size=size, pos=where, group="0", rgba="0 0 0 0")
-            if density is not None:
-                col["density"] = f"{density:g}"
-            ET.SubElement(parent, "geom", **col)
-            vis = dict(name=f"{name}_vis", type="box", size=size, pos=where, rgba=rgba)
-            ET.SubElement(parent, "geom", contype="0", conaffinity="0", group="1", **vis)
+        def box(parent, name, half, pos, rgba, **collision):
+            solid(parent, name, "box", half, pos, rgba, **collision)
 
         hx, hy, h, t = *BOX_HALF, BOX_HEIGHT, WALL
         white, grey = "0.92 0.93 0.95 1", "0.55 0.57 0.6 1"
@@ -119,29 +113,18 @@ class PutBottleInFridge(BimanualTaskEnv):
             damping=f"{LID_DAMPING:g}", stiffness=f"{LID_SPRING:g}", springref="0",
         )  # fmt: skip
         lid_half_x = hx + LID_OVERHANG / 2
-        box(lid, "fridge_lid", (lid_half_x, hy, LID_HALF_Z), (-lid_half_x, 0, LID_HALF_Z), grey, LID_DENSITY)
+        box(
+            lid,
+            "fridge_lid",
+            (lid_half_x, hy, LID_HALF_Z),
+            (-lid_half_x, 0, LID_HALF_Z),
+            grey,
+            density=LID_DENSITY,
+        )
         handle_x = -2 * lid_half_x - HANDLE_OUT
-        handle = ET.SubElement(
-            lid, "body", name="fridge_handle", pos=f"{handle_x:g} {HANDLE_Y:g} {LID_HALF_Z:g}"
-        )
-        ET.SubElement(
-            handle, "joint", name="fridge_handle_swivel", type="hinge", axis="0 1 0",
-            damping=f"{HANDLE_DAMPING:g}",
-        )  # fmt: skip
-        # A round bar: a square one rolls over its corners inside the pinch as the lid turns and pries the
-        # fingers open (seen at ~70 deg); a capsule turns between the pads.
-        bar = dict(
-            type="capsule",
-            size=f"{HANDLE_RADIUS:g} {HANDLE_HALF_LENGTH - HANDLE_RADIUS:g}",
-            quat="0.707107 0.707107 0 0",
-        )
-        # Grippy (torsional friction too): at robosuite's default the bar crept out of the pinch while
-        # the lid hung on it, and the lid fell on the bottle (3 of 50 seeds examined; 88% of 50 succeeded).
-        grip = dict(density="500", friction="2 0.02 0.0001")
-        ET.SubElement(handle, "geom", name="fridge_handle_col", group="0", rgba="0 0 0 0", **grip, **bar)
-        ET.SubElement(
-            handle, "geom", name="fridge_handle_vis", rgba="0.15 0.15 0.15 1", contype="0", conaffinity="0",
-            group="1", **bar,
+        handle = swivel_bar(
+            lid, "fridge_handle", (handle_x, HANDLE_Y, LID_HALF_Z), HANDLE_RADIUS, HANDLE_HALF_LENGTH,
+            "0.15 0.15 0.15 1", HANDLE_DAMPING,
         )  # fmt: skip
         for k, y in enumerate(
             (-HANDLE_HALF_LENGTH + 0.005, HANDLE_HALF_LENGTH - 0.005)

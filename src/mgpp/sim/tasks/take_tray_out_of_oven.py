@@ -20,6 +20,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from mgpp.sim.experts import arm_action, gripper_quat, hold, topdown_quat, waypoint
+from mgpp.sim.mjcf import solid, swivel_bar
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TEMPLATES = [  # RLBench2's seven descriptions, in its order (the first is the instruction)
@@ -117,27 +118,8 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
         return [], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        def geom(parent, name, kind, size, pos, rgba, quat=None, density=None, friction=None):
-            extra = {} if quat is None else {"quat": quat}
-            col = dict(name=f"{name}_col", type=kind, size=size, pos=pos, group="0", rgba="0 0 0 0", **extra)
-            if density is not None:
-                col["density"] = f"{density:g}"
-            if friction is not None:
-                col["friction"] = friction
-            ET.SubElement(parent, "geom", **col)
-            vis = dict(name=f"{name}_vis", type=kind, size=size, pos=pos, rgba=rgba, **extra)
-            ET.SubElement(parent, "geom", contype="0", conaffinity="0", group="1", **vis)
-
-        def box(parent, name, half, pos, rgba, **kw):
-            geom(
-                parent,
-                name,
-                "box",
-                " ".join(f"{h:g}" for h in half),
-                " ".join(f"{p:g}" for p in pos),
-                rgba,
-                **kw,
-            )
+        def box(parent, name, half, pos, rgba, **collision):
+            solid(parent, name, "box", half, pos, rgba, **collision)
 
         hx, hy, t, h = *OVEN_HALF, WALL, OVEN_HEIGHT
         dark, steel = "0.2 0.2 0.22 1", "0.6 0.62 0.65 1"
@@ -162,21 +144,10 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
         )  # fmt: skip
         box(door, "oven_door", (DOOR_THICK / 2, hy, DOOR_HEIGHT / 2), (-DOOR_THICK / 2, 0, DOOR_HEIGHT / 2),
             "0.25 0.25 0.28 1", density=DOOR_DENSITY)  # fmt: skip
-        handle_pos = f"{-DOOR_THICK / 2:g} {HANDLE_Y:g} {DOOR_HEIGHT + HANDLE_RISE:g}"
-        handle = ET.SubElement(door, "body", name="oven_handle", pos=handle_pos)
-        ET.SubElement(handle, "joint", name="oven_handle_swivel", type="hinge", axis="0 1 0", damping="0.002")
-        bar = f"{HANDLE_RADIUS:g} {HANDLE_HALF_LENGTH - HANDLE_RADIUS:g}"
-        geom(
-            handle,
-            "oven_handle",
-            "capsule",
-            bar,
-            "0 0 0",
-            "0.8 0.8 0.82 1",
-            quat="0.707107 0.707107 0 0",
-            density=500.0,
-            friction="2 0.02 0.0001",
-        )  # fmt: skip  (grippy: see the fridge's handle)
+        handle_pos = (-DOOR_THICK / 2, HANDLE_Y, DOOR_HEIGHT + HANDLE_RISE)
+        handle = swivel_bar(
+            door, "oven_handle", handle_pos, HANDLE_RADIUS, HANDLE_HALF_LENGTH, "0.8 0.8 0.82 1", 0.002
+        )
         for k, y in enumerate((-HANDLE_HALF_LENGTH + 0.006, HANDLE_HALF_LENGTH - 0.006)):  # brackets (visual)
             ET.SubElement(
                 handle, "geom", name=f"oven_bracket{k}_vis", type="box", size=f"0.004 0.004 {HANDLE_RISE / 2:g}",

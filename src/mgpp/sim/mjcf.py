@@ -1,0 +1,50 @@
+"""Small MJCF builders for task parts written as XML (where robosuite's object classes do not reach).
+
+Every solid part is two geoms: `<name>_col`, the collision geom in group 0, which our cameras do not draw,
+and `<name>_vis`, its visual twin in group 1, which collides with nothing and adds no mass (robosuite's
+compiler sets inertiagrouprange to "0 0").
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+GRIPPY = (2.0, 0.02, 0.0001)  # sliding, torsional, rolling: a handle bar that stays in a Panda's pinch
+# (at robosuite's default a round bar crept out of the fingers while a lid hung on it)
+
+
+def fmt(values) -> str:
+    """MJCF's space-separated numbers."""
+    if isinstance(values, str):
+        return values
+    if isinstance(values, int | float):
+        return f"{float(values):.6g}"
+    return " ".join(f"{float(v):.6g}" for v in values)
+
+
+def solid(parent: ET.Element, name: str, kind: str, size, pos=(0, 0, 0), rgba="0.5 0.5 0.5 1", quat=None,
+          **collision) -> None:  # fmt: skip
+    """A collision geom and its visual twin; `collision` (density=..., friction=...) goes on the first."""
+    shape = dict(type=kind, size=fmt(size), pos=fmt(pos))
+    if quat is not None:
+        shape["quat"] = fmt(quat)
+    extra = {key: fmt(value) for key, value in collision.items()}
+    ET.SubElement(parent, "geom", name=f"{name}_col", group="0", rgba="0 0 0 0", **shape, **extra)
+    ET.SubElement(parent, "geom", name=f"{name}_vis", rgba=fmt(rgba), contype="0", conaffinity="0", group="1",
+                  **shape)  # fmt: skip
+
+
+def swivel_bar(parent: ET.Element, name: str, pos, radius: float, half_length: float, rgba,
+               damping: float) -> ET.Element:  # fmt: skip
+    """A round handle bar along y on a swivel (a hinge about its own axis) at `pos` in `parent`'s frame.
+
+    A top-down pinch on it keeps its hand's orientation while `parent` turns about an axis parallel to the
+    bar (a lid, a door): the bar turns in its swivel, not in the fingers. Round, because a square bar rolls
+    over its corners inside the pinch and pries the fingers open. Returns the bar's body.
+    """
+    body = ET.SubElement(parent, "body", name=name, pos=fmt(pos))
+    ET.SubElement(body, "joint", name=f"{name}_swivel", type="hinge", axis="0 1 0", damping=fmt(damping))
+    capsule_along_y = (0.707107, 0.707107, 0, 0)
+    size = (radius, half_length - radius)
+    solid(body, name, "capsule", size, rgba=rgba, quat=capsule_along_y, density=500.0, friction=GRIPPY)
+    return body
