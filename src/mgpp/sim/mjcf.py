@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 
+import numpy as np
+
 GRIPPY = (2.0, 0.02, 0.0001)  # sliding, torsional, rolling: a handle bar that stays in a Panda's pinch
 # (at robosuite's default a round bar crept out of the fingers while a lid hung on it)
 
@@ -32,6 +34,35 @@ def solid(parent: ET.Element, name: str, kind: str, size, pos=(0, 0, 0), rgba="0
     ET.SubElement(parent, "geom", name=f"{name}_col", group="0", rgba="0 0 0 0", **shape, **extra)
     ET.SubElement(parent, "geom", name=f"{name}_vis", rgba=fmt(rgba), contype="0", conaffinity="0", group="1",
                   **shape)  # fmt: skip
+
+
+def solid_box(parent: ET.Element, name: str, half, pos, rgba, **collision) -> None:
+    """`solid` for a box of half-extents `half` at `pos`."""
+    solid(parent, name, "box", half, pos, rgba, **collision)
+
+
+def marker_square(worldbody: ET.Element, name: str, half: float, rgba: str, z: float) -> None:
+    """A flat visual-only square (a target area) at height `z`, on a free body named `name`.
+
+    The free joint puts its pose in qpos, so saved sim states carry where a reset put it; gravity
+    compensation keeps it still; visual geoms add no inertia here (robosuite's inertiagrouprange), and a
+    free body needs some, hence the explicit inertial. Its geom is `<name>_geom`, its joint `<name>_joint`.
+    """
+    body = ET.SubElement(worldbody, "body", name=name, pos=f"0 0 {z}", gravcomp="1")
+    ET.SubElement(body, "freejoint", name=f"{name}_joint")
+    ET.SubElement(body, "inertial", pos="0 0 0", mass="0.01", diaginertia="1e-5 1e-5 1e-5")
+    ET.SubElement(body, "geom", name=f"{name}_geom", type="box", size=fmt((half, half, 0.0005)), pos="0 0 0.001",
+                  rgba=fmt(rgba), contype="0", conaffinity="0", group="1")  # fmt: skip
+
+
+def about_hinge(hinge, x: float, z: float, y: float, angle: float) -> np.ndarray:
+    """World position of the point (x, y, z) of a body hinged about +y at `hinge`, turned by `angle` (rad).
+
+    (x, z) are in the hinge's frame at angle 0; a positive angle turns x toward -z (MuJoCo's right-hand
+    rotation about +y).
+    """
+    c, s = np.cos(angle), np.sin(angle)
+    return np.asarray(hinge, dtype=float) + np.array((c * x + s * z, y, -s * x + c * z))
 
 
 def swivel_bar(parent: ET.Element, name: str, pos, radius: float, half_length: float, rgba,

@@ -19,7 +19,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from mgpp.sim.experts import arm_action, gripper_quat, hold, topdown_quat, waypoint
-from mgpp.sim.mjcf import solid
+from mgpp.sim.mjcf import solid_box
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 LAPTOP_HALF = (0.15, 0.11)  # half size in x and y: 30 x 22 cm
@@ -67,19 +67,18 @@ class PickLaptop(BimanualTaskEnv):
         return [], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        def box(parent, name, half, pos, rgba, **collision):
-            solid(parent, name, "box", half, pos, rgba, **collision)
-
         solid_laptop = dict(density=LAPTOP_DENSITY, friction=LAPTOP_FRICTION)
         stand_half = (STAND_HALF_X, (2 * LAPTOP_HALF[1] - OVERHANG - STAND_INSET) / 2, STAND_HEIGHT / 2)
         stand = ET.SubElement(worldbody, "body", name="laptop_stand", pos=f"0 0 {self.table_top_z}")
-        box(stand, "laptop_stand", stand_half, (0, 0, STAND_HEIGHT / 2), "0.3 0.3 0.32 1")
+        solid_box(stand, "laptop_stand", stand_half, (0, 0, STAND_HEIGHT / 2), "0.3 0.3 0.32 1")
         laptop = ET.SubElement(worldbody, "body", name="laptop_base", pos=f"0 0 {self.table_top_z + 0.1}")
         ET.SubElement(laptop, "freejoint", name="laptop_joint")
         half = (*LAPTOP_HALF, BASE_HALF_Z)
-        box(laptop, "laptop_base", half, (0, 0, -LID_HALF_Z), "0.15 0.15 0.17 1", **solid_laptop)
+        solid_box(laptop, "laptop_base", half, (0, 0, -LID_HALF_Z), "0.15 0.15 0.17 1", **solid_laptop)
         lid = ET.SubElement(laptop, "body", name="laptop_lid", pos=f"0 0 {BASE_HALF_Z:g}")  # welded
-        box(lid, "laptop_lid", (*LAPTOP_HALF, LID_HALF_Z), (0, 0, 0), "0.72 0.74 0.78 1", **solid_laptop)
+        solid_box(
+            lid, "laptop_lid", (*LAPTOP_HALF, LID_HALF_Z), (0, 0, 0), "0.72 0.74 0.78 1", **solid_laptop
+        )
 
     def task_objects(self) -> dict[str, list[str]]:
         return {

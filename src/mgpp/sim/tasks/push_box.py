@@ -13,6 +13,7 @@ import numpy as np
 from robosuite.models.objects import BoxObject
 
 from mgpp.sim.experts import arm_action, topdown_quat, waypoint
+from mgpp.sim.mjcf import marker_square
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 BOX_HALF = (0.08, 0.10, 0.045)  # box half size (x, y, z): 16 cm deep, 20 cm wide, 9 cm tall
@@ -24,7 +25,7 @@ TARGET_DX_RANGE = (0.15, 0.25)  # target centre minus box centre along x (pushed
 TARGET_DY_RANGE = (-0.04, 0.04)  # ... and along y
 TARGET_RGBA = "0.85 0.1 0.1 1"  # red
 TARGET_NAME = "target_area"  # body and instance name
-TARGET_JOINT = "target_area_joint"  # its free joint
+TARGET_JOINT = f"{TARGET_NAME}_joint"  # its free joint (marker_square's name)
 HAND_HALF = 0.032  # half thickness of the Panda hand across its broad face (grip-site local y)
 HAND_Y = 0.12  # hands at box y +- this: hands are 21 cm long along y, so 24 cm apart leaves a 3 cm gap
 PUSH_Z = 0.025  # grip site height above the table while pushing: fingertips 1.3 cm up, hand from 5 cm
@@ -53,24 +54,7 @@ class PushBox(BimanualTaskEnv):
         return [self.box], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        # A flat visual-only square (group 1 = visual; contype/conaffinity 0 = no collision). A free joint
-        # with gravity compensation keeps it still and puts its pose in qpos, so saved sim states carry it.
-        body = ET.SubElement(worldbody, "body", name=TARGET_NAME, pos=f"0 0 {self.table_top_z}", gravcomp="1")
-        ET.SubElement(body, "freejoint", name=TARGET_JOINT)
-        # Visual geoms add no inertia here (robosuite's inertiagrouprange), and a free body needs some.
-        ET.SubElement(body, "inertial", pos="0 0 0", mass="0.01", diaginertia="1e-5 1e-5 1e-5")
-        ET.SubElement(
-            body,
-            "geom",
-            name=f"{TARGET_NAME}_geom",
-            type="box",
-            size=f"{TARGET_HALF} {TARGET_HALF} 0.0005",
-            pos="0 0 0.001",
-            rgba=TARGET_RGBA,
-            contype="0",
-            conaffinity="0",
-            group="1",
-        )
+        marker_square(worldbody, TARGET_NAME, TARGET_HALF, TARGET_RGBA, self.table_top_z)
 
     def _reset_internal(self):
         super()._reset_internal()

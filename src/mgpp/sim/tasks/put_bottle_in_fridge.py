@@ -21,7 +21,7 @@ import numpy as np
 from robosuite.models.objects import CylinderObject
 
 from mgpp.sim.experts import arm_action, hold, topdown_quat, waypoint
-from mgpp.sim.mjcf import solid, swivel_bar
+from mgpp.sim.mjcf import about_hinge, solid_box, swivel_bar
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TEMPLATES = [  # RLBench2's four descriptions, in its order (the first is the instruction)
@@ -96,24 +96,21 @@ class PutBottleInFridge(BimanualTaskEnv):
         return [self.bottle], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        def box(parent, name, half, pos, rgba, **collision):
-            solid(parent, name, "box", half, pos, rgba, **collision)
-
         hx, hy, h, t = *BOX_HALF, BOX_HEIGHT, WALL
         white, grey = "0.92 0.93 0.95 1", "0.55 0.57 0.6 1"
         base = ET.SubElement(worldbody, "body", name="fridge_base", pos=f"0 0 {self.table_top_z}")
-        box(base, "fridge_floor", (hx, hy, t / 2), (0, 0, t / 2), white)
-        box(base, "fridge_front", (t / 2, hy, h / 2), (-hx + t / 2, 0, h / 2), white)
-        box(base, "fridge_back", (t / 2, hy, h / 2), (hx - t / 2, 0, h / 2), white)
+        solid_box(base, "fridge_floor", (hx, hy, t / 2), (0, 0, t / 2), white)
+        solid_box(base, "fridge_front", (t / 2, hy, h / 2), (-hx + t / 2, 0, h / 2), white)
+        solid_box(base, "fridge_back", (t / 2, hy, h / 2), (hx - t / 2, 0, h / 2), white)
         for side, y in (("left", hy - t / 2), ("right", -hy + t / 2)):
-            box(base, f"fridge_{side}", (hx, t / 2, h / 2), (0, y, h / 2), white)
+            solid_box(base, f"fridge_{side}", (hx, t / 2, h / 2), (0, y, h / 2), white)
         lid = ET.SubElement(base, "body", name="fridge_lid", pos=f"{hx:g} 0 {h:g}")
         ET.SubElement(
             lid, "joint", name="fridge_lid_hinge", type="hinge", axis="0 1 0", range=f"0 {LID_OPEN_MAX:.4f}",
             damping=f"{LID_DAMPING:g}", stiffness=f"{LID_SPRING:g}", springref="0",
         )  # fmt: skip
         lid_half_x = hx + LID_OVERHANG / 2
-        box(
+        solid_box(
             lid,
             "fridge_lid",
             (lid_half_x, hy, LID_HALF_Z),
@@ -180,9 +177,7 @@ class PutBottleInFridge(BimanualTaskEnv):
     def handle_position(self, angle: float) -> np.ndarray:
         """World position of the handle's swivel axis with the lid open by `angle` (rad)."""
         hinge = self.fridge_origin() + (BOX_HALF[0], 0.0, BOX_HEIGHT)
-        x, z = -2 * BOX_HALF[0] - LID_OVERHANG - HANDLE_OUT, LID_HALF_Z
-        c, s = np.cos(angle), np.sin(angle)
-        return hinge + np.array((c * x + s * z, HANDLE_Y, -s * x + c * z))
+        return about_hinge(hinge, -2 * BOX_HALF[0] - LID_OVERHANG - HANDLE_OUT, LID_HALF_Z, HANDLE_Y, angle)
 
     def expert(self, env):
         up = np.array((0.0, 0.0, APPROACH))

@@ -16,6 +16,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from mgpp.sim.experts import arm_action, hold, topdown_quat, waypoint
+from mgpp.sim.mjcf import marker_square
 from mgpp.sim.rope import RopeSpec, add_rope_model_elements, build_rope, chain_points, planar_qpos
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
@@ -84,23 +85,7 @@ class StraightenRope(BimanualTaskEnv):
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
         worldbody.append(build_rope(ROPE, (0.0, 0.0, self.table_top_z + ROPE.radius)))
         for end in ("head", "tail"):
-            # Visual squares on a gravity-compensated free body, so saved sim states carry their pose.
-            name = f"success_{end}"
-            body = ET.SubElement(worldbody, "body", name=name, pos=f"0 0 {self.table_top_z}", gravcomp="1")
-            ET.SubElement(body, "freejoint", name=f"{name}_joint")
-            ET.SubElement(body, "inertial", pos="0 0 0", mass="0.01", diaginertia="1e-5 1e-5 1e-5")
-            ET.SubElement(
-                body,
-                "geom",
-                name=f"{name}_geom",
-                type="box",
-                size=f"{TARGET_HALF} {TARGET_HALF} 0.0005",
-                pos="0 0 0.001",
-                rgba=TARGET_RGBA[end],
-                contype="0",
-                conaffinity="0",
-                group="1",
-            )
+            marker_square(worldbody, f"success_{end}", TARGET_HALF, TARGET_RGBA[end], self.table_top_z)
 
     def _edit_model_root(self, root: ET.Element) -> None:
         add_rope_model_elements(root, ROPE)

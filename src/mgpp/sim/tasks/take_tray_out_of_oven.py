@@ -20,7 +20,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from mgpp.sim.experts import arm_action, gripper_quat, hold, topdown_quat, waypoint
-from mgpp.sim.mjcf import solid, swivel_bar
+from mgpp.sim.mjcf import about_hinge, solid_box, swivel_bar
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TEMPLATES = [  # RLBench2's seven descriptions, in its order (the first is the instruction)
@@ -118,31 +118,30 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
         return [], None
 
     def _extra_worldbody(self, worldbody: ET.Element) -> None:
-        def box(parent, name, half, pos, rgba, **collision):
-            solid(parent, name, "box", half, pos, rgba, **collision)
-
         hx, hy, t, h = *OVEN_HALF, WALL, OVEN_HEIGHT
         dark, steel = "0.2 0.2 0.22 1", "0.6 0.62 0.65 1"
         oven = ET.SubElement(worldbody, "body", name="oven_base", pos=f"0 0 {self.table_top_z}")
-        box(oven, "oven_floor", (hx, hy, BASE / 2), (0, 0, BASE / 2), dark)
+        solid_box(oven, "oven_floor", (hx, hy, BASE / 2), (0, 0, BASE / 2), dark)
         for name, (x0, x1, y0, y1) in roof_bars((hx, hy)).items():
             half = ((x1 - x0) / 2, (y1 - y0) / 2, t / 2)
-            box(oven, f"oven_roof_{name}", half, ((x0 + x1) / 2, (y0 + y1) / 2, h - t / 2), dark)
-        box(
+            solid_box(oven, f"oven_roof_{name}", half, ((x0 + x1) / 2, (y0 + y1) / 2, h - t / 2), dark)
+        solid_box(
             oven, "oven_back", (t / 2, hy, CAVITY_HEIGHT / 2), (hx - t / 2, 0, BASE + CAVITY_HEIGHT / 2), dark
         )
         for side, y in (("left", hy - t / 2), ("right", -hy + t / 2)):
-            box(oven, f"oven_{side}", (hx, t / 2, CAVITY_HEIGHT / 2), (0, y, BASE + CAVITY_HEIGHT / 2), dark)
+            solid_box(
+                oven, f"oven_{side}", (hx, t / 2, CAVITY_HEIGHT / 2), (0, y, BASE + CAVITY_HEIGHT / 2), dark
+            )
         rail_z = BASE + RACK_HEIGHT - 0.004
         for side, y in (("l", TRAY_HALF[1] - 0.02), ("r", -TRAY_HALF[1] + 0.02)):
-            box(oven, f"oven_rail_{side}", (hx - t, 0.006, 0.004), (0, y, rail_z), steel)
+            solid_box(oven, f"oven_rail_{side}", (hx - t, 0.006, 0.004), (0, y, rail_z), steel)
         # The door: hinged on the cavity's bottom front edge, its inner face on the cavity's front plane.
         door = ET.SubElement(oven, "body", name="oven_door", pos=f"{-hx:g} 0 {BASE:g}")
         ET.SubElement(
             door, "joint", name="oven_door_hinge", type="hinge", axis="0 1 0",
             range=f"{-DOOR_OPEN_MAX:.4f} 0", damping=f"{DOOR_DAMPING:g}", stiffness=f"{DOOR_SPRING:g}", springref="0",
         )  # fmt: skip
-        box(door, "oven_door", (DOOR_THICK / 2, hy, DOOR_HEIGHT / 2), (-DOOR_THICK / 2, 0, DOOR_HEIGHT / 2),
+        solid_box(door, "oven_door", (DOOR_THICK / 2, hy, DOOR_HEIGHT / 2), (-DOOR_THICK / 2, 0, DOOR_HEIGHT / 2),
             "0.25 0.25 0.28 1", density=DOOR_DENSITY)  # fmt: skip
         handle_pos = (-DOOR_THICK / 2, HANDLE_Y, DOOR_HEIGHT + HANDLE_RISE)
         handle = swivel_bar(
@@ -156,7 +155,7 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
         # The tray: a free body; its frame at the plate's centre.
         tray = ET.SubElement(worldbody, "body", name="tray", pos=f"0 0 {self.table_top_z + 0.5}")
         ET.SubElement(tray, "freejoint", name="tray_joint")
-        box(
+        solid_box(
             tray,
             "tray_plate",
             TRAY_HALF,
@@ -166,7 +165,7 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
             friction=TRAY_FRICTION,
         )
         tab_pos = (-TRAY_HALF[0] - TAB_HALF[0], TAB_Y, 0)
-        box(
+        solid_box(
             tray,
             "tray_tab",
             TAB_HALF,
@@ -216,9 +215,8 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
     def handle_position(self, angle: float) -> np.ndarray:
         """World position of the handle's swivel axis with the door open by `angle` (rad)."""
         hinge = self.oven_origin() + (-OVEN_HALF[0], 0.0, BASE)
-        x, z = -DOOR_THICK / 2, DOOR_HEIGHT + HANDLE_RISE
-        c, s = np.cos(-angle), np.sin(-angle)  # the door opens by turning about +y by -angle
-        return hinge + np.array((c * x + s * z, HANDLE_Y, -s * x + c * z))
+        # The door opens by turning about +y by -angle.
+        return about_hinge(hinge, -DOOR_THICK / 2, DOOR_HEIGHT + HANDLE_RISE, HANDLE_Y, -angle)
 
     def expert(self, env):
         up = np.array((0.0, 0.0, APPROACH))
