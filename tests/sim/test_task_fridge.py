@@ -46,6 +46,16 @@ def test_the_lid_is_a_damped_hinge_that_falls_shut(env):
     assert angles[-1] < np.radians(3)  # ... and closes within a second
 
 
+@pytest.mark.parametrize("degrees", [0, 35, 70])
+def test_handle_position_is_where_mujoco_puts_the_handle(env, degrees):
+    env.reset(0)  # the expert's handle waypoints come from handle_position: it must agree with the model
+    env.env.sim.data.set_joint_qpos("fridge_lid_hinge", np.radians(degrees))
+    env.env.sim.forward()
+    np.testing.assert_allclose(
+        env.env.handle_position(np.radians(degrees)), env.env.body_pos("fridge_handle"), atol=1e-6
+    )
+
+
 def test_success_false_at_reset_and_true_with_the_bottle_inside_and_hands_empty(env):
     for seed in range(4):
         env.reset(seed)

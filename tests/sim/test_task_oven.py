@@ -50,6 +50,16 @@ def test_the_door_is_a_sprung_damped_hinge_that_swings_shut(env):
     assert angles[-1] < np.radians(5)  # ... and shuts
 
 
+@pytest.mark.parametrize("degrees", [0, 30, 60])
+def test_handle_position_is_where_mujoco_puts_the_handle(env, degrees):
+    env.reset(0)  # the expert's handle waypoints come from handle_position: it must agree with the model
+    env.env.sim.data.set_joint_qpos("oven_door_hinge", -np.radians(degrees))
+    env.env.sim.forward()
+    np.testing.assert_allclose(
+        env.env.handle_position(np.radians(degrees)), env.env.body_pos("oven_handle"), atol=1e-6
+    )
+
+
 def test_success_false_at_reset_and_true_with_the_tray_on_the_roof(env):
     for seed in range(4):
         env.reset(seed)
