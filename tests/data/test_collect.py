@@ -41,10 +41,21 @@ def test_short_collection_per_task(task, tmp_path):
     assert np.all(np.linalg.norm(cam - grip, axis=1) < 0.15)
 
 
-def test_same_seed_same_demo():
+SAME_SEED_TASKS = [  # one of the first tasks, and the five added for the paper's table (tests/sim/test_task_common.py)
+    "bimanual_handover_item_easy",
+    "bimanual_straighten_rope",
+    "bimanual_sweep_to_dustpan",
+    "bimanual_pick_laptop",
+    "bimanual_put_bottle_in_fridge",
+    "bimanual_take_tray_out_of_oven",
+]
+
+
+@pytest.mark.parametrize("task", SAME_SEED_TASKS)
+def test_same_seed_same_demo(task):
     from mgpp.sim.env import BimanualEnv
 
-    env = BimanualEnv("bimanual_handover_item_easy", resolution=16, cameras=["front"])
+    env = BimanualEnv(task, resolution=16, cameras=["front"])
     try:
         a, _ = record_episode(env, seed=5)
         record_episode(env, seed=6)

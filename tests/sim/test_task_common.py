@@ -1,11 +1,10 @@
-"""What every task added for the paper's table shares: same seed -> same demo, every named part on camera."""
+"""What every task added for the paper's table shares: every named part on camera (same seed -> same demo is
+tests/data/test_collect.py::test_same_seed_same_demo)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
-from mgpp.data.collect import record_episode
 from mgpp.sim.env import BimanualEnv
 
 PARTS = {  # task -> the instance names its labels need (RLBench2's task_relevant_objects, or ours)
@@ -31,16 +30,3 @@ def test_every_named_part_is_visible_at_reset(task):
                     assert seen > 0, f"{task} seed {seed}: {name} in no camera"
     finally:
         env.close()
-
-
-@pytest.mark.parametrize("task", sorted(PARTS))
-def test_same_seed_same_demo(task):
-    env = BimanualEnv(task, resolution=16, cameras=["front"])
-    try:
-        a, _ = record_episode(env, seed=5)
-        b, _ = record_episode(env, seed=5)
-    finally:
-        env.close()
-    assert np.array_equal(a.dense["joint_pos"], b.dense["joint_pos"])
-    assert np.array_equal(a.keyframes, b.keyframes)
-    assert np.array_equal(a.frames["front"]["rgb"], b.frames["front"]["rgb"])
