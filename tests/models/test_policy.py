@@ -15,6 +15,7 @@ from mgpp.models.policy import (
     cell_offsets,
     exclude_other_arm,
     gaussian_voxel_target,
+    language_film,
     local_cubes,
     policy_losses,
     pose_features,
@@ -161,6 +162,49 @@ def test_lang_mask_masks() -> None:
     for name in ("trans", "rot", "gripper", "collision"):
         torch.testing.assert_close(getattr(same, name), getattr(ref, name), atol=1e-6, rtol=0)
         assert not torch.allclose(getattr(other, name), getattr(ref, name), atol=1e-5), name
+
+
+def test_language_film_scales_and_shifts_each_channel_from_the_real_tokens_only() -> None:
+    feats, lang, mask, _ = _inputs()
+    film = torch.nn.Linear(LD, 2 * C)
+    with torch.no_grad():
+        out = language_film(feats, lang, mask, film)
+        m = mask[..., None].float()
+        scale, shift = film((lang * m).sum(1) / m.sum(1)).chunk(2, -1)
+        want = feats * (1 + scale[:, :, None, None, None]) + shift[:, :, None, None, None]
+        torch.testing.assert_close(out, want)
+        padded = lang.clone()
+        padded[:, -1] = 100.0  # a padded position changes nothing
+        torch.testing.assert_close(language_film(feats, padded, mask, film), out)
+
+
+def test_lang_film_starts_as_the_plain_policy_and_gives_the_voxels_a_language_path() -> None:
+    feats, lang, mask, proprio = _inputs()
+    plain, filmed = _tiny().eval(), _tiny(lang_film=True).eval()
+    filmed.load_state_dict(plain.state_dict(), strict=False)  # film is the only extra weight, zero at init
+    with torch.no_grad():
+        ref, same = plain(feats, lang, mask, proprio), filmed(feats, lang, mask, proprio)
+    torch.testing.assert_close(same.trans, ref.trans)
+    # with the language tokens cut out of the cross-attention, only FiLM carries the words to the heads
+    for model in (plain, filmed):
+        with torch.no_grad():
+            model.lang.weight.zero_()
+            model.lang.bias.zero_()
+            model.lang_pos.zero_()
+    with torch.no_grad():
+        filmed.film.weight.normal_()
+    other = lang.clone()
+    other[:, 0] += 1.0
+    with torch.no_grad():
+        assert torch.allclose(
+            plain(feats, other, mask, proprio).trans, plain(feats, lang, mask, proprio).trans
+        )
+        moved = filmed(feats, other, mask, proprio).trans
+        assert not torch.allclose(moved, filmed(feats, lang, mask, proprio).trans, atol=1e-4)
+    filmed.train()
+    loss, _ = policy_losses(filmed(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
+    loss.backward()
+    assert filmed.film.weight.grad.abs().sum() > 0
 
 
 def test_translation_argmax_layout() -> None:

@@ -92,6 +92,11 @@ class PolicyConfig:
     # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
     # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
     # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
+    lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
+    # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
+    # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
+    # tokens into 1000 patch tokens. dual_push_buttons' failures press a button of the wrong colour (run AJ's
+    # traces: 17 of 18). Zero-initialised: training starts from the plain policy
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -218,6 +223,11 @@ class BimanualPerceiver(nn.Module):
         self.pos = nn.Parameter(torch.randn(self.grid**3, d_in) * cfg.pos_init_std)
         self.lang_pos = nn.Parameter(torch.randn(cfg.max_lang_tokens, d_in) * cfg.pos_init_std)
 
+        if cfg.lang_film:  # pooled instruction -> (scale, shift) per feature channel; identity at init
+            self.film = nn.Linear(lang_dim, 2 * feature_channels)
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
+
         # Perceiver core.
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, d_lat) * cfg.latent_init_std)
         self.cross_attn = _Attention(d_lat, d_in, cfg.cross_heads, cfg.cross_dim_head, cfg.input_dropout)
@@ -329,6 +339,8 @@ class BimanualPerceiver(nn.Module):
         self._check(features, lang_tokens, lang_mask, proprio)
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
         L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
+        if cfg.lang_film:
+            features = language_film(features, lang_tokens, lang_mask, self.film)
 
         # Input sequence [B, L + g^3, d_in].
         patches = F.relu(self.patchify(features)).flatten(2).transpose(1, 2)  # [B, g^3, ic]
@@ -537,6 +549,19 @@ def ravel_voxel(idx: Tensor, size: int) -> Tensor:  # idx: [..., 3] (x, y, z) ->
 def unravel_voxel(flat: Tensor, size: int) -> Tensor:  # flat: [...] -> [..., 3] int64 (x, y, z)
     """Inverse of ``ravel_voxel``."""
     return torch.stack([flat // (size * size), (flat // size) % size, flat % size], dim=-1)
+
+
+def language_film(
+    features: Tensor,  # [B, C, S, S, S] voxel features
+    lang_tokens: Tensor,  # [B, L, lang_dim]
+    lang_mask: Tensor,  # [B, L] bool, True = real token
+    film: nn.Linear,  # lang_dim -> 2 C: (scale, shift)
+) -> Tensor:
+    """features * (1 + scale) + shift, per channel, from the mean of the instruction's real tokens."""
+    m = lang_mask[..., None].to(lang_tokens.dtype)
+    pooled = (lang_tokens * m).sum(1) / m.sum(1).clamp_min(1.0)  # [B, lang_dim]
+    scale, shift = film(pooled.to(features.dtype)).chunk(2, dim=-1)  # 2 x [B, C]
+    return features * (1.0 + scale[:, :, None, None, None]) + shift[:, :, None, None, None]
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
