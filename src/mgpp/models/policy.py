@@ -95,8 +95,9 @@ class PolicyConfig:
     lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
     # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
     # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
-    # tokens into 1000 patch tokens. dual_push_buttons' failures press a button of the wrong colour (run AJ's
-    # traces: 17 of 18). Zero-initialised: training starts from the plain policy
+    # tokens into 1000 patch tokens. dual_push_buttons' failures press the wrong button (run AJ's traces: 17
+    # of 18); with this (run AK, step 2000 of 2500) 8 of 23, but the arms stalled above the buttons: 2/25.
+    # Zero-initialised: training starts from the plain policy
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
