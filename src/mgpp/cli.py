@@ -177,6 +177,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         workers=args.workers,
         device=args.device,
         min_arm_separation=args.min_arm_separation,
+        avoid_noop=True if args.avoid_noop else None,
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -576,6 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="decode the two arms' targets jointly when their peaks lie closer than M metres (two grippers "
         "cannot share one grasp; at most half the grid's diagonal); default: the checkpoint's "
         "policy.min_arm_separation (0 = off)",
+    )
+    s.add_argument(
+        "--avoid-noop",
+        action="store_true",
+        help="when the decoded action would leave both arms where they are (each target within one voxel, "
+        "grippers unchanged), take each arm's best target outside that cube instead: a deterministic "
+        "policy would repeat the no-op until the step budget ends; default: the checkpoint's "
+        "policy.avoid_noop (off)",
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")

@@ -95,6 +95,7 @@ def test_executor_failure_is_a_recorded_failure_not_a_crash_and_traced(quickstar
             assert r.trace == str(trace)
             (step,) = json.loads(trace.read_text())["steps"]
             assert step["step"] == 0 and not step["success"] and r.failure.endswith(step["error"])
+            assert step["noop_avoided"] is False  # select_action repaired nothing (policy.avoid_noop)
             for arm, act in arms.items():
                 assert step["arms"][arm]["target"] == pytest.approx(act.pos.tolist())
                 assert step["arms"][arm]["gripper_open"] == 1.0 and len(step["arms"][arm]["from"]) == 3
@@ -124,16 +125,25 @@ def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun
     assert [r["min_arm_separation"] for r in records] == [0.0, 0.1]  # rerun, not reused
     evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # same decoding: reused
+    assert not plain["avoid_noop"] and not records[1]["avoid_noop"]
+    moved = evaluate(EvalConfig(**{**cfg.__dict__, "avoid_noop": True}), progress=False)
+    assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["avoid_noop"] for r in records] == [False, False, True]  # a third decoding: rerun
 
 
-def test_episodes_logged_before_min_arm_separation_count_as_decoded_without_it(tmp_path):
+def test_episodes_logged_before_a_decoding_setting_count_as_decoded_without_it(tmp_path):
     from mgpp.eval.rollout import EpisodeResult, _done_episodes
 
     ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0, 0, 0)
     log = tmp_path / "episodes.jsonl"
     log.write_text(json.dumps({**ok.__dict__, "checkpoint": "C", "max_steps": 25}) + "\n")  # an older line
-    assert list(_done_episodes(log, "C", 25, 0.0)) == [(TASK, 1000)]
-    assert _done_episodes(log, "C", 25, 0.1) == {}
+    assert list(_done_episodes(log, "C", 25)) == [(TASK, 1000)]
+    assert list(_done_episodes(log, "C", 25, {"min_arm_separation": 0.0, "avoid_noop": False})) == [
+        (TASK, 1000)
+    ]
+    assert _done_episodes(log, "C", 25, {"min_arm_separation": 0.1}) == {}
+    assert _done_episodes(log, "C", 25, {"avoid_noop": True}) == {}
 
 
 def _info(method: str, seed: int, rates: dict[str, float]) -> dict:

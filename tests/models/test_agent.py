@@ -347,3 +347,60 @@ def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the
     loss, _ = agent(batch, step=0)
     loss.backward()
     assert agent.background.grad is not None and agent.background.grad.abs().sum() > 0  # L_Recon reaches it
+
+
+@pytest.mark.parametrize("arm_conditioning", [False, True])
+def test_avoid_noop_decodes_a_do_nothing_action_again_outside_each_arms_cube(
+    dataset, language, tiny_config, arm_conditioning
+):
+    from dataclasses import replace
+
+    from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
+    from mgpp.models.policy import stay_cubes, translation_argmax, unravel_voxel
+
+    cfg = tiny_config("peract2")
+    cfg.policy = replace(cfg.policy, arm_conditioning=arm_conditioning, input_dropout=0.0, attn_dropout=0.0)
+    agent = MGPPAgent(cfg).eval()
+    batch = _inputs(dataset, cfg, language)
+    S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
+    with torch.no_grad():
+        v = agent.encode(batch)
+        out = agent.act(v, batch)
+        peak = translation_argmax(out.trans)
+        # both arms already at their decoded voxel's centre with the decoded gripper state: a no-op
+        batch["pose"]["pos"] = voxel_to_world(peak, bounds, S).float()
+        batch["proprio"][..., 0] = out.gripper.argmax(-1).float()
+        plain = agent.select_action(batch)[0]  # avoid_noop off: the no-op itself
+        for j, arm in enumerate(ARMS):
+            at = world_to_voxel(torch.from_numpy(plain.arms[arm].pos), bounds, S)
+            assert (at - peak[0, j]).abs().max() <= 1  # (the workspace clip may move a border voxel by one)
+        agent.cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=True))
+        repaired = agent._avoid_noop(v, batch, agent.act(v, batch))
+        before = agent.noop_repairs
+        moved = agent.select_action(batch)[0]
+        assert agent.noop_repairs == before + 1  # counted, for the eval traces' noop_avoided
+
+        cube = stay_cubes(peak, S)
+        assert not cube[0, 0].flatten()[repaired.trans[0, 0].flatten().argmax()]  # outside its own cube
+        assert ((repaired.peak - peak).abs().amax(-1) > 1).all()  # both arms leave their cube
+        right = unravel_voxel(out.trans[:, 0].masked_fill(cube[:, 0], -1e9).flatten(1).argmax(-1), S)
+        assert torch.equal(repaired.peak[:, 0], right)  # the right arm's best voxel outside it
+        # the left arm's, from its heatmap given the right arm's new voxel (the same heatmap without
+        # arm_conditioning)
+        left_trans = agent.act(v, batch, repaired.peak).trans[:, 1]
+        left = unravel_voxel(left_trans.masked_fill(cube[:, 1], -1e9).flatten(1).argmax(-1), S)
+        assert torch.equal(repaired.peak[:, 1], left)
+        for arm in ARMS:
+            assert np.abs(moved.arms[arm].pos - plain.arms[arm].pos).max() > 1.5 * min(
+                (hi - lo) / S for lo, hi in zip(bounds[:3], bounds[3:], strict=True)
+            )
+
+        # the same targets with the grippers flipped (or an arm elsewhere) do something: decoded as before
+        batch["proprio"][..., 0] = 1.0 - batch["proprio"][..., 0]
+        kept = agent.act(v, batch)
+        assert agent._avoid_noop(v, batch, kept) is kept
+        before = agent.noop_repairs
+        assert [a.pos.tolist() for a in agent.select_action(batch)[0].arms.values()] == [
+            a.pos.tolist() for a in plain.arms.values()
+        ]
+        assert agent.noop_repairs == before

@@ -683,3 +683,16 @@ def test_min_arm_separation_with_arm_conditioning_keeps_the_right_arms_peak() ->
         out = model(*_inputs(b=1, s=s))
     assert out.peak[0, 0].tolist() == [0, 0, 0]  # the peak the left arm was conditioned on stays
     assert ((out.peak[0, 0] - out.peak[0, 1]).float() * 0.02).norm() >= 0.05
+
+
+def test_stay_cubes_hold_the_voxels_within_one_of_each_arms_own() -> None:
+    from mgpp.models.policy import stay_cubes
+
+    current = torch.tensor([[[0, 4, 9], [5, 5, 5]]])  # [B=1, 2, 3]: a corner-and-border voxel, an inner one
+    cube = stay_cubes(current, 10)
+    assert cube.shape == (1, 2, 10, 10, 10)
+    assert cube[0, 0].sum() == 2 * 3 * 2 and cube[0, 1].sum() == 27  # clipped at the grid's faces
+    idx = torch.stack(torch.meshgrid(*[torch.arange(10)] * 3, indexing="ij"), -1)  # [10, 10, 10, 3]
+    for arm in range(2):
+        expect = (idx - current[0, arm]).abs().amax(-1) <= 1
+        assert torch.equal(cube[0, arm], expect)

@@ -30,6 +30,9 @@ log = logging.getLogger(__name__)
 MAX_STEPS = 25  # keyframe steps per episode (RLBench2)
 EPISODES = 25  # episodes per task (RLBench2)
 START_SEED = 1000  # first evaluation seed; collection starts at 0, so defaults never overlap
+# inference-only policy settings an evaluation decodes with (`PolicyConfig`), with their off values: each
+# episode record carries them, and a rerun reuses only the episodes decoded the same way
+DECODING = {"min_arm_separation": 0.0, "avoid_noop": False}
 
 
 @dataclass
@@ -49,6 +52,8 @@ class EvalConfig:
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
     min_arm_separation: float | None = None  # metres between the arms' decoded targets
     # (policy.min_arm_separation, inference only); None = the checkpoint's own value
+    avoid_noop: bool | None = None  # decode again an action that would leave both arms as they are
+    # (policy.avoid_noop, inference only); None = the checkpoint's own value
 
 
 @dataclass
@@ -70,10 +75,14 @@ class EpisodeResult:
 
 
 def load_agent(
-    checkpoint: str | Path, device: str = "cpu", min_arm_separation: float | None = None
+    checkpoint: str | Path,
+    device: str = "cpu",
+    min_arm_separation: float | None = None,
+    avoid_noop: bool | None = None,
 ) -> tuple[Any, dict, Path, int]:
     """(agent in eval mode, the run's full config dict, checkpoint folder, its training step);
-    ``min_arm_separation`` (metres) replaces the checkpoint's inference-only policy setting."""
+    ``min_arm_separation`` (metres) and ``avoid_noop`` replace the checkpoint's inference-only policy
+    settings (None keeps them)."""
     from mgpp.models.configuration_mgpp import AgentConfig
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
@@ -86,6 +95,8 @@ def load_agent(
         raise UserError(f"{path / 'config.json'}: {e}") from None
     if min_arm_separation is not None:
         cfg = replace(cfg, policy=replace(cfg.policy, min_arm_separation=float(min_arm_separation)))
+    if avoid_noop is not None:
+        cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=bool(avoid_noop)))
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
@@ -213,7 +224,9 @@ def run_episode(
             batch = build_inputs(
                 observation_batch(obs, instruction, k, cams), cfg.inputs, language, agent_device(agent)
             )
+            repairs = getattr(agent, "noop_repairs", 0)
             (action,) = agent.select_action(batch)
+            repaired = getattr(agent, "noop_repairs", 0) > repairs  # policy.avoid_noop decoded it again
         t_inf += time.perf_counter() - t
         t, grabbed = time.perf_counter(), video.seconds if video else 0.0
         res = env.step(action, on_control_step=video.on_control_step if video else None, images=False)
@@ -221,7 +234,7 @@ def run_episode(
         t_sim += time.perf_counter() - t - in_step_video
         steps = k + 1
         if trace_path is not None:
-            trace.append(_trace_step(k, obs, action, res))
+            trace.append(_trace_step(k, obs, action, res, repaired))
         if res.error is not None:
             failure = f"executor: {res.error}"
             break
@@ -258,8 +271,11 @@ def run_episode(
     )
 
 
-def _trace_step(k: int, obs: Observation, action: Any, res: Any) -> dict[str, Any]:
-    """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached."""
+def _trace_step(
+    k: int, obs: Observation, action: Any, res: Any, noop_avoided: bool = False
+) -> dict[str, Any]:
+    """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached;
+    ``noop_avoided``: the plain decoding was a no-op that policy.avoid_noop replaced."""
     arms = {}
     for a in ARMS:
         act, err = action.arms[a], res.pos_error.get(a)
@@ -271,7 +287,13 @@ def _trace_step(k: int, obs: Observation, action: Any, res: Any) -> dict[str, An
             "ignore_collisions": float(act.ignore_collisions),
             "reached_error_cm": None if err is None else round(100 * float(err), 2),  # None: not measured
         }
-    return {"step": k, "arms": arms, "error": res.error, "success": bool(res.success)}
+    return {
+        "step": k,
+        "arms": arms,
+        "error": res.error,
+        "success": bool(res.success),
+        "noop_avoided": bool(noop_avoided),
+    }
 
 
 def agent_device(agent: Any) -> torch.device:
@@ -286,7 +308,7 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
     torch.set_num_threads(threads)
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, cfg.min_arm_separation)
+    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, cfg.min_arm_separation, cfg.avoid_noop)
     language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
     _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
 
@@ -324,10 +346,11 @@ def _drop_torn_tail(path: Path) -> None:
 
 
 def _done_episodes(
-    path: Path, checkpoint: str, max_steps: int, separation: float = 0.0
+    path: Path, checkpoint: str, max_steps: int, decoding: dict | None = None
 ) -> dict[tuple[str, int], EpisodeResult]:
-    """Episodes of episodes.jsonl run with this checkpoint, step budget and decoding (records from before
-    `min_arm_separation` existed decoded with 0)."""
+    """Episodes of episodes.jsonl run with this checkpoint, step budget and ``decoding`` (`DECODING`:
+    the inference-only settings; a record from before a setting existed decoded with its default)."""
+    decoding = {**DECODING, **(decoding or {})}
     done = {}
     if not path.exists():
         return done
@@ -339,8 +362,12 @@ def _done_episodes(
             d = json.loads(line)
         except json.JSONDecodeError:  # a line cut by a kill: that episode is simply redone
             continue
-        same = (d.pop("checkpoint", None), d.pop("max_steps", None), d.pop("min_arm_separation", 0.0))
-        if same == (checkpoint, max_steps, separation):
+        same = (
+            d.pop("checkpoint", None),
+            d.pop("max_steps", None),
+            {k: d.pop(k, v) for k, v in DECODING.items()},
+        )
+        if same == (checkpoint, max_steps, decoding):
             r = EpisodeResult(**d)
             if not r.crashed:  # a crashed episode is run again
                 done[(r.task, r.seed)] = r
@@ -361,18 +388,16 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
-    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", cfg.min_arm_separation)
-    separation = agent.cfg.policy.min_arm_separation  # the value every worker decodes with
+    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", cfg.min_arm_separation, cfg.avoid_noop)
+    decoding = {k: getattr(agent.cfg.policy, k) for k in DECODING}  # the values every worker decodes with
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)
     # workers load exactly this folder, on the resolved device
-    cfg = EvalConfig(
-        **{**asdict(cfg), "checkpoint": str(ckpt), "device": device, "min_arm_separation": separation}
-    )
+    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device, **decoding})
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
-    done = _done_episodes(log_path, str(ckpt), cfg.max_steps, separation)
+    done = _done_episodes(log_path, str(ckpt), cfg.max_steps, decoding)
     jobs = [
         (task, i, cfg.start_seed + i)
         for task in cfg.tasks
@@ -402,7 +427,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                         **asdict(r),
                         "checkpoint": str(ckpt),
                         "max_steps": cfg.max_steps,
-                        "min_arm_separation": separation,
+                        **decoding,
                     }
                 )
                 + "\n"
@@ -466,6 +491,7 @@ def eval_info(
         "train_seed": full.get("train", {}).get("seed"),
         "max_steps": cfg.max_steps,
         "min_arm_separation": cfg.min_arm_separation or 0.0,
+        "avoid_noop": bool(cfg.avoid_noop),
         "start_seed": cfg.start_seed,
         "per_task": per_task,
         "aggregated": {

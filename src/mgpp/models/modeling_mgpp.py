@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
-from mgpp.geometry.voxel import grid_to_world, voxel_extent
+from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_voxel
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -34,7 +34,10 @@ from mgpp.models.policy import (
     PolicyOutput,
     policy_losses,
     pose_features,
+    stay_cubes,
+    translation_argmax,
     translation_coords,
+    unravel_voxel,
 )
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
@@ -101,6 +104,8 @@ class MGPPAgent(nn.Module):
 
     def reset(self) -> None:
         """Nothing is carried between steps (the policy is Markovian); kept for the policy interface."""
+
+    noop_repairs = 0  # how many rows `select_action` has decoded again under policy.avoid_noop (traces)
 
     # ---------------------------------------------------------------- helpers
     def _generator(self, step: int | None) -> torch.Generator:
@@ -178,11 +183,12 @@ class MGPPAgent(nn.Module):
     def encode(self, batch: dict) -> Tensor:  # [B, C, S, S, S]
         return self.encoder(batch["voxels"])
 
-    def act(self, v: Tensor, batch: dict) -> PolicyOutput:
+    def act(self, v: Tensor, batch: dict, trans_index: Tensor | None = None) -> PolicyOutput:
         # Training reads local features (and arm_conditioning's right-arm voxel) at the targets (teacher
-        # forcing); inference at the predicted ones.
+        # forcing); inference at the predicted ones, or at ``trans_index`` [B, 2, 3] when given.
         target = batch.get("target") if self.training else None
-        trans_index = None if target is None else target["trans_index"]
+        if trans_index is None and target is not None:
+            trans_index = target["trans_index"]
         proprio = batch["proprio"]
         if self.cfg.policy.pose_proprio:
             pose = batch["pose"]
@@ -289,7 +295,46 @@ class MGPPAgent(nn.Module):
     @torch.no_grad()
     def select_action(self, batch: dict) -> list[BimanualAction]:
         """Decode the policy's argmax bins into executor actions, one per batch row (arms in ARMS order)."""
-        return decode_actions(self.act(self.encode(batch), batch), self.cfg)
+        v = self.encode(batch)
+        out = self.act(v, batch)
+        if self.cfg.policy.avoid_noop:
+            out = self._avoid_noop(v, batch, out)
+        return decode_actions(out, self.cfg)
+
+    def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
+        """`PolicyConfig.avoid_noop`: rows whose decoded action leaves both arms where they are (target
+        within one voxel, gripper unchanged) are decoded again with each arm's `stay_cubes` masked out.
+        The right arm's voxel is picked first: with arm_conditioning the left arm's heatmap depends on it.
+        (The policy refuses avoid_noop with the refine stage, whose window sits on the coarse peak.)"""
+        S, bounds = self.cfg.inputs.voxel_size, self.cfg.inputs.bounds
+        current = world_to_voxel(batch["pose"]["pos"].to(v.dtype), bounds, S)  # [B, 2, 3], border-clamped
+        peak = translation_argmax(out.trans) if out.peak is None else out.peak
+        grip_now = batch["proprio"][..., 0] > 0.5  # [B, 2] commanded open
+        grip_next = out.gripper.argmax(-1) == 1  # [B, 2] decoded open
+        stays = ((peak - current).abs().amax(-1) <= 1) & (grip_next == grip_now)
+        noop = stays.all(-1)  # [B]
+        if not bool(noop.any()):
+            return out
+        self.noop_repairs += int(noop.sum())
+        stay = stay_cubes(current, S)
+        low = torch.finfo(out.trans.dtype).min
+
+        def best(trans: Tensor, arm: int) -> Tensor:  # [B, 3]: arm's best voxel outside its stay cube
+            masked = trans[:, arm].masked_fill(stay[:, arm], low)
+            return unravel_voxel(masked.flatten(1).argmax(-1), S)
+
+        index = peak.clone()
+        index[:, 0] = best(out.trans, 0)
+        index[:, 1] = best(self.act(v, batch, index).trans, 1)  # conditioned on the new right-arm voxel
+        moved = self.act(v, batch, index)  # rotation, gripper and collision read at the new voxels
+        rows = noop[:, None]
+        return PolicyOutput(
+            trans=torch.where(rows[..., None, None, None], moved.trans.masked_fill(stay, low), out.trans),
+            rot=torch.where(rows[..., None, None], moved.rot, out.rot),
+            gripper=torch.where(rows[..., None], moved.gripper, out.gripper),
+            collision=torch.where(rows[..., None], moved.collision, out.collision),
+            peak=torch.where(rows[..., None], index, peak),
+        )
 
 
 def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:

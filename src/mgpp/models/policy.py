@@ -92,6 +92,12 @@ class PolicyConfig:
     # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
     # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
     # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
+    avoid_noop: bool = False  # inference only (no weights; `mgpp eval --avoid-noop` sets it for a trained
+    # checkpoint): when the decoded action would change nothing, every arm's target within one voxel of
+    # where it is and its gripper as it is, each arm takes its best voxel outside that 3^3 cube instead
+    # (`stay_cubes`), rotation and gripper read there. No training sample targets "stay" for both arms
+    # (`episode_samples`), and a deterministic policy that sees the same scene again repeats the same
+    # no-op until the step budget ends: run AK's stalls above the buttons. Off = the plain argmax
     lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
     # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
     # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
@@ -269,6 +275,8 @@ class BimanualPerceiver(nn.Module):
                 f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
                 f"got {cfg.min_arm_separation}"
             )
+        if cfg.refine_factor and cfg.avoid_noop:
+            raise UserError("policy: avoid_noop is not supported with the refine stage (refine_factor > 0)")
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
                 raise UserError(
@@ -540,6 +548,14 @@ def separated_peaks(
     choice = torch.stack(scores, 1).argmax(1)  # [B]
     repaired = torch.stack(pairs, 1)[torch.arange(peak.shape[0], device=peak.device), choice]  # [B, 2, 3]
     return torch.where(close[:, None, None], repaired, peak)
+
+
+def stay_cubes(current: Tensor, size: int) -> Tensor:  # current: [B, 2, 3] int64 -> [B, 2, S, S, S] bool
+    """Per arm, the voxels within one voxel (on every axis) of its ``current`` voxel: targets that leave
+    the arm where it is."""
+    axes = torch.arange(size, device=current.device)
+    near = [((axes - current[..., i, None]).abs() <= 1) for i in range(3)]  # 3 x [B, 2, S]
+    return near[0][..., :, None, None] & near[1][..., None, :, None] & near[2][..., None, None, :]
 
 
 def ravel_voxel(idx: Tensor, size: int) -> Tensor:  # idx: [..., 3] (x, y, z) -> [...] flat x*S*S + y*S + z
