@@ -582,9 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--avoid-noop",
         action="store_true",
         help="when the decoded action would leave both arms where they are (each target within one voxel, "
-        "grippers unchanged), take each arm's best target outside that cube instead: a deterministic "
-        "policy would repeat the no-op until the step budget ends; default: the checkpoint's "
-        "policy.avoid_noop (off)",
+        "grippers unchanged) for the second step in a row, take each arm's best target outside that cube "
+        "instead: a deterministic policy would repeat the no-op until the step budget ends; default: the "
+        "checkpoint's policy.avoid_noop (off)",
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")

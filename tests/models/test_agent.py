@@ -350,7 +350,7 @@ def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the
 
 
 @pytest.mark.parametrize("arm_conditioning", [False, True])
-def test_avoid_noop_decodes_a_do_nothing_action_again_outside_each_arms_cube(
+def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms_cube(
     dataset, language, tiny_config, arm_conditioning
 ):
     from dataclasses import replace
@@ -363,6 +363,10 @@ def test_avoid_noop_decodes_a_do_nothing_action_again_outside_each_arms_cube(
     agent = MGPPAgent(cfg).eval()
     batch = _inputs(dataset, cfg, language)
     S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
+
+    def positions(action) -> list[list[float]]:
+        return [action.arms[arm].pos.tolist() for arm in ARMS]
+
     with torch.no_grad():
         v = agent.encode(batch)
         out = agent.act(v, batch)
@@ -370,18 +374,24 @@ def test_avoid_noop_decodes_a_do_nothing_action_again_outside_each_arms_cube(
         # both arms already at their decoded voxel's centre with the decoded gripper state: a no-op
         batch["pose"]["pos"] = voxel_to_world(peak, bounds, S).float()
         batch["proprio"][..., 0] = out.gripper.argmax(-1).float()
-        plain = agent.select_action(batch)[0]  # avoid_noop off: the no-op itself
+        plain = agent.select_action(batch)[0]  # avoid_noop off: the no-op, every time
+        assert positions(agent.select_action(batch)[0]) == positions(plain)
         for j, arm in enumerate(ARMS):
             at = world_to_voxel(torch.from_numpy(plain.arms[arm].pos), bounds, S)
             assert (at - peak[0, j]).abs().max() <= 1  # (the workspace clip may move a border voxel by one)
+
         agent.cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=True))
-        repaired = agent._avoid_noop(v, batch, agent.act(v, batch))
-        before = agent.noop_repairs
-        moved = agent.select_action(batch)[0]
-        assert agent.noop_repairs == before + 1  # counted, for the eval traces' noop_avoided
+        agent.reset()
+        assert positions(agent.select_action(batch)[0]) == positions(plain)  # the first no-op is kept
+        moved = agent.select_action(batch)[0]  # the second in a row is decoded again
+        assert agent.noop_repairs == 1  # counted, for the eval traces' noop_avoided
+        assert positions(agent.select_action(batch)[0]) == positions(plain)  # it moved: a first no-op again
+        agent.reset()
+        assert agent._avoid_noop(v, batch, out) is out  # reset: a new episode's first
+        repaired = agent._avoid_noop(v, batch, out)
+        assert agent.noop_repairs == 2
 
         cube = stay_cubes(peak, S)
-        assert not cube[0, 0].flatten()[repaired.trans[0, 0].flatten().argmax()]  # outside its own cube
         assert ((repaired.peak - peak).abs().amax(-1) > 1).all()  # both arms leave their cube
         right = unravel_voxel(out.trans[:, 0].masked_fill(cube[:, 0], -1e9).flatten(1).argmax(-1), S)
         assert torch.equal(repaired.peak[:, 0], right)  # the right arm's best voxel outside it
@@ -390,17 +400,15 @@ def test_avoid_noop_decodes_a_do_nothing_action_again_outside_each_arms_cube(
         left_trans = agent.act(v, batch, repaired.peak).trans[:, 1]
         left = unravel_voxel(left_trans.masked_fill(cube[:, 1], -1e9).flatten(1).argmax(-1), S)
         assert torch.equal(repaired.peak[:, 1], left)
+        assert torch.equal(translation_argmax(repaired.trans), repaired.peak)  # heatmaps agree with it
+        voxel = min((hi - lo) / S for lo, hi in zip(bounds[:3], bounds[3:], strict=True))
         for arm in ARMS:
-            assert np.abs(moved.arms[arm].pos - plain.arms[arm].pos).max() > 1.5 * min(
-                (hi - lo) / S for lo, hi in zip(bounds[:3], bounds[3:], strict=True)
-            )
+            assert np.abs(moved.arms[arm].pos - plain.arms[arm].pos).max() > 1.5 * voxel
 
         # the same targets with the grippers flipped (or an arm elsewhere) do something: decoded as before
         batch["proprio"][..., 0] = 1.0 - batch["proprio"][..., 0]
-        kept = agent.act(v, batch)
-        assert agent._avoid_noop(v, batch, kept) is kept
-        before = agent.noop_repairs
-        assert [a.pos.tolist() for a in agent.select_action(batch)[0].arms.values()] == [
-            a.pos.tolist() for a in plain.arms.values()
-        ]
-        assert agent.noop_repairs == before
+        agent.reset()
+        for _ in range(3):
+            kept = agent.act(v, batch)
+            assert agent._avoid_noop(v, batch, kept) is kept
+        assert agent.noop_repairs == 2

@@ -216,6 +216,7 @@ def run_episode(
     video = _Video(env, video_cameras, video_every) if video_path is not None else None
     if video is not None:
         video.grab()
+    agent.reset()  # a new episode: nothing of the last one's decoding carries over
     success, failure, steps = False, None, 0
     trace: list[dict[str, Any]] = []
     for k in range(max_steps):

@@ -77,6 +77,8 @@ class MGPPAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.rank = 0  # data-parallel rank (set by the trainer): one draw stream per rank
+        self.noop_repairs = 0  # rows `select_action` decoded again under policy.avoid_noop (eval traces)
+        self._noop_before: Tensor | None = None  # [B] bool: each row's last executed action was a no-op
         spec = cfg.spec
         torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
         feat = cfg.encoder.out_channels
@@ -103,9 +105,9 @@ class MGPPAgent(nn.Module):
             )
 
     def reset(self) -> None:
-        """Nothing is carried between steps (the policy is Markovian); kept for the policy interface."""
-
-    noop_repairs = 0  # how many rows `select_action` has decoded again under policy.avoid_noop (traces)
+        """Start of an episode. The policy is Markovian; only policy.avoid_noop's decoding remembers
+        whether the previous action was a no-op."""
+        self._noop_before = None
 
     # ---------------------------------------------------------------- helpers
     def _generator(self, step: int | None) -> torch.Generator:
@@ -302,8 +304,10 @@ class MGPPAgent(nn.Module):
         return decode_actions(out, self.cfg)
 
     def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
-        """`PolicyConfig.avoid_noop`: rows whose decoded action leaves both arms where they are (target
-        within one voxel, gripper unchanged) are decoded again with each arm's `stay_cubes` masked out.
+        """`PolicyConfig.avoid_noop`: a row whose decoded action leaves both arms where they are (target
+        within one voxel, gripper unchanged) for the second step in a row is decoded again with each
+        arm's `stay_cubes` masked out. One no-op is kept: the arms then hold still while the scene
+        settles (a held button cap may still latch); a second one from the settled scene is a stall.
         The right arm's voxel is picked first: with arm_conditioning the left arm's heatmap depends on it.
         (The policy refuses avoid_noop with the refine stage, whose window sits on the coarse peak.)"""
         S, bounds = self.cfg.inputs.voxel_size, self.cfg.inputs.bounds
@@ -313,8 +317,14 @@ class MGPPAgent(nn.Module):
         grip_next = out.gripper.argmax(-1) == 1  # [B, 2] decoded open
         stays = ((peak - current).abs().amax(-1) <= 1) & (grip_next == grip_now)
         noop = stays.all(-1)  # [B]
-        if not bool(noop.any()):
+        before = self._noop_before
+        repeat = (
+            noop & before if before is not None and before.shape == noop.shape else torch.zeros_like(noop)
+        )
+        self._noop_before = noop & ~repeat  # a repaired action moves the arms: the next no-op is a first
+        if not bool(repeat.any()):
             return out
+        noop = repeat
         self.noop_repairs += int(noop.sum())
         stay = stay_cubes(current, S)
         low = torch.finfo(out.trans.dtype).min
