@@ -95,10 +95,11 @@ class PolicyConfig:
     avoid_noop: bool = False  # inference only (no weights; `mgpp eval --avoid-noop` sets it for a trained
     # checkpoint): when the decoded action would change nothing for the second step in a row, every arm's
     # target within one voxel of where it is and its gripper as it is, each arm takes its best voxel
-    # outside that 3^3 cube instead (`stay_cubes`), rotation and gripper read there. No training sample
-    # targets "stay" for both arms (`episode_samples`), and a deterministic policy that sees the settled
-    # scene again repeats the no-op until the step budget ends: run AK's stalls above the buttons. The
-    # first no-op is kept (a held press may still latch). Off = the plain argmax
+    # outside that 3^3 cube instead (`stay_cubes`), rotation and gripper read there. Start frames stored
+    # while the arms settle onto a keyframe already lie within a voxel of it (16% of dual_push_buttons'
+    # samples), so the policy learns "go where you are"; from the settled scene a deterministic policy
+    # repeats that no-op until the step budget ends (run AK's stalls above the buttons, push_box's before
+    # the push). The first no-op is kept (a held press may still latch). Off = the plain argmax
     lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
     # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
     # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
