@@ -177,7 +177,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         workers=args.workers,
         device=args.device,
         min_arm_separation=args.min_arm_separation,
-        avoid_noop=True if args.avoid_noop else None,
+        avoid_noop=args.avoid_noop,
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -580,11 +580,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--avoid-noop",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="when the decoded action would leave both arms where they are (each target within one voxel, "
         "grippers unchanged) for the second step in a row, take each arm's best target outside that cube "
         "instead: a deterministic policy would repeat the no-op until the step budget ends; default: the "
-        "checkpoint's policy.avoid_noop (off)",
+        "checkpoint's policy.avoid_noop (on unless its config turns it off)",
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")

@@ -116,7 +116,7 @@ def test_interrupted_evaluation_skips_finished_episodes(quickstart, tmp_path):
 
 def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun(quickstart, tmp_path):
     out = tmp_path / "ev"
-    cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=1)
+    cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=1, avoid_noop=False)
     plain = evaluate(cfg, progress=False)
     assert plain["min_arm_separation"] == 0.0  # the checkpoint's own value
     apart = evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
@@ -126,8 +126,8 @@ def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun
     evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # same decoding: reused
     assert not plain["avoid_noop"] and not records[1]["avoid_noop"]
-    moved = evaluate(EvalConfig(**{**cfg.__dict__, "avoid_noop": True}), progress=False)
-    assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0
+    moved = evaluate(EvalConfig(**{**cfg.__dict__, "avoid_noop": None}), progress=False)
+    assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0  # on: the checkpoint's (the default)
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["avoid_noop"] for r in records] == [False, False, True]  # a third decoding: rerun
 

@@ -349,17 +349,20 @@ def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the
     assert agent.background.grad is not None and agent.background.grad.abs().sum() > 0  # L_Recon reaches it
 
 
-@pytest.mark.parametrize("arm_conditioning", [False, True])
+@pytest.mark.parametrize("option", ["plain", "arm_conditioning", "refine"])
 def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms_cube(
-    dataset, language, tiny_config, arm_conditioning
+    dataset, language, tiny_config, option
 ):
     from dataclasses import replace
 
+    from mgpp.geometry.discretize import clip_to_bounds
     from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
-    from mgpp.models.policy import stay_cubes, translation_argmax, unravel_voxel
+    from mgpp.models.policy import stay_cubes, translation_argmax, translation_coords, unravel_voxel
+    from mgpp.sim.executor import WORKSPACE_BOUNDS
 
     cfg = tiny_config("peract2")
-    cfg.policy = replace(cfg.policy, arm_conditioning=arm_conditioning, input_dropout=0.0, attn_dropout=0.0)
+    extra = {"arm_conditioning": {"arm_conditioning": True}, "refine": {"refine_factor": 2}}.get(option, {})
+    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0, **extra)
     agent = MGPPAgent(cfg).eval()
     batch = _inputs(dataset, cfg, language)
     S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
@@ -370,7 +373,7 @@ def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms
     with torch.no_grad():
         v = agent.encode(batch)
         out = agent.act(v, batch)
-        peak = translation_argmax(out.trans)
+        peak = translation_coords(out).floor().long()  # the decoded voxel (the refine stage's cell's)
         # both arms already at their decoded voxel's centre with the decoded gripper state: a no-op
         batch["pose"]["pos"] = voxel_to_world(peak, bounds, S).float()
         batch["proprio"][..., 0] = out.gripper.argmax(-1).float()
@@ -402,8 +405,11 @@ def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms
         assert torch.equal(repaired.peak[:, 1], left)
         assert torch.equal(translation_argmax(repaired.trans), repaired.peak)  # heatmaps agree with it
         voxel = min((hi - lo) / S for lo, hi in zip(bounds[:3], bounds[3:], strict=True))
-        for arm in ARMS:
+        for j, arm in enumerate(ARMS):
             assert np.abs(moved.arms[arm].pos - plain.arms[arm].pos).max() > 1.5 * voxel
+            # at the new voxel's centre, also with the refine stage (whose window sat on the old peak)
+            centre = clip_to_bounds(voxel_to_world(repaired.peak[0, j], bounds, S).numpy(), WORKSPACE_BOUNDS)
+            assert moved.arms[arm].pos == pytest.approx(centre, abs=1e-5)
 
         # the same targets with the grippers flipped (or an arm elsewhere) do something: decoded as before
         batch["proprio"][..., 0] = 1.0 - batch["proprio"][..., 0]

@@ -309,13 +309,15 @@ class MGPPAgent(nn.Module):
         arm's `stay_cubes` masked out. One no-op is kept: the arms then hold still while the scene
         settles (a held button cap may still latch); a second one from the settled scene is a stall.
         The right arm's voxel is picked first: with arm_conditioning the left arm's heatmap depends on it.
-        (The policy refuses avoid_noop with the refine stage, whose window sits on the coarse peak.)"""
+        With the refine stage a repaired row goes to its new voxel's centre (the window sat on the old
+        one)."""
         S, bounds = self.cfg.inputs.voxel_size, self.cfg.inputs.bounds
         current = world_to_voxel(batch["pose"]["pos"].to(v.dtype), bounds, S)  # [B, 2, 3], border-clamped
         peak = translation_argmax(out.trans) if out.peak is None else out.peak
+        target = translation_coords(out).floor().long()  # [B, 2, 3] voxel of the decoded target (refined)
         grip_now = batch["proprio"][..., 0] > 0.5  # [B, 2] commanded open
         grip_next = out.gripper.argmax(-1) == 1  # [B, 2] decoded open
-        stays = ((peak - current).abs().amax(-1) <= 1) & (grip_next == grip_now)
+        stays = ((target - current).abs().amax(-1) <= 1) & (grip_next == grip_now)
         noop = stays.all(-1)  # [B]
         before = self._noop_before
         repeat = (
@@ -343,7 +345,11 @@ class MGPPAgent(nn.Module):
             rot=torch.where(rows[..., None, None], moved.rot, out.rot),
             gripper=torch.where(rows[..., None], moved.gripper, out.gripper),
             collision=torch.where(rows[..., None], moved.collision, out.collision),
+            fine=out.fine,
+            fine_origin=out.fine_origin,
+            fine_factor=out.fine_factor,
             peak=torch.where(rows[..., None], index, peak),
+            coarse=noop if out.coarse is None else noop | out.coarse,
         )
 
 

@@ -92,14 +92,16 @@ class PolicyConfig:
     # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
     # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
     # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
-    avoid_noop: bool = False  # inference only (no weights; `mgpp eval --avoid-noop` sets it for a trained
-    # checkpoint): when the decoded action would change nothing for the second step in a row, every arm's
-    # target within one voxel of where it is and its gripper as it is, each arm takes its best voxel
-    # outside that 3^3 cube instead (`stay_cubes`), rotation and gripper read there. Start frames stored
-    # while the arms settle onto a keyframe already lie within a voxel of it (16% of dual_push_buttons'
-    # samples), so the policy learns "go where you are"; from the settled scene a deterministic policy
-    # repeats that no-op until the step budget ends (run AK's stalls above the buttons, push_box's before
-    # the push). The first no-op is kept (a held press may still latch). Off = the plain argmax
+    avoid_noop: bool = True  # inference only (no weights; `mgpp eval --avoid-noop / --no-avoid-noop` sets
+    # it for a trained checkpoint): when the decoded action would change nothing for the second step in a
+    # row, every arm's target within one voxel of where it is and its gripper as it is, each arm takes its
+    # best voxel outside that 3^3 cube instead (`stay_cubes`), rotation and gripper read there. Start
+    # frames stored while the arms settle onto a keyframe already lie within a voxel of it (16% of
+    # dual_push_buttons' samples), so the policy learns "go where you are"; from the settled scene a
+    # deterministic policy repeats that no-op until the step budget ends (run AK's stalls above the
+    # buttons, push_box's before the push). The first no-op is kept (a held press may still latch). On by
+    # default since run AL: the released push_box checkpoint went from 13/25 and 16/25 to 22/25 and 24/25,
+    # and no episode was lost on any task measured. Off = the plain argmax (how runs before AL were scored)
     lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
     # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
     # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
@@ -122,6 +124,8 @@ class PolicyOutput:
     fine_factor: int = 1  # cells per voxel and axis of `fine` (F = refine_window * fine_factor)
     peak: Tensor | None = None  # [B, 2, 3] int64 coarse voxels decoded at inference (argmax, or
     # `separated_peaks` with min_arm_separation); None in training
+    coarse: Tensor | None = None  # [B] bool: rows that go to the centre of `peak`'s voxel even with the
+    # refine stage (its window sat on another peak: avoid_noop's repairs); None = no such row
 
 
 def pose_features(pos: Tensor, quat: Tensor, bounds: tuple[float, ...]) -> Tensor:
@@ -277,8 +281,6 @@ class BimanualPerceiver(nn.Module):
                 f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
                 f"got {cfg.min_arm_separation}"
             )
-        if cfg.refine_factor and cfg.avoid_noop:
-            raise UserError("policy: avoid_noop is not supported with the refine stage (refine_factor > 0)")
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
                 raise UserError(
@@ -506,12 +508,15 @@ def refine_centre(peak: Tensor, target: Tensor, window: int) -> Tensor:
 
 def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid coordinates
     """Each arm's decoded target in continuous grid coordinates (voxel i spans [i, i + 1)): the centre of
-    the refine stage's best cell when it is on, else of the coarse peak's voxel."""
+    the refine stage's best cell when it is on (except for `coarse` rows), else of the coarse peak's voxel."""
+    peak = translation_argmax(out.trans) if out.peak is None else out.peak
     if out.fine is None:
-        peak = translation_argmax(out.trans) if out.peak is None else out.peak
         return peak.float() + 0.5
     cell = translation_argmax(out.fine).float()
-    return out.fine_origin.float() + (cell + 0.5) / out.fine_factor
+    fine = out.fine_origin.float() + (cell + 0.5) / out.fine_factor
+    if out.coarse is None:
+        return fine
+    return torch.where(out.coarse[:, None, None], peak.float() + 0.5, fine)
 
 
 def separated_peaks(
