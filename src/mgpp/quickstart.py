@@ -152,6 +152,8 @@ Last logged step: {_fmt(last)}
 
 ## Evaluation ({agg["n_episodes"]} episodes, at most {cfg.max_steps} keyframe steps, seeds from {info["start_seed"]})
 
+Decoding: {_decoding(info)}.
+
 {table}
 | episode | seed | success | steps | failure | seconds | video |
 |---|---|---|---|---|---|---|
@@ -166,6 +168,15 @@ Per episode on average: policy inference {agg["mean_inference_s"]:.1f} s, simula
 
 Full results: `eval/eval_info.json`.
 """
+
+
+def _decoding(info: dict) -> str:
+    if info.get("avoid_noop"):
+        noop = "a no-op repeated on the next step is decoded again outside the arms' voxels (`--avoid-noop`)"
+    else:
+        noop = "plain argmax (`--no-avoid-noop`)"
+    sep = info.get("min_arm_separation") or 0.0
+    return noop + (f"; arms' targets at least {sep:g} m apart (`--min-arm-separation`)" if sep else "")
 
 
 def _render_section(cfg, grids, rel) -> str:  # noqa: ANN001

@@ -45,6 +45,7 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
 
     report = (quickstart / "report.md").read_text()
     assert "| `mgpp` |" in report and "![render grid](renders/" in report
+    assert "Decoding: a no-op repeated on the next step is decoded again" in report  # avoid_noop, the default
     assert (quickstart / "training_curves.png").exists()
 
 
