@@ -4,7 +4,8 @@ how well the Gaussian branch renders the present and predicts the next keyframe.
 Cheap (seconds to minutes, no simulation), so it steers training before closed-loop rollouts do: the
 trainer's validation (`val_every`) computes them here, and `mgpp diagnose` (`mgpp.eval.open_loop`)
 prints them. Every sample of the given folders (or an evenly spaced subset) is read without
-augmentation, decoded exactly as `select_action` decodes it (argmax bins -> bin centres), and compared
+augmentation, decoded as `select_action` decodes a first step (argmax bins -> bin centres;
+`policy.avoid_noop` only acts on a no-op repeated over two closed-loop steps), and compared
 with the expert's continuous next-keyframe action. Render quality is PSNR per camera of:
 - current: the current Gaussians against the current image;
 - leader / follower: the world model's next-keyframe prediction (under the expert's next actions, as in
