@@ -411,7 +411,7 @@ def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms
             centre = clip_to_bounds(voxel_to_world(repaired.peak[0, j], bounds, S).numpy(), WORKSPACE_BOUNDS)
             assert moved.arms[arm].pos == pytest.approx(centre, abs=1e-5)
 
-        # the same targets with the grippers flipped (or an arm elsewhere) do something: decoded as before
+        # the same targets with the grippers flipped do something: decoded as before, however often
         batch["proprio"][..., 0] = 1.0 - batch["proprio"][..., 0]
         agent.reset()
         for _ in range(3):
