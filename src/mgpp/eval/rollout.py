@@ -225,9 +225,9 @@ def run_episode(
             batch = build_inputs(
                 observation_batch(obs, instruction, k, cams), cfg.inputs, language, agent_device(agent)
             )
-            repairs = getattr(agent, "noop_repairs", 0)
+            repairs = agent.noop_repairs
             (action,) = agent.select_action(batch)
-            repaired = getattr(agent, "noop_repairs", 0) > repairs  # policy.avoid_noop decoded it again
+            repaired = agent.noop_repairs > repairs  # policy.avoid_noop decoded it again
         t_inf += time.perf_counter() - t
         t, grabbed = time.perf_counter(), video.seconds if video else 0.0
         res = env.step(action, on_control_step=video.on_control_step if video else None, images=False)

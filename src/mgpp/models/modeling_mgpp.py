@@ -337,7 +337,9 @@ class MGPPAgent(nn.Module):
 
         index = peak.clone()
         index[:, 0] = best(out.trans, 0)
-        index[:, 1] = best(self.act(v, batch, index).trans, 1)  # conditioned on the new right-arm voxel
+        # with arm_conditioning the left arm's heatmap is recomputed for the new right-arm voxel
+        left = self.act(v, batch, index).trans if self.cfg.policy.arm_conditioning else out.trans
+        index[:, 1] = best(left, 1)
         moved = self.act(v, batch, index)  # rotation, gripper and collision read at the new voxels
         rows = noop[:, None]
         return PolicyOutput(

@@ -509,13 +509,14 @@ def refine_centre(peak: Tensor, target: Tensor, window: int) -> Tensor:
 def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid coordinates
     """Each arm's decoded target in continuous grid coordinates (voxel i spans [i, i + 1)): the centre of
     the refine stage's best cell when it is on (except for `coarse` rows), else of the coarse peak's voxel."""
+    if out.fine is not None:
+        cell = translation_argmax(out.fine).float()
+        fine = out.fine_origin.float() + (cell + 0.5) / out.fine_factor
+        if out.coarse is None:
+            return fine
     peak = translation_argmax(out.trans) if out.peak is None else out.peak
     if out.fine is None:
         return peak.float() + 0.5
-    cell = translation_argmax(out.fine).float()
-    fine = out.fine_origin.float() + (cell + 0.5) / out.fine_factor
-    if out.coarse is None:
-        return fine
     return torch.where(out.coarse[:, None, None], peak.float() + 0.5, fine)
 
 
