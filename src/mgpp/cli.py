@@ -447,6 +447,14 @@ def build_parser() -> argparse.ArgumentParser:
         "closing gripper still looks open there), a state the keyframe executor never stops in",
     )
     s.add_argument(
+        "--retarget-settled",
+        action="store_true",
+        default=None,
+        help="a sample whose start frame already has both arms within a voxel of its target keyframe (arms "
+        "still settling onto it, grippers and orientation as there) targets the keyframe after, so no sample "
+        "teaches 'stay where you are' (the no-op policy.avoid_noop repairs at inference)",
+    )
+    s.add_argument(
         "--init-from",
         default=None,
         metavar="CHECKPOINT",

@@ -363,3 +363,34 @@ def test_skip_actuating_drops_exactly_the_frames_inside_a_gripper_actuation(tmp_
         rec.frame_index.tolist()
     )
     assert len(kept) < len(every)
+
+
+def test_retarget_settled_moves_exactly_the_settled_start_frames_one_keyframe_on(tmp_path):
+    from mgpp.data.samples import episode_samples, keyframe_runs, settled_on
+
+    collect(
+        CollectConfig("bimanual_lift_tray", 1, tmp_path, resolution=16, cameras=("front",), progress=False)
+    )
+    path = tmp_path / load_manifest(tmp_path)["episodes"][0]["file"]
+    rec = read_episode(path, load_images=False)
+    grid = (SCENE_BOUNDS, 50)
+    lasts = [last for _, last in keyframe_runs(rec)]
+    plain = {s.start_step: s for s in episode_samples(path, rec)}
+    moved = {s.start_step: s for s in episode_samples(path, rec, retarget_grid=grid)}
+    settled = {t for t, s in plain.items() if settled_on(rec, t, s.next_step, grid)}
+    assert settled, "a lift_tray demo stores frames while the arms settle onto a keyframe"
+    assert not any(settled_on(rec, t, s.next_step, grid) for t, s in moved.items())
+    for t, s in plain.items():
+        if t not in settled:
+            assert moved[t] == s  # untouched
+        elif t in moved:  # one run on (or more, while still settled), the time feature counting it
+            assert lasts.index(moved[t].next_step) > lasts.index(s.next_step)
+            assert moved[t].actions_taken == s.actions_taken + lasts.index(moved[t].next_step) - lasts.index(
+                s.next_step
+            )
+    # the rule's own definition: the gripper differs -> never settled, whatever the distance
+    a = sorted(settled)[0]
+    b = plain[a].next_step
+    assert settled_on(rec, a, b, grid)
+    rec.dense["gripper_open"][b] = 1.0 - rec.dense["gripper_open"][a]
+    assert not settled_on(rec, a, b, grid)

@@ -351,7 +351,8 @@ def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dat
 
     seen: dict[bool, int] = {}
 
-    def recording(dirs, cams, merge_m, skip_actuating):
+    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid):
+        assert retarget_grid is None  # off unless asked
         seen[skip_actuating] = len(build_samples(dirs, cams, merge_m, skip_actuating))
         raise TrainingError("stop after indexing")
 
@@ -363,3 +364,20 @@ def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dat
         with pytest.raises(TrainingError, match="stop after indexing"):
             Trainer(tiny_config("mgpp"), tc).fit()
     assert set(seen) == {False, True} and 0 < seen[True] < seen[False], seen
+
+
+def test_retarget_settled_hands_the_agents_grid_to_the_sample_index(tmp_path, tiny_config, monkeypatch):
+    import mgpp.train.trainer as trainer_mod
+
+    seen = []
+
+    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid):
+        seen.append(retarget_grid)
+        raise TrainingError("stop after indexing")
+
+    monkeypatch.setattr(trainer_mod, "build_samples", recording)
+    cfg = tiny_config("mgpp")
+    tc = TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "r"), steps=1, retarget_settled=True)
+    with pytest.raises(TrainingError, match="stop after indexing"):
+        Trainer(cfg, tc).fit()
+    assert seen == [(cfg.inputs.bounds, cfg.inputs.voxel_size)]

@@ -123,8 +123,26 @@ def actuating_steps(rec: EpisodeRecord, runs: list[tuple[int, int]]) -> set[int]
     }
 
 
+def settled_on(rec: EpisodeRecord, step: int, target: int, grid: tuple[Bounds, int]) -> bool:
+    """Both arms at control step ``step`` already hold keyframe ``target``'s move on ``grid`` (bounds, voxels
+    per side): each arm's voxel within one of the target's on every axis, grippers as they will be, and
+    orientations within one rotation bin. Decoded, such a target is the no-op `policy.avoid_noop` repairs."""
+    dense, (bounds, size) = rec.dense, grid
+    if not np.array_equal(dense["gripper_open"][step] > 0.5, dense["gripper_open"][target] > 0.5):
+        return False
+    cells = np.floor(world_to_grid(dense["eef_pos"][[step, target]], bounds, size))  # [2 steps, 2 arms, 3]
+    if np.abs(cells[0] - cells[1]).max() > 1:
+        return False
+    ra, rb = Rotation.from_quat(dense["eef_quat"][step]), Rotation.from_quat(dense["eef_quat"][target])
+    return bool(np.degrees((ra.inv() * rb).magnitude()).max() < ROTATION_RESOLUTION)
+
+
 def episode_samples(
-    path: Path, rec: EpisodeRecord, merge_pos_m: float = MERGE_POS_M, skip_actuating: bool = False
+    path: Path,
+    rec: EpisodeRecord,
+    merge_pos_m: float = MERGE_POS_M,
+    skip_actuating: bool = False,
+    retarget_grid: tuple[Bounds, int] | None = None,
 ) -> list[Sample]:
     """Samples of one episode: every stored frame before the last action keyframe, targeting the next one.
 
@@ -133,6 +151,9 @@ def episode_samples(
     there), never "stay where you are". The target is a run's last, settled keyframe; the time feature's
     k is the number of runs reached by the start frame. ``merge_pos_m`` 0 = PerAct2's raw keyframes.
     ``skip_actuating``: no start frames inside a gripper actuation (`actuating_steps`).
+    ``retarget_grid`` (bounds, voxels per side): a start frame still settling onto its target run, already
+    `settled_on` it at that grid's resolution, targets the run after instead, as a frame inside the run does
+    (without it, 10-16% of the samples teach "stay where you are"); one with no run after is dropped.
     """
     runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
@@ -143,6 +164,8 @@ def episode_samples(
         if step in skip:
             continue
         later = [r for r in runs if r[0] > step]
+        while retarget_grid and later and settled_on(rec, step, later[0][1], retarget_grid):
+            later = later[1:]
         if not later:
             continue
         nxt = later[0][1]
@@ -160,12 +183,14 @@ def build_samples(
     cameras: Sequence[str] | None = None,
     merge_pos_m: float = MERGE_POS_M,
     skip_actuating: bool = False,
+    retarget_grid: tuple[Bounds, int] | None = None,
 ) -> SampleIndex:
     """Index the samples of one or more dataset folders (one task each, as ``collect`` writes them).
 
     ``cameras``: raise now (one line naming the file and camera) if an episode lacks one of them.
     ``merge_pos_m``: keyframe merge distance (`action_keyframes`); 0 keeps PerAct2's raw keyframes.
     ``skip_actuating``: leave out start frames inside a gripper actuation (`actuating_steps`).
+    ``retarget_grid``: settled start frames target the keyframe after (`episode_samples`).
     """
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
@@ -178,7 +203,7 @@ def build_samples(
             for cam in cameras or ():
                 if cam not in rec.cameras:
                     raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
-            samples.extend(episode_samples(path, rec, merge_pos_m, skip_actuating))
+            samples.extend(episode_samples(path, rec, merge_pos_m, skip_actuating, retarget_grid))
     return SampleIndex(samples)
 
 

@@ -75,6 +75,7 @@ class TrainConfig:
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     skip_actuating: bool = False  # no start frames mid gripper actuation (data.samples.actuating_steps)
+    retarget_settled: bool = False  # start frames already within a voxel of their target aim one keyframe on
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
     image_every: int = 200  # steps between TensorBoard image grids; 0 = never
@@ -255,7 +256,8 @@ class Trainer:
     def _setup(self, dist: DistInfo) -> None:
         cfg, tc = self.cfg, self.tc
         cams = cfg.cameras_needed
-        index = build_samples(tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating)
+        grid = (cfg.inputs.bounds, cfg.inputs.voxel_size) if tc.retarget_settled else None
+        index = build_samples(tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating, grid)
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
