@@ -455,6 +455,14 @@ def build_parser() -> argparse.ArgumentParser:
         "teaches 'stay where you are' (the no-op policy.avoid_noop repairs at inference)",
     )
     s.add_argument(
+        "--colour-swap",
+        action="store_true",
+        default=None,
+        help="per sample, permute the RGB channels of the task objects' pixels and the instruction's colour "
+        "words (red, green, blue) alike, so each scene is seen with every colour assignment (for tasks that "
+        "name objects by colour, e.g. bimanual_dual_push_buttons; other samples pass unchanged)",
+    )
+    s.add_argument(
         "--init-from",
         default=None,
         metavar="CHECKPOINT",

@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader
 from mgpp.data.augment import TRANS_FRAC, YAW_DEG, SampleAugmentation
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError
+from mgpp.data.recolour import ColourSwap, Compose
 from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
 from mgpp.errors import UserError
 from mgpp.fileio import atomic_write, atomic_write_json
@@ -76,6 +77,7 @@ class TrainConfig:
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     skip_actuating: bool = False  # no start frames mid gripper actuation (data.samples.actuating_steps)
     retarget_settled: bool = False  # start frames already within a voxel of their target aim one keyframe on
+    colour_swap: bool = False  # permute task objects' colours and the instruction's colour words alike
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
     image_every: int = 200  # steps between TensorBoard image grids; 0 = never
@@ -269,6 +271,8 @@ class Trainer:
             yaw_deg=tc.aug_yaw,
             trans_frac=tuple(tc.aug_shift * f for f in TRANS_FRAC),
         )
+        if tc.colour_swap:  # after the SE(3) draw: it reads the images, which that leaves as they are
+            transform = Compose(transform, ColourSwap(tc.seed, cfg.classes))
         ds = SampleDataset(
             index, cams, cfg.inputs.voxel_size, cfg.inputs.bounds, classes=cfg.classes, transform=transform
         )
