@@ -696,3 +696,43 @@ def test_stay_cubes_hold_the_voxels_within_one_of_each_arms_own() -> None:
     for arm in range(2):
         expect = (idx - current[0, arm]).abs().amax(-1) <= 1
         assert torch.equal(cube[0, arm], expect)
+
+
+@pytest.mark.parametrize("arm_conditioning", [False, True])
+def test_lang_voxels_starts_as_the_plain_policy_and_matches_words_to_voxels(arm_conditioning) -> None:
+    from mgpp.models.policy import language_voxel_logits
+
+    feats, lang, mask, proprio = _inputs()
+    plain = _tiny(arm_conditioning=arm_conditioning).eval()
+    matched = _tiny(arm_conditioning=arm_conditioning, lang_voxels=4).eval()
+    matched.load_state_dict(plain.state_dict(), strict=False)  # the two extra layers; Q zero at init
+    with torch.no_grad():
+        torch.testing.assert_close(
+            matched(feats, lang, mask, proprio).trans, plain(feats, lang, mask, proprio).trans
+        )
+        matched.word_keys.weight.normal_()
+        words = language_voxel_logits(feats, lang, mask, matched.voxel_keys, matched.word_keys)
+        # against its definition, one voxel of sample 0, arm 1: max over the real tokens of <P f, Q t> / sqrt(K)
+        v = matched.voxel_keys(feats)[0, 4:8, 1, 2, 3]
+        w = matched.word_keys(lang[0]).view(lang.shape[1], 2, 4)[:, 1]
+        best = max(float(w[t] @ v) for t in range(lang.shape[1]) if mask[0, t]) / 2.0
+        assert math.isclose(float(words[0, 1, 1, 2, 3]), best, rel_tol=1e-4, abs_tol=1e-5)
+        # padded tokens never count, whatever they hold
+        padded = lang.clone()
+        padded[~mask] = 100.0
+        assert torch.allclose(
+            language_voxel_logits(feats, padded, mask, matched.voxel_keys, matched.word_keys), words
+        )
+        # the words now move the heatmap even with the cross-attention's language path cut
+        matched.lang.weight.zero_()
+        matched.lang.bias.zero_()
+        matched.lang_pos.zero_()
+        other = lang.clone()
+        other[:, 0] += 1.0
+        assert not torch.allclose(
+            matched(feats, other, mask, proprio).trans, matched(feats, lang, mask, proprio).trans, atol=1e-4
+        )
+    matched = _tiny(arm_conditioning=arm_conditioning, lang_voxels=4).train()
+    loss, _ = policy_losses(matched(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
+    loss.backward()
+    assert matched.word_keys.weight.grad.abs().sum() > 0  # Q learns from zero

@@ -23,6 +23,7 @@ Grid layout is [b, c, x, y, z] (mgpp.geometry.voxel), so trans[b, arm].flatten()
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -108,6 +109,12 @@ class PolicyConfig:
     # tokens into 1000 patch tokens. dual_push_buttons' failures press the wrong button (run AJ's traces: 17
     # of 18); with this (run AK, step 2000 of 2500) 8 of 23, but the arms stalled above the buttons: 2/25.
     # Zero-initialised: training starts from the plain policy
+    lang_voxels: int = 0  # > 0: each arm's translation logit at a voxel gains max over the instruction's
+    # tokens of <P_arm f(v), Q_arm t> in this many dimensions (f: the voxel's encoder features, t: a token),
+    # a word-to-voxel match beside the Perceiver's one cross-attention. Measured (run AN): without it the
+    # dual_push_buttons policies ignore the instruction (swapping it moves no target by more than a voxel;
+    # the logits change by ~0.01 of a ~50 range), so they press a named pair only by chance (~1/3). Q
+    # starts at zero (training starts from the plain policy); 0 = off
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -240,6 +247,12 @@ class BimanualPerceiver(nn.Module):
             self.film = nn.Linear(lang_dim, 2 * feature_channels)
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
+
+        if cfg.lang_voxels:  # word-to-voxel match (`language_voxel_logits`); zero at init via Q
+            self.voxel_keys = nn.Conv3d(feature_channels, NUM_ARMS * cfg.lang_voxels, 1)
+            self.word_keys = nn.Linear(lang_dim, NUM_ARMS * cfg.lang_voxels)
+            nn.init.zeros_(self.word_keys.weight)
+            nn.init.zeros_(self.word_keys.bias)
 
         # Perceiver core.
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, d_lat) * cfg.latent_init_std)
@@ -386,18 +399,23 @@ class BimanualPerceiver(nn.Module):
         up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
         pre = up_part + self.final_feat(features)[:, None]  # [B, 2, fd, S, S, S], d0 part broadcast
         hid = F.relu(pre)
+        words = 0.0
+        if cfg.lang_voxels:
+            words = language_voxel_logits(features, lang_tokens, lang_mask, self.voxel_keys, self.word_keys)
         if cfg.arm_conditioning:  # arm 0's logits do not depend on arm 1's hidden (grouped conv), so its peak
             # can be read before arm 1 is conditioned on it
             if trans_index is None:
                 w, b = self.trans_head.weight[:1], self.trans_head.bias[:1]  # arm 0's group
                 right = F.conv3d(hid[:, 0], w, b, padding=self.trans_head.padding)  # [B, 1, S, S, S]
+                if cfg.lang_voxels:
+                    right = right + words[:, :1]
                 lead = translation_argmax(right)[:, 0]
             else:
                 lead = trans_index[:, 0]  # [B, 3]
             coords = self.voxel_coords
             offsets = coords - lead[:, :, None, None, None].to(coords.dtype) / S  # [B, 3, S, S, S]
             hid = torch.stack([hid[:, 0], F.relu(pre[:, 1] + self.condition(offsets).to(pre.dtype))], 1)
-        trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S))  # [B, 2, S, S, S]
+        trans = self.trans_head(hid.reshape(B, NUM_ARMS * fd, S, S, S)) + words  # [B, 2, S, S, S]
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)
         peak = None
@@ -587,6 +605,24 @@ def language_film(
     pooled = (lang_tokens * m).sum(1) / m.sum(1).clamp_min(1.0)  # [B, lang_dim]
     scale, shift = film(pooled.to(features.dtype)).chunk(2, dim=-1)  # 2 x [B, C]
     return features * (1.0 + scale[:, :, None, None, None]) + shift[:, :, None, None, None]
+
+
+def language_voxel_logits(
+    features: Tensor,  # [B, C, S, S, S] voxel features
+    lang_tokens: Tensor,  # [B, L, lang_dim]
+    lang_mask: Tensor,  # [B, L] bool, True = real token
+    voxel_keys: nn.Conv3d,  # C -> 2 K (1x1x1)
+    word_keys: nn.Linear,  # lang_dim -> 2 K
+) -> Tensor:
+    """[B, 2, S, S, S]: per arm and voxel, the best match over the real tokens of <P f(v), Q t> / sqrt(K)."""
+    B, S = features.shape[0], features.shape[-1]
+    last = int(lang_mask.any(0).nonzero().max()) + 1  # padding after it is masked anyway: skip its work
+    lang_tokens, lang_mask = lang_tokens[:, :last], lang_mask[:, :last]
+    v = voxel_keys(features).view(B, NUM_ARMS, -1, S**3)  # [B, 2, K, S^3]
+    w = word_keys(lang_tokens.to(features.dtype)).view(B, lang_tokens.shape[1], NUM_ARMS, -1)  # [B, L, 2, K]
+    match = torch.einsum("blak,baks->bals", w, v) / math.sqrt(v.shape[2])  # [B, 2, L, S^3]
+    match = match.masked_fill(~lang_mask[:, None, :, None], float("-inf"))
+    return match.amax(dim=2).view(B, NUM_ARMS, S, S, S)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)
