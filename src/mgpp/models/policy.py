@@ -114,7 +114,8 @@ class PolicyConfig:
     # a word-to-voxel match beside the Perceiver's one cross-attention. Measured (run AN): without it the
     # dual_push_buttons policies ignore the instruction (swapping it moves no target by more than a voxel;
     # the logits change by ~0.01 of a ~50 range), so they press a named pair only by chance (~1/3). Q
-    # starts at zero (training starts from the plain policy); 0 = off
+    # starts at zero (training starts from the plain policy); 0 = off. With 16 (run AO) the policy still
+    # did not read the words within 2500 steps (targets moved in 4% of samples; 32% closed loop)
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
