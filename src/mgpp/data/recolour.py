@@ -12,6 +12,8 @@ the actions do not change; each stored scene is seen with every assignment of co
 Only the three primaries, whose words map to the channels they dominate: ``COLOUR_WORDS[i]`` <-> channel
 i. Colour words are re-sorted into that order, the order task templates name them in, so the instructions
 stay ones evaluation gives. A sample whose instruction has no colour word is returned as it is.
+Measured alone (run AN, dual_push_buttons): no gain, 26% against AH's 30%; the policies it trained still
+ignore the instruction (docs/scripts/instruction_sensitivity.py).
 """
 
 from __future__ import annotations
