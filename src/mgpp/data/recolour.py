@@ -64,8 +64,8 @@ class ColourSwap:
     def __init__(self, seed: int = 0, classes: dict[str, int] | None = None):
         classes = DEFAULT_CLASSES if classes is None else classes
         self.seed = int(seed)
-        self.skip = np.asarray([classes[c] for c in NOT_OBJECTS if c in classes])
-        self.classes = np.asarray(sorted(set(classes.values())))
+        skip = {classes[c] for c in NOT_OBJECTS if c in classes}
+        self.objects = np.asarray(sorted(set(classes.values()) - skip))  # labels whose pixels are recoloured
         self._calls = 0
 
     def permutation(self, sample: dict) -> np.ndarray:
@@ -79,11 +79,13 @@ class ColourSwap:
         if not _WORD.search(sample["instruction"]):
             return sample
         perm = self.permutation(sample)
-        objects = np.setdiff1d(self.classes, self.skip)
         out = {**sample, "instruction": swap_words(sample["instruction"], perm)}
         for key in ("obs", "next_obs"):
             out[key] = {
-                cam: {**frame, "rgb": permute_object_pixels(frame["rgb"], frame["labels"], objects, perm)}
+                cam: {
+                    **frame,
+                    "rgb": permute_object_pixels(frame["rgb"], frame["labels"], self.objects, perm),
+                }
                 for cam, frame in sample[key].items()
             }
         return out

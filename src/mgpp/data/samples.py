@@ -64,15 +64,20 @@ class SampleIndex:
         return sorted({s.task for s in self.samples})
 
 
-def _same_action(dense: dict[str, np.ndarray], a: int, b: int, pos_m: float, rot_deg: float) -> bool:
-    """Both arms' keyframe actions at control steps a and b are the same move: equal gripper states,
-    positions within pos_m and orientations within rot_deg."""
+def _same_grippers_and_turn(dense: dict[str, np.ndarray], a: int, b: int, rot_deg: float) -> bool:
+    """Both arms at control steps a and b: equal gripper states and orientations within rot_deg."""
     if not np.array_equal(dense["gripper_open"][a] > 0.5, dense["gripper_open"][b] > 0.5):
-        return False
-    if np.linalg.norm(dense["eef_pos"][a] - dense["eef_pos"][b], axis=-1).max() >= pos_m:
         return False
     ra, rb = Rotation.from_quat(dense["eef_quat"][a]), Rotation.from_quat(dense["eef_quat"][b])
     return bool(np.degrees((ra.inv() * rb).magnitude()).max() < rot_deg)
+
+
+def _same_action(dense: dict[str, np.ndarray], a: int, b: int, pos_m: float, rot_deg: float) -> bool:
+    """Both arms' keyframe actions at control steps a and b are the same move: equal gripper states,
+    positions within pos_m and orientations within rot_deg."""
+    if np.linalg.norm(dense["eef_pos"][a] - dense["eef_pos"][b], axis=-1).max() >= pos_m:
+        return False
+    return _same_grippers_and_turn(dense, a, b, rot_deg)
 
 
 def keyframe_runs(
@@ -128,13 +133,10 @@ def settled_on(rec: EpisodeRecord, step: int, target: int, grid: tuple[Bounds, i
     per side): each arm's voxel within one of the target's on every axis, grippers as they will be, and
     orientations within one rotation bin. Decoded, such a target is the no-op `policy.avoid_noop` repairs."""
     dense, (bounds, size) = rec.dense, grid
-    if not np.array_equal(dense["gripper_open"][step] > 0.5, dense["gripper_open"][target] > 0.5):
-        return False
     cells = np.floor(world_to_grid(dense["eef_pos"][[step, target]], bounds, size))  # [2 steps, 2 arms, 3]
     if np.abs(cells[0] - cells[1]).max() > 1:
         return False
-    ra, rb = Rotation.from_quat(dense["eef_quat"][step]), Rotation.from_quat(dense["eef_quat"][target])
-    return bool(np.degrees((ra.inv() * rb).magnitude()).max() < ROTATION_RESOLUTION)
+    return _same_grippers_and_turn(dense, step, target, ROTATION_RESOLUTION)
 
 
 def episode_samples(
