@@ -455,6 +455,14 @@ def build_parser() -> argparse.ArgumentParser:
         "teaches 'stay where you are' (the no-op policy.avoid_noop repairs at inference)",
     )
     s.add_argument(
+        "--keyframe-starts",
+        action="store_true",
+        default=None,
+        help="samples start only where the keyframe executor observes: the episode's first frame and each "
+        "action keyframe, not PerAct2's every-10th frames in between, from which an arm's half-done path "
+        "gives its target away (the first decision is then learned from all samples that make it)",
+    )
+    s.add_argument(
         "--colour-swap",
         action="store_true",
         default=None,

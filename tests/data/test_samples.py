@@ -68,6 +68,21 @@ def test_every_sample_targets_the_next_keyframe(datasets, index):
         assert set(range(0, runs[-1][0], 10)) <= set(expected)
 
 
+def test_keyframe_starts_keep_the_first_frame_and_each_action_keyframe_with_their_own_targets(
+    datasets, index
+):
+    keyed = build_samples(datasets, CAMS, keyframe_starts=True)
+    for file in {s.file for s in index.samples}:
+        rec = read_episode(Path(file), load_images=False)
+        lasts = action_keyframes(rec).tolist()
+        every = {s.start_step: s for s in index.samples if s.file == file}
+        kept = [s for s in keyed.samples if s.file == file]
+        # the episode's start and every action keyframe but the last (it has no move after it), in order
+        assert [s.start_step for s in kept] == [0, *lasts[:-1]]
+        assert all(s == every[s.start_step] for s in kept)  # the same samples as in the full index
+        assert len(kept) < len(every)
+
+
 def test_targets_round_trip_within_half_a_bin(index):
     size = 50
     ds = SampleDataset(index, CAMS, voxel_size=size)

@@ -87,6 +87,15 @@ def test_oracle_policy_is_exact_and_a_one_voxel_shift_is_not(quickstart, trained
     assert shifted["exact_voxel"] < 0.2 and shifted["within_1_voxel"] == 1.0
     assert shifted["trans_err_cm_median"] > m["trans_err_cm_median"]
     assert "per keyframe" in format_open_loop(perfect)
+    by = perfect["by_start"]  # every episode's first frame is one sample; executor starts include it
+    episodes = len(json.loads((data[0] / "manifest.json").read_text())["episodes"])
+    assert by["first_frame"]["samples"] == episodes
+    assert by["executor_starts"]["samples"] + by["in_between"]["samples"] == perfect["samples"]
+    assert by["executor_starts"]["samples"] > episodes and by["in_between"]["samples"] > 0
+    assert all(m["both_within_1_voxel"] == 1.0 for m in by.values())
+    far = open_loop(_oracle(agent, shift=3), language, data, render_cameras=())["by_start"]
+    assert all(m["both_within_1_voxel"] == 0.0 for m in far.values()), far
+    assert "first frame 100% of" in format_open_loop(perfect)
     n = perfect["assignment"]["samples"]
     assert n == perfect["samples"] and perfect["assignment"]["both_right"] == n  # lift_tray: handles apart
     for arms, kind in (((1, 0), "swapped"), ((0, 0), "shared"), ((1, 1), "shared")):

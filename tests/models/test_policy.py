@@ -736,3 +736,53 @@ def test_lang_voxels_starts_as_the_plain_policy_and_matches_words_to_voxels(arm_
     loss, _ = policy_losses(matched(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
     loss.backward()
     assert matched.word_keys.weight.grad.abs().sum() > 0  # Q learns from zero
+
+
+@pytest.mark.parametrize("arm_conditioning", [False, True])
+def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_share(
+    arm_conditioning,
+) -> None:
+    from mgpp.models.policy import language_contrast_logits, mean_tokens
+
+    feats, lang, mask, proprio = _inputs()
+    plain = _tiny(arm_conditioning=arm_conditioning).eval()
+    contrast = _tiny(arm_conditioning=arm_conditioning, lang_contrast=4).eval()
+    contrast.load_state_dict(plain.state_dict(), strict=False)  # the extra layers and centre; Q zero at init
+    keys = (contrast.contrast_voxel_keys, contrast.contrast_word_keys)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            contrast(feats, lang, mask, proprio).trans, plain(feats, lang, mask, proprio).trans
+        )
+        contrast.contrast_word_keys.weight.normal_()
+        centre = torch.randn(LD)
+        contrast.lang_centre.copy_(centre)
+        words = language_contrast_logits(feats, lang, mask, centre, *keys)
+        # against its definition, one voxel of sample 1, arm 0: <P f, Q (mean real token - centre)> / sqrt(K)
+        v = contrast.contrast_voxel_keys(feats)[1, :4, 2, 0, 3]
+        m = lang[1][mask[1]].mean(0)
+        w = contrast.contrast_word_keys(m - centre).view(2, 4)[0]
+        assert math.isclose(float(words[1, 0, 2, 0, 3]), float(w @ v) / 2.0, rel_tol=1e-4, abs_tol=1e-5)
+        padded = lang.clone()
+        padded[~mask] = 100.0  # padding never counts
+        torch.testing.assert_close(language_contrast_logits(feats, padded, mask, centre, *keys), words)
+        # an instruction at the centre adds nothing at all: no instruction-independent prior can be learned
+        at_centre = mean_tokens(lang, mask)[:1]
+        zero = language_contrast_logits(feats[:1], lang[:1], mask[:1], at_centre[0], *keys)
+        assert zero.abs().max() < 1e-5
+        # with the cross-attention's language path cut, the words still move the heatmap
+        contrast.lang.weight.zero_()
+        contrast.lang.bias.zero_()
+        contrast.lang_pos.zero_()
+        other = lang.clone()
+        other[:, 0] += 1.0
+        assert not torch.allclose(
+            contrast(feats, other, mask, proprio).trans, contrast(feats, lang, mask, proprio).trans, atol=1e-4
+        )
+    assert (
+        "lang_centre" in contrast.state_dict()
+    )  # saved with the weights: evaluation centres as training did
+    contrast = _tiny(arm_conditioning=arm_conditioning, lang_contrast=4).train()
+    contrast.lang_centre.copy_(torch.randn(LD))
+    loss, _ = policy_losses(contrast(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
+    loss.backward()
+    assert contrast.contrast_word_keys.weight.grad.abs().sum() > 0  # Q learns from zero

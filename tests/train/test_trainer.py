@@ -351,8 +351,8 @@ def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dat
 
     seen: dict[bool, int] = {}
 
-    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid):
-        assert retarget_grid is None  # off unless asked
+    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid, keyframe_starts):
+        assert retarget_grid is None and not keyframe_starts  # off unless asked
         seen[skip_actuating] = len(build_samples(dirs, cams, merge_m, skip_actuating))
         raise TrainingError("stop after indexing")
 
@@ -366,18 +366,47 @@ def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dat
     assert set(seen) == {False, True} and 0 < seen[True] < seen[False], seen
 
 
-def test_retarget_settled_hands_the_agents_grid_to_the_sample_index(tmp_path, tiny_config, monkeypatch):
+def test_retarget_settled_and_keyframe_starts_reach_the_sample_index(tmp_path, tiny_config, monkeypatch):
     import mgpp.train.trainer as trainer_mod
 
     seen = []
 
-    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid):
-        seen.append(retarget_grid)
+    def recording(dirs, cams, merge_m, skip_actuating, retarget_grid, keyframe_starts):
+        seen.append((retarget_grid, keyframe_starts))
         raise TrainingError("stop after indexing")
 
     monkeypatch.setattr(trainer_mod, "build_samples", recording)
     cfg = tiny_config("mgpp")
-    tc = TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "r"), steps=1, retarget_settled=True)
-    with pytest.raises(TrainingError, match="stop after indexing"):
-        Trainer(cfg, tc).fit()
-    assert seen == [(cfg.inputs.bounds, cfg.inputs.voxel_size)]
+    for flags in ({"retarget_settled": True}, {"keyframe_starts": True}):
+        tc = TrainConfig(data=[str(tmp_path)], out=str(tmp_path / "r"), steps=1, **flags)
+        with pytest.raises(TrainingError, match="stop after indexing"):
+            Trainer(cfg, tc).fit()
+    assert seen == [((cfg.inputs.bounds, cfg.inputs.voxel_size), False), (None, True)]
+
+
+def test_lang_contrast_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
+    tmp_path, tiny_config, tiny_dataset
+):
+    from dataclasses import replace
+
+    from mgpp.models.language import LanguageEncoder
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.models.policy import mean_tokens
+    from mgpp.train.trainer import training_instructions
+
+    texts = training_instructions([str(tiny_dataset), str(tiny_dataset)])  # distinct, every variation
+    listed = json.loads((tiny_dataset / "manifest.json").read_text())["instruction_variations"]
+    assert texts == sorted(set(listed))
+    cfg = tiny_config("peract2")
+    cfg.policy = replace(cfg.policy, lang_contrast=4)
+    run = tmp_path / "run"
+    tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=1, num_workers=0, image_every=0,
+                     progress=False)  # fmt: skip
+    Trainer(cfg, tc).fit()
+    agent = MGPPAgent(cfg)
+    assert agent.policy.lang_centre.abs().sum() == 0  # until the trainer sets it
+    load_checkpoint(resolve_checkpoint(run), agent, restore_rng=False)
+    tokens, mask, _ = LanguageEncoder.from_config(cfg.language, "cpu").encode(texts)
+    expected = mean_tokens(tokens, mask).mean(0)
+    assert expected.abs().sum() > 0
+    torch.testing.assert_close(agent.policy.lang_centre, expected)

@@ -139,12 +139,23 @@ def settled_on(rec: EpisodeRecord, step: int, target: int, grid: tuple[Bounds, i
     return _same_grippers_and_turn(dense, step, target, ROTATION_RESOLUTION)
 
 
+def executor_start_steps(runs: list[tuple[int, int]]) -> set[int]:
+    """Control steps a closed-loop policy is asked from: the episode's first and each run's last (settled)
+    keyframe, where the keyframe executor, having finished a move, observes again. PerAct2's every-10th
+    frames in between are states it never stops in, and there the arms' half-done path gives the target
+    away: a dual_push_buttons policy trained on all stored frames put both arms within a voxel of the
+    first target from 92-100% of the frames 20-30 steps into the move, and from 24-30% of the first
+    frames (chance: one named pair in three), training and held-out demos alike."""
+    return {0} | {last for _, last in runs}
+
+
 def episode_samples(
     path: Path,
     rec: EpisodeRecord,
     merge_pos_m: float = MERGE_POS_M,
     skip_actuating: bool = False,
     retarget_grid: tuple[Bounds, int] | None = None,
+    keyframe_starts: bool = False,
 ) -> list[Sample]:
     """Samples of one episode: every stored frame before the last action keyframe, targeting the next one.
 
@@ -156,14 +167,16 @@ def episode_samples(
     ``retarget_grid`` (bounds, voxels per side): a start frame still settling onto its target run, already
     `settled_on` it at that grid's resolution, targets the run after instead, as a frame inside the run does
     (without it, 10-16% of the samples teach "stay where you are"); one with no run after is dropped.
+    ``keyframe_starts``: start frames only where the keyframe executor observes (`executor_start_steps`).
     """
     runs = keyframe_runs(rec, merge_pos_m)
     where = {int(step): i for i, step in enumerate(rec.frame_index)}
     grip = grippers_open(rec)
     skip = actuating_steps(rec, runs) if skip_actuating else set()
+    keep = executor_start_steps(runs) if keyframe_starts else None
     out = []
     for pos, step in enumerate(rec.frame_index.tolist()):
-        if step in skip:
+        if step in skip or (keep is not None and step not in keep):
             continue
         later = [r for r in runs if r[0] > step]
         while retarget_grid and later and settled_on(rec, step, later[0][1], retarget_grid):
@@ -186,6 +199,7 @@ def build_samples(
     merge_pos_m: float = MERGE_POS_M,
     skip_actuating: bool = False,
     retarget_grid: tuple[Bounds, int] | None = None,
+    keyframe_starts: bool = False,
 ) -> SampleIndex:
     """Index the samples of one or more dataset folders (one task each, as ``collect`` writes them).
 
@@ -193,6 +207,7 @@ def build_samples(
     ``merge_pos_m``: keyframe merge distance (`action_keyframes`); 0 keeps PerAct2's raw keyframes.
     ``skip_actuating``: leave out start frames inside a gripper actuation (`actuating_steps`).
     ``retarget_grid``: settled start frames target the keyframe after (`episode_samples`).
+    ``keyframe_starts``: start frames only at the episode's start and its action keyframes.
     """
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
@@ -205,7 +220,9 @@ def build_samples(
             for cam in cameras or ():
                 if cam not in rec.cameras:
                     raise EpisodeError(path, f"camera {cam!r} asked for but not in file (has {rec.cameras})")
-            samples.extend(episode_samples(path, rec, merge_pos_m, skip_actuating, retarget_grid))
+            samples.extend(
+                episode_samples(path, rec, merge_pos_m, skip_actuating, retarget_grid, keyframe_starts)
+            )
     return SampleIndex(samples)
 
 

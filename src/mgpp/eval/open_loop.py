@@ -34,6 +34,12 @@ def format_open_loop(result: dict[str, Any]) -> str:
         f"grip {100 * (m[ARMS[0]]['gripper_acc'] + m[ARMS[1]]['gripper_acc']) / 2:.0f}%"
         for k, m in result["per_keyframe"].items()
     ))  # fmt: skip
+    by = result.get("by_start")
+    if by:
+        lines.append("both arms <=1 vox, by start frame: " + ", ".join(
+            f"{k.replace('_', ' ')} {m['both_within_1_voxel']:.0%} of {m['samples']}"
+            for k, m in by.items() if m["samples"]
+        ))  # fmt: skip
     a = result.get("assignment")
     if a and a["samples"]:
         lines.append(

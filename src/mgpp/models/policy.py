@@ -116,6 +116,12 @@ class PolicyConfig:
     # the logits change by ~0.01 of a ~50 range), so they press a named pair only by chance (~1/3). Q
     # starts at zero (training starts from the plain policy); 0 = off. With 16 (run AO) the policy still
     # did not read the words within 2500 steps (targets moved in 4% of samples; 32% closed loop)
+    lang_contrast: int = 0  # > 0: each arm's translation logit at a voxel gains <P_arm f(v), Q_arm (m - c)>
+    # in this many dimensions, m the mean of the instruction's token features, c (`lang_centre`, set by
+    # the trainer) the mean of m over the training data's distinct instructions. Whatever all instructions
+    # share cancels, so this path can only say what tells one instruction from another: lang_voxels'
+    # match grew to a -10..17 logit range in run AP and moved by ~1 between instructions, a layout prior
+    # learned through the tokens every instruction has. Q starts at zero; 0 = off
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -254,6 +260,13 @@ class BimanualPerceiver(nn.Module):
             self.word_keys = nn.Linear(lang_dim, NUM_ARMS * cfg.lang_voxels)
             nn.init.zeros_(self.word_keys.weight)
             nn.init.zeros_(self.word_keys.bias)
+
+        if cfg.lang_contrast:  # instruction-contrast match (`language_contrast_logits`); zero at init via Q
+            self.contrast_voxel_keys = nn.Conv3d(feature_channels, NUM_ARMS * cfg.lang_contrast, 1)
+            self.contrast_word_keys = nn.Linear(lang_dim, NUM_ARMS * cfg.lang_contrast, bias=False)
+            nn.init.zeros_(self.contrast_word_keys.weight)
+            # saved with the weights, so evaluation centres as training did; the trainer sets it
+            self.register_buffer("lang_centre", torch.zeros(lang_dim))
 
         # Perceiver core.
         self.latents = nn.Parameter(torch.randn(cfg.num_latents, d_lat) * cfg.latent_init_std)
@@ -403,12 +416,21 @@ class BimanualPerceiver(nn.Module):
         words = 0.0
         if cfg.lang_voxels:
             words = language_voxel_logits(features, lang_tokens, lang_mask, self.voxel_keys, self.word_keys)
+        if cfg.lang_contrast:
+            words = words + language_contrast_logits(
+                features,
+                lang_tokens,
+                lang_mask,
+                self.lang_centre,
+                self.contrast_voxel_keys,
+                self.contrast_word_keys,
+            )
         if cfg.arm_conditioning:  # arm 0's logits do not depend on arm 1's hidden (grouped conv), so its peak
             # can be read before arm 1 is conditioned on it
             if trans_index is None:
                 w, b = self.trans_head.weight[:1], self.trans_head.bias[:1]  # arm 0's group
                 right = F.conv3d(hid[:, 0], w, b, padding=self.trans_head.padding)  # [B, 1, S, S, S]
-                if cfg.lang_voxels:
+                if cfg.lang_voxels or cfg.lang_contrast:
                     right = right + words[:, :1]
                 lead = translation_argmax(right)[:, 0]
             else:
@@ -602,8 +624,7 @@ def language_film(
     film: nn.Linear,  # lang_dim -> 2 C: (scale, shift)
 ) -> Tensor:
     """features * (1 + scale) + shift, per channel, from the mean of the instruction's real tokens."""
-    m = lang_mask[..., None].to(lang_tokens.dtype)
-    pooled = (lang_tokens * m).sum(1) / m.sum(1).clamp_min(1.0)  # [B, lang_dim]
+    pooled = mean_tokens(lang_tokens, lang_mask)  # [B, lang_dim]
     scale, shift = film(pooled.to(features.dtype)).chunk(2, dim=-1)  # 2 x [B, C]
     return features * (1.0 + scale[:, :, None, None, None]) + shift[:, :, None, None, None]
 
@@ -624,6 +645,29 @@ def language_voxel_logits(
     match = torch.einsum("blak,baks->bals", w, v) / math.sqrt(v.shape[2])  # [B, 2, L, S^3]
     match = match.masked_fill(~lang_mask[:, None, :, None], float("-inf"))
     return match.amax(dim=2).view(B, NUM_ARMS, S, S, S)
+
+
+def mean_tokens(lang_tokens: Tensor, lang_mask: Tensor) -> Tensor:  # [B, L, D], [B, L] -> [B, D]
+    """Mean of each instruction's real token features (padding excluded)."""
+    m = lang_mask[..., None].to(lang_tokens.dtype)
+    return (lang_tokens * m).sum(1) / m.sum(1).clamp_min(1.0)
+
+
+def language_contrast_logits(
+    features: Tensor,  # [B, C, S, S, S] voxel features
+    lang_tokens: Tensor,  # [B, L, lang_dim]
+    lang_mask: Tensor,  # [B, L] bool, True = real token
+    centre: Tensor,  # [lang_dim] mean of `mean_tokens` over the training instructions
+    voxel_keys: nn.Conv3d,  # C -> 2 K (1x1x1)
+    word_keys: nn.Linear,  # lang_dim -> 2 K, no bias (a bias would be the instruction-independent part)
+) -> Tensor:
+    """[B, 2, S, S, S]: per arm and voxel, <P f(v), Q (m - centre)> / sqrt(K), m the instruction's mean
+    token: zero for an instruction at the centre, and the same prior for no two instructions."""
+    B, S = features.shape[0], features.shape[-1]
+    d = mean_tokens(lang_tokens, lang_mask).to(features.dtype) - centre.to(features.dtype)  # [B, lang_dim]
+    v = voxel_keys(features).view(B, NUM_ARMS, -1, S**3)  # [B, 2, K, S^3]
+    w = word_keys(d).view(B, NUM_ARMS, -1)  # [B, 2, K]
+    return (torch.einsum("bak,baks->bas", w, v) / math.sqrt(v.shape[2])).view(B, NUM_ARMS, S, S, S)
 
 
 def translation_argmax(trans: Tensor) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64 (x, y, z)

@@ -17,12 +17,13 @@ import json
 import logging
 import math
 import time
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 from torch.utils.data import DataLoader
 
 from mgpp.data.augment import TRANS_FRAC, YAW_DEG, SampleAugmentation
@@ -36,6 +37,7 @@ from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
 from mgpp.models.modeling_mgpp import MGPPAgent
+from mgpp.models.policy import mean_tokens
 from mgpp.train.checkpoint import (
     keep_last,
     list_checkpoints,
@@ -77,6 +79,8 @@ class TrainConfig:
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     skip_actuating: bool = False  # no start frames mid gripper actuation (data.samples.actuating_steps)
     retarget_settled: bool = False  # start frames already within a voxel of their target aim one keyframe on
+    keyframe_starts: bool = False  # start frames only at the episode start and action keyframes, where
+    # the executor observes (data.samples.executor_start_steps); off = PerAct2's every-10th frames too
     colour_swap: bool = False  # permute task objects' colours and the instruction's colour words alike
     seed: int = 0  # seeds data order, augmentation, the agent's draws and its init
     log_every: int = 10  # steps between metric lines / TensorBoard scalars
@@ -100,6 +104,17 @@ SAFE_ON_RESUME = frozenset(
 # TrainConfig field -> the `mgpp train` flag that sets it, where the two differ
 FLAGS = {"num_workers": "--workers", "warmup_steps": "--warmup", "augment": "--no-augment",
          "merge_keyframes_m": "--merge-keyframes"}  # fmt: skip
+
+
+def training_instructions(data: Sequence[str]) -> list[str]:
+    """The distinct instructions of the dataset folders' tasks (every variation, as their manifests list)."""
+    return sorted({text for d in data for text in load_manifest(Path(d))["instruction_variations"]})
+
+
+def instruction_centre(language: LanguageEncoder, instructions: list[str]) -> Tensor:  # -> [D]
+    """`policy.lang_centre`: the mean over ``instructions`` of their mean token features."""
+    tokens, mask, _ = language.encode(instructions)
+    return mean_tokens(tokens, mask).mean(0)
 
 
 def flag_name(field_name: str) -> str:
@@ -259,7 +274,9 @@ class Trainer:
         cfg, tc = self.cfg, self.tc
         cams = cfg.cameras_needed
         grid = (cfg.inputs.bounds, cfg.inputs.voxel_size) if tc.retarget_settled else None
-        index = build_samples(tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating, grid)
+        index = build_samples(
+            tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating, grid, keyframe_starts=tc.keyframe_starts
+        )
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
@@ -313,6 +330,9 @@ class Trainer:
                 f"text encoder {self.language.path} gives {self.language.dim}-d tokens but lang_dim is "
                 f"{cfg.lang_dim}; set lang_dim to match"
             )
+        if cfg.policy.lang_contrast and self._resume_from is None:  # a resumed run has it in its weights
+            centre = instruction_centre(self.language, training_instructions(tc.data))
+            self.agent.policy.lang_centre.copy_(centre.to(self.agent.policy.lang_centre))
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> dict[str, Any]:
@@ -422,6 +442,9 @@ class Trainer:
         a = res["assignment"]
         if a["samples"]:  # fractions of the samples whose two targets are apart (see validation.assignment)
             rec.update({f"assign_{k}": a[k] / a["samples"] for k in ("both_right", "shared", "swapped")})
+        for k, by in res["by_start"].items():  # the first decision and the executor's states, apart
+            if by["samples"]:
+                rec[f"{k}_both_within_1_voxel"] = by["both_within_1_voxel"]
         for k, v in res.get("render", {}).get("front", {}).items():
             rec[f"front_{k}"] = v
         self._val_s += time.perf_counter() - t

@@ -12,6 +12,10 @@ with the expert's continuous next-keyframe action. Render quality is PSNR per ca
   training) against the true next image;
 - copy: the current image against the next one, the score of a world model that predicts no motion;
 each on the whole image and on the "moving" pixels (arms or objects in the current or next label map).
+Translation is also scored by where a sample starts (``by_start``): the episode's first frame (the first
+decision, made from the home pose), the frames the keyframe executor observes from (that one and each
+action keyframe: what closed loop asks), and PerAct2's every-10th frames in between, from which the arms'
+half-done path can give the target away (a policy can score well there and at chance on the first frame).
 The current render is also scored on the pixels whose depth lies inside the scene bounds
 (``current_psnr_inbounds``): Gaussians are anchored there only, so the floor and walls beyond the
 bounds render as the background colour, and on the whole image even a perfect in-bounds render scores
@@ -135,6 +139,9 @@ def open_loop(
     n = len(index)
     if not n:
         raise UserError(f"open-loop: no samples in {[str(d) for d in data]}")
+    executor = {
+        (s.file, s.start_step) for s in build_samples([str(d) for d in data], keyframe_starts=True).samples
+    }
     picks = list(range(n))
     if max_samples is not None and max_samples < n:
         picks = sorted({int(i) for i in np.linspace(0, n - 1, max_samples).round()})
@@ -144,6 +151,8 @@ def open_loop(
     agent.eval()
     rows: list[dict] = []
     kinds: list[str | None] = []  # per sample, see `assignment`
+    # per sample: starts at frame 0, starts where the executor observes, both arms within one voxel
+    starts: list[tuple[bool, bool, bool]] = []
     renders: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     chunks = [picks[i : i + batch_size] for i in range(0, len(picks), batch_size)]
     bar = None
@@ -165,6 +174,8 @@ def open_loop(
             for j, i in enumerate(chunk):
                 kinds.append(assignment(pred_pos[j], act["pos"][j].numpy()))
                 s = index.samples[i]
+                both = bool(np.abs(pred_idx[j] - tgt["trans_index"][j].numpy()).max() <= 1)
+                starts.append((s.start_step == 0, (s.file, s.start_step) in executor, both))
                 ordinal = s.actions_taken  # index of the target among the episode's action keyframes
                 for a, arm in enumerate(ARMS):
                     d = decoded[j].arms[arm]
@@ -212,6 +223,15 @@ def open_loop(
         "threshold_cm": ASSIGN_CM,
         "samples": len(counted),
         **{k: counted.count(k) for k in ASSIGNMENTS},
+    }
+    groups = {
+        "first_frame": [b for first, _, b in starts if first],
+        "executor_starts": [b for _, ex, b in starts if ex],
+        "in_between": [b for _, ex, b in starts if not ex],
+    }
+    result["by_start"] = {  # both arms within one voxel of their targets, by where the sample starts
+        k: {"samples": len(v), "both_within_1_voxel": float(np.mean(v)) if v else float("nan")}
+        for k, v in groups.items()
     }
     if render_cameras:
         result["render"] = {
