@@ -120,8 +120,9 @@ class PolicyConfig:
     # in this many dimensions, m the mean of the instruction's token features, c (`lang_centre`, set by
     # the trainer) the mean of m over the training data's distinct instructions. Whatever all instructions
     # share cancels, so this path can only say what tells one instruction from another: lang_voxels'
-    # match grew to a -10..17 logit range in run AP and moved by ~1 between instructions, a layout prior
-    # learned through the tokens every instruction has. Q starts at zero; 0 = off
+    # match grew to a -10..17 logit range in run AP and moved by 1-2 between instructions, a layout prior
+    # learned through the tokens every instruction has. Q starts at zero; 0 = off. With 16 (run AR) the
+    # term did depend on the words but stayed within -1.0..1.4 of a ~100-wide heatmap after 2500 steps
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
