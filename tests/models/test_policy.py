@@ -698,6 +698,19 @@ def test_stay_cubes_hold_the_voxels_within_one_of_each_arms_own() -> None:
         assert torch.equal(cube[0, arm], expect)
 
 
+def _assert_words_move_the_heatmap_without_cross_attention(policy, feats, lang, mask, proprio) -> None:
+    """Cut the Perceiver's language input (projection and positions); changing a token must still move
+    the translation logits, through the policy's direct word-to-voxel path alone."""
+    policy.lang.weight.zero_()
+    policy.lang.bias.zero_()
+    policy.lang_pos.zero_()
+    other = lang.clone()
+    other[:, 0] += 1.0
+    assert not torch.allclose(
+        policy(feats, other, mask, proprio).trans, policy(feats, lang, mask, proprio).trans, atol=1e-4
+    )
+
+
 @pytest.mark.parametrize("arm_conditioning", [False, True])
 def test_lang_voxels_starts_as_the_plain_policy_and_matches_words_to_voxels(arm_conditioning) -> None:
     from mgpp.models.policy import language_voxel_logits
@@ -724,14 +737,7 @@ def test_lang_voxels_starts_as_the_plain_policy_and_matches_words_to_voxels(arm_
             language_voxel_logits(feats, padded, mask, matched.voxel_keys, matched.word_keys), words
         )
         # the words now move the heatmap even with the cross-attention's language path cut
-        matched.lang.weight.zero_()
-        matched.lang.bias.zero_()
-        matched.lang_pos.zero_()
-        other = lang.clone()
-        other[:, 0] += 1.0
-        assert not torch.allclose(
-            matched(feats, other, mask, proprio).trans, matched(feats, lang, mask, proprio).trans, atol=1e-4
-        )
+        _assert_words_move_the_heatmap_without_cross_attention(matched, feats, lang, mask, proprio)
     matched = _tiny(arm_conditioning=arm_conditioning, lang_voxels=4).train()
     loss, _ = policy_losses(matched(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
     loss.backward()
@@ -770,14 +776,7 @@ def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_
         zero = language_contrast_logits(feats[:1], lang[:1], mask[:1], at_centre[0], *keys)
         assert zero.abs().max() < 1e-5
         # with the cross-attention's language path cut, the words still move the heatmap
-        contrast.lang.weight.zero_()
-        contrast.lang.bias.zero_()
-        contrast.lang_pos.zero_()
-        other = lang.clone()
-        other[:, 0] += 1.0
-        assert not torch.allclose(
-            contrast(feats, other, mask, proprio).trans, contrast(feats, lang, mask, proprio).trans, atol=1e-4
-        )
+        _assert_words_move_the_heatmap_without_cross_attention(contrast, feats, lang, mask, proprio)
     assert (
         "lang_centre" in contrast.state_dict()
     )  # saved with the weights: evaluation centres as training did
