@@ -139,9 +139,9 @@ def open_loop(
     n = len(index)
     if not n:
         raise UserError(f"open-loop: no samples in {[str(d) for d in data]}")
-    executor = {
-        (s.file, s.start_step) for s in build_samples([str(d) for d in data], keyframe_starts=True).samples
-    }
+    # where the executor observes (`executor_start_steps`): each episode's first frame and every action
+    # keyframe but the last, i.e. every sample's target, so the index gives them without a second read
+    executor = {(s.file, 0) for s in index.samples} | {(s.file, s.next_step) for s in index.samples}
     picks = list(range(n))
     if max_samples is not None and max_samples < n:
         picks = sorted({int(i) for i in np.linspace(0, n - 1, max_samples).round()})
