@@ -33,3 +33,21 @@ def test_release_is_half_the_size_and_predicts_the_same(quickstart, tmp_path):
         export_release(quickstart / "train", out)
     with pytest.raises(CheckpointError, match="optimizer.pt is missing"):
         load_checkpoint(out, rel, torch.optim.AdamW(rel.parameters()))
+
+
+def test_the_repositorys_released_checkpoints_load_with_this_code_and_fit_their_budget():
+    """Every folder under checkpoints/ loads strictly into the agent its config builds (a model change that
+    breaks an old release fails here) and keeps the release budget: <= 15 MB each, <= 60 MB in all."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "checkpoints"
+    folders = sorted(p for p in root.iterdir() if p.is_dir())
+    assert folders, f"no released checkpoints under {root}"
+    total = 0
+    for folder in folders:
+        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        assert size <= 15e6, f"{folder.name}: {size / 1e6:.1f} MB"
+        total += size
+        agent, full, _, step = load_agent(folder)
+        assert step > 0 and full["agent"]["method"] in ("mgpp", "peract2"), folder.name
+    assert total <= 60e6

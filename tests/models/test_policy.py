@@ -8,6 +8,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from mgpp.errors import UserError
 from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyConfig,
@@ -785,3 +786,56 @@ def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_
     loss, _ = policy_losses(contrast(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
     loss.backward()
     assert contrast.contrast_word_keys.weight.grad.abs().sum() > 0  # Q learns from zero
+
+
+def test_column_colours_average_the_occupied_colours_in_the_column_below_each_voxel() -> None:
+    from mgpp.models.policy import column_colours
+
+    grid = torch.zeros(1, 10, 6, 6, 12)
+    grid[0, 3:6, 2, 3, 4], grid[0, 9, 2, 3, 4] = torch.tensor([1.0, 0.0, 0.0]), 1.0  # red at z 4
+    grid[0, 3:6, 2, 3, 3], grid[0, 9, 2, 3, 3] = torch.tensor([0.0, 1.0, 0.0]), 1.0  # green under it
+    grid[0, 3:6, 5, 5, 0] = 0.7  # a colour where nothing is occupied (channel 9 = 0) never counts
+    col = column_colours(grid, down=3)  # each voxel sees the 3 x 3 column from 3 below up to itself
+    both = torch.tensor([0.5, 0.5, 0.0, 2 / 36])
+    for x, y, z in [(2, 3, 6), (3, 4, 5), (1, 2, 4)]:  # above (within 3) or diagonal neighbours
+        torch.testing.assert_close(col[0, :, x, y, z], both)
+    torch.testing.assert_close(col[0, :, 2, 3, 7], torch.tensor([1.0, 0.0, 0.0, 1 / 36]))  # green 4 below
+    for x, y, z in [(4, 3, 5), (2, 3, 8), (2, 3, 2), (5, 5, 2)]:  # beside, too high, below, unoccupied
+        assert col[0, :, x, y, z].abs().max() == 0
+
+
+def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel() -> None:
+    from mgpp.models.policy import column_colours, language_contrast_logits
+
+    feats, lang, mask, proprio = _inputs()
+    g = torch.Generator().manual_seed(3)
+    voxels = torch.zeros(2, 10, S, S, S)
+    voxels[:, 3:6] = torch.rand(2, 3, S, S, S, generator=g)
+    voxels[:, 9] = (torch.rand(2, S, S, S, generator=g) < 0.2).float()
+    plain = _tiny().eval()
+    column = _tiny(lang_contrast=4, lang_contrast_column=2).eval()
+    column.load_state_dict(plain.state_dict(), strict=False)
+    assert column.contrast_voxel_keys.in_channels == 4  # mean RGB + occupied fraction, not the features
+    with torch.no_grad():
+        torch.testing.assert_close(  # Q starts at zero: the plain policy
+            column(feats, lang, mask, proprio, voxels=voxels).trans, plain(feats, lang, mask, proprio).trans
+        )
+        column.contrast_word_keys.weight.normal_()
+        column.lang_centre.copy_(torch.randn(LD))
+        keys = (column.contrast_voxel_keys, column.contrast_word_keys)
+        words = language_contrast_logits(column_colours(voxels, 2), lang, mask, column.lang_centre, *keys)
+        out = column(feats, lang, mask, proprio, voxels=voxels).trans
+        torch.testing.assert_close(out - plain(feats, lang, mask, proprio).trans, words)
+        recoloured = voxels.clone()
+        recoloured[:, 3:6] = 1.0 - recoloured[:, 3:6]  # the same features, other colours: other logits
+        assert not torch.allclose(column(feats, lang, mask, proprio, voxels=recoloured).trans, out, atol=1e-4)
+    with pytest.raises(ValueError, match="lang_contrast_column needs voxels"):
+        column(feats, lang, mask, proprio)
+    with pytest.raises(UserError, match="lang_contrast_column"):
+        _tiny(lang_contrast_column=2)  # without lang_contrast
+    column.train()
+    loss, _ = policy_losses(
+        column(feats, lang, mask, proprio, voxels=voxels), _target(2, S, TINY.rotation_bins)
+    )
+    loss.backward()
+    assert column.contrast_voxel_keys.weight.grad.abs().sum() > 0

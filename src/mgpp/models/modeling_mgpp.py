@@ -197,7 +197,8 @@ class MGPPAgent(nn.Module):
             proprio = torch.cat(
                 [proprio, pose_features(pose["pos"], pose["quat"], self.cfg.inputs.bounds)], -1
             )
-        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index)
+        voxels = batch["voxels"] if self.cfg.policy.lang_contrast_column else None
+        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index, voxels)
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator | None = None) -> Gaussians:
         """Gaussians of the encoded scene ``v``; anchors drawn with ``generator`` (default: the stream for

@@ -123,6 +123,14 @@ class PolicyConfig:
     # match grew to a -10..17 logit range in run AP and moved by 1-2 between instructions, a layout prior
     # learned through the tokens every instruction has. Q starts at zero; 0 = off. With 16 (run AR) the
     # term did depend on the words but stayed within -1.0..1.4 of a ~100-wide heatmap after 2500 steps
+    lang_contrast_column: int = 0  # > 0 (needs lang_contrast): the match's voxel side P f(v) reads, instead
+    # of the encoder features, the colour observed in a 3 x 3 column of the input grid reaching this many
+    # voxels below v (`column_colours`: occupancy-weighted mean RGB and the occupied fraction). Targets sit
+    # in the air above what they act on (a hover, a press, a grasp from above), where a voxel is empty and
+    # its own features say nothing of the colour under it. A probe on run AR's frozen heatmaps
+    # (docs/scripts/grounding_probe.py) put the right arm's first target within a voxel on 93% of held-out
+    # first frames with this (8 voxels), against 52-68% from d0 at the voxel or in the same column; trained
+    # with it (run AS) dual_push_buttons went from AR's 26% closed loop to 80% and 88% on two seed sets
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -262,8 +270,14 @@ class BimanualPerceiver(nn.Module):
             nn.init.zeros_(self.word_keys.weight)
             nn.init.zeros_(self.word_keys.bias)
 
+        if cfg.lang_contrast_column < 0 or (cfg.lang_contrast_column and not cfg.lang_contrast):
+            raise UserError(
+                f"policy: lang_contrast_column must be 0, or > 0 with lang_contrast > 0; got "
+                f"{cfg.lang_contrast_column} with lang_contrast={cfg.lang_contrast}"
+            )
         if cfg.lang_contrast:  # instruction-contrast match (`language_contrast_logits`); zero at init via Q
-            self.contrast_voxel_keys = nn.Conv3d(feature_channels, NUM_ARMS * cfg.lang_contrast, 1)
+            keyed = COLUMN_CHANNELS if cfg.lang_contrast_column else feature_channels
+            self.contrast_voxel_keys = nn.Conv3d(keyed, NUM_ARMS * cfg.lang_contrast, 1)
             self.contrast_word_keys = nn.Linear(lang_dim, NUM_ARMS * cfg.lang_contrast, bias=False)
             nn.init.zeros_(self.contrast_word_keys.weight)
             # saved with the weights, so evaluation centres as training did; the trainer sets it
@@ -376,8 +390,16 @@ class BimanualPerceiver(nn.Module):
         proprio: Tensor,  # [B, 2, proprio_dim (+ POSE_FEATURES with pose_proprio, see pose_features)]
         trans_index: Tensor | None = None,  # [B, 2, 3] voxels read by local_features and (arm 0's)
         # arm_conditioning: the targets in training; None = the predicted peaks
+        voxels: Tensor | None = None,  # [B, 10, S, S, S] the input grid; needed by lang_contrast_column
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio)
+        if self.cfg.lang_contrast_column and (
+            voxels is None or tuple(voxels.shape[2:]) != features.shape[2:]
+        ):
+            got = "none" if voxels is None else list(voxels.shape)
+            raise ValueError(
+                f"BimanualPerceiver: lang_contrast_column needs voxels [B, 10, S, S, S], got {got}"
+            )
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
         L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
         if cfg.lang_film:
@@ -418,8 +440,9 @@ class BimanualPerceiver(nn.Module):
         if cfg.lang_voxels:
             words = language_voxel_logits(features, lang_tokens, lang_mask, self.voxel_keys, self.word_keys)
         if cfg.lang_contrast:
+            keyed = column_colours(voxels, cfg.lang_contrast_column) if cfg.lang_contrast_column else features
             words = words + language_contrast_logits(
-                features,
+                keyed,
                 lang_tokens,
                 lang_mask,
                 self.lang_centre,
@@ -652,6 +675,20 @@ def mean_tokens(lang_tokens: Tensor, lang_mask: Tensor) -> Tensor:  # [B, L, D],
     """Mean of each instruction's real token features (padding excluded)."""
     m = lang_mask[..., None].to(lang_tokens.dtype)
     return (lang_tokens * m).sum(1) / m.sum(1).clamp_min(1.0)
+
+
+COLUMN_CHANNELS = 4  # column_colours: mean RGB of the occupied voxels, occupied fraction
+
+
+def column_colours(voxels: Tensor, down: int) -> Tensor:  # [B, 10, S, S, S] -> [B, 4, S, S, S]
+    """Per voxel, over a 3 x 3 column from `down` voxels below it up to itself (z is the last axis; the
+    grid's edges count as empty): the mean RGB of the occupied voxels (0 where none is) and the fraction
+    occupied. Channels of mgpp.geometry.voxel's grid: 3-5 mean RGB, 9 occupancy."""
+    occ = voxels[:, 9:10]
+    summed = F.pad(torch.cat([voxels[:, 3:6] * occ, occ], 1), (down, 0, 1, 1, 1, 1))
+    window = 9 * (down + 1)
+    col = F.avg_pool3d(summed, (3, 3, down + 1), stride=1) * window  # sums over the column
+    return torch.cat([col[:, :3] / col[:, 3:].clamp_min(1.0), col[:, 3:] / window], 1)
 
 
 def language_contrast_logits(
