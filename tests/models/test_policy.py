@@ -831,6 +831,8 @@ def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel(
         assert not torch.allclose(column(feats, lang, mask, proprio, voxels=recoloured).trans, out, atol=1e-4)
     with pytest.raises(ValueError, match="lang_contrast_column needs voxels"):
         column(feats, lang, mask, proprio)
+    with pytest.raises(ValueError, match="lang_contrast_column needs voxels"):
+        column(feats, lang, mask, proprio, voxels=voxels[:, :9])  # the grid's 10 channels, not fewer
     with pytest.raises(UserError, match="lang_contrast_column"):
         _tiny(lang_contrast_column=2)  # without lang_contrast
     column.train()

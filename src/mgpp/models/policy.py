@@ -394,7 +394,7 @@ class BimanualPerceiver(nn.Module):
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio)
         if self.cfg.lang_contrast_column and (
-            voxels is None or tuple(voxels.shape[2:]) != features.shape[2:]
+            voxels is None or voxels.dim() != 5 or tuple(voxels.shape[1:]) != (10, *features.shape[2:])
         ):
             got = "none" if voxels is None else list(voxels.shape)
             raise ValueError(
