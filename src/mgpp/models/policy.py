@@ -358,7 +358,9 @@ class BimanualPerceiver(nn.Module):
             for _ in range(NUM_ARMS)
         )
 
-    def _check(self, features: Tensor, lang_tokens: Tensor, lang_mask: Tensor, proprio: Tensor) -> None:
+    def _check(
+        self, features: Tensor, lang_tokens: Tensor, lang_mask: Tensor, proprio: Tensor, voxels: Tensor | None
+    ) -> None:
         S, C = self.voxel_size, self.feature_channels
         if features.dim() != 5 or features.shape[1] != C or tuple(features.shape[2:]) != (S, S, S):
             raise shape_error("BimanualPerceiver", "features", f"[B, {C}, {S}, {S}, {S}]", features)
@@ -381,6 +383,11 @@ class BimanualPerceiver(nn.Module):
             raise shape_error(
                 "BimanualPerceiver", "proprio", f"[{B}, {NUM_ARMS}, {self.proprio_width}]", proprio
             )
+        if self.cfg.lang_contrast_column and (voxels is None or tuple(voxels.shape) != (B, 10, S, S, S)):
+            got = "none" if voxels is None else list(voxels.shape)
+            raise ValueError(
+                f"BimanualPerceiver: lang_contrast_column needs voxels [B, 10, S, S, S], got {got}"
+            )
 
     def forward(
         self,
@@ -392,14 +399,7 @@ class BimanualPerceiver(nn.Module):
         # arm_conditioning: the targets in training; None = the predicted peaks
         voxels: Tensor | None = None,  # [B, 10, S, S, S] the input grid; needed by lang_contrast_column
     ) -> PolicyOutput:
-        self._check(features, lang_tokens, lang_mask, proprio)
-        if self.cfg.lang_contrast_column and (
-            voxels is None or voxels.dim() != 5 or tuple(voxels.shape[1:]) != (10, *features.shape[2:])
-        ):
-            got = "none" if voxels is None else list(voxels.shape)
-            raise ValueError(
-                f"BimanualPerceiver: lang_contrast_column needs voxels [B, 10, S, S, S], got {got}"
-            )
+        self._check(features, lang_tokens, lang_mask, proprio, voxels)
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
         L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
         if cfg.lang_film:
