@@ -18,7 +18,7 @@ import torch
 import mgpp.models.modeling_mgpp as mm
 from mgpp.eval.rollout import EvalConfig, evaluate
 
-_reset, _select = mm.MGPPAgent.reset, mm.MGPPAgent.select_action
+_reset = mm.MGPPAgent.reset
 
 
 def reset(self, *a, **k):  # noqa: ANN001, ANN002, ANN003
