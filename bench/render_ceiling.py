@@ -1,7 +1,7 @@
 """Render ceiling: the PSNR Gaussians at the anchor points reach with nothing learned.
 
 .venv/bin/python bench/render_ceiling.py --data data/lift_tray_val [--samples 3] [--points 4096 16384]
-    [--anchors front front+overhead] [--scales 0.002 0.005 0.01] [--opacities 0.5 0.9]
+    [--anchors front front+overhead] [--scales 0.002 0.005 0.01] [--opacities 0.5 0.9] [--footprints 0.5 1]
 
 Every Gaussian sits exactly at its anchor (a back-projected pixel of an anchor camera inside the scene
 bounds) with that pixel's true colour, an isotropic scale and one opacity for all; the set is rendered
@@ -39,6 +39,10 @@ def main() -> None:
     ap.add_argument("--points", type=int, nargs="+", default=[4096, 16384], help="Gaussians per sample")
     ap.add_argument("--scales", type=float, nargs="+", default=[0.002, 0.005, 0.01], help="std (m)")
     ap.add_argument("--opacities", type=float, nargs="+", default=[0.5, 0.9])
+    ap.add_argument(
+        "--footprints", type=float, nargs="*", default=[],
+        help="also: per-anchor std = F x its pixel's footprint (depth / focal length) for each F given",
+    )  # fmt: skip
     args = ap.parse_args()
     torch.manual_seed(0)
     cfg = AgentConfig()
@@ -54,7 +58,8 @@ def main() -> None:
         first, *more = anchors.split("+")
         icfg = dataclasses.replace(cfg.inputs, anchor_camera=first, anchor_cameras=tuple(more))
         inputs = [build_inputs(collate([ds[i]]), icfg, None) for i in picks]
-        for n, scale, opacity in itertools.product(args.points, args.scales, args.opacities):
+        sizes = [("scale", s) for s in args.scales] + [("footprint", f) for f in args.footprints]
+        for n, (kind, scale), opacity in itertools.product(args.points, sizes, args.opacities):
             psnr = {c: [] for c in CAMERAS}
             for inp in inputs:
                 idx = select_anchor_index(
@@ -67,7 +72,11 @@ def main() -> None:
                 g = Gaussians(
                     means=pick(inp["anchor_points"]),
                     quats=torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(1, n, 4).contiguous(),
-                    scales=torch.full((1, n, 3), scale),
+                    scales=(
+                        torch.full((1, n, 3), scale)
+                        if kind == "scale"
+                        else (scale * pick(_footprint(inp, icfg.anchor_sources))).expand(1, n, 3)
+                    ),
                     opacities=torch.full((1, n), opacity),
                     colors=pick(inp["anchor_colors"]),
                     logits=None,
@@ -83,7 +92,17 @@ def main() -> None:
                         _psnr(rgb, view["rgb"][0, 0], _inbounds(inp["obs"][cam], 0, cfg.inputs.bounds))
                     )
             row = "  ".join(f"{sum(v) / len(v):>8.1f}" for v in psnr.values())
-            print(f"{anchors:<16} {n:>6} {scale:>6.3f} {opacity:>5.2f}  {row}")
+            size = f"{scale:>6.3f}" if kind == "scale" else f"{scale:>5.1f}f"
+            print(f"{anchors:<16} {n:>6} {size} {opacity:>5.2f}  {row}")
+
+
+def _footprint(inp: dict, cameras: tuple[str, ...]) -> torch.Tensor:  # [1, P, 1] metres per pixel
+    """Each anchor pixel's footprint: its depth over its camera's focal length (x), in anchor order."""
+    parts = [
+        inp["obs"][c]["depth"].reshape(1, -1, 1).float() / inp["obs"][c]["intrinsics"][:, 0, 0].float()
+        for c in cameras
+    ]
+    return torch.cat(parts, 1).clamp(min=1e-4)
 
 
 if __name__ == "__main__":
