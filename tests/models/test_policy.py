@@ -788,6 +788,39 @@ def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_
     assert contrast.contrast_word_keys.weight.grad.abs().sum() > 0  # Q learns from zero
 
 
+def test_lang_readout_gives_the_gripper_and_rotation_heads_the_instruction_and_zero_at_the_centre() -> None:
+    from mgpp.models.policy import mean_tokens
+
+    feats, lang, mask, proprio = _inputs()
+    with pytest.raises(UserError, match="lang_readout"):
+        _tiny(lang_readout=-1)
+    for k in (0, 4):
+        policy = _tiny(lang_readout=k).eval()
+        assert ("lang_centre" in policy.state_dict()) == bool(k)  # saved: evaluation centres as training did
+        with torch.no_grad():
+            policy.lang.weight.zero_()  # cut the Perceiver's language input: only the read-out path is left
+            policy.lang.bias.zero_()
+            policy.lang_pos.zero_()
+            other = lang.clone()
+            other[:, 0] += 1.0
+            a, b = policy(feats, lang, mask, proprio), policy(feats, other, mask, proprio)
+            moved = not torch.allclose(a.gripper, b.gripper, atol=1e-5) and not torch.allclose(
+                a.rot, b.rot, atol=1e-5
+            )
+            assert moved == bool(k)
+            torch.testing.assert_close(a.trans, b.trans)  # the translation heads do not read it
+    with torch.no_grad():  # an instruction at the centre reads as zero: the plain policy's input, no prior
+        policy.lang_centre.copy_(mean_tokens(lang, mask)[0])
+        padded = lang.clone()
+        padded[~mask] = 100.0  # padding never counts
+        centred = mean_tokens(padded, mask)[:1] - policy.lang_centre
+        assert policy.readout_words(centred).abs().max() < 1e-6
+    policy.train()
+    loss, _ = policy_losses(policy(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
+    loss.backward()
+    assert policy.readout_words[0].weight.grad.abs().sum() > 0
+
+
 def test_column_colours_average_the_occupied_colours_in_the_column_below_each_voxel() -> None:
     from mgpp.models.policy import column_colours
 

@@ -384,9 +384,13 @@ def test_retarget_settled_and_keyframe_starts_reach_the_sample_index(tmp_path, t
     assert seen == [((cfg.inputs.bounds, cfg.inputs.voxel_size), False), (None, True)]
 
 
-@pytest.mark.parametrize("column", [0, 2])  # 2: the match reads the input grid's colours (act passes it)
+@pytest.mark.parametrize(
+    "paths",  # lang_contrast_column 2: the match reads the input grid's colours (act passes it)
+    [{"lang_contrast": 4}, {"lang_contrast": 4, "lang_contrast_column": 2}, {"lang_readout": 4}],
+    ids=["contrast", "contrast_column", "readout"],
+)
 def test_lang_contrast_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
-    tmp_path, tiny_config, tiny_dataset, column
+    tmp_path, tiny_config, tiny_dataset, paths
 ):
     from dataclasses import replace
 
@@ -399,7 +403,7 @@ def test_lang_contrast_centre_is_the_mean_of_the_datas_instructions_and_is_saved
     listed = json.loads((tiny_dataset / "manifest.json").read_text())["instruction_variations"]
     assert texts == sorted(set(listed))
     cfg = tiny_config("peract2")
-    cfg.policy = replace(cfg.policy, lang_contrast=4, lang_contrast_column=column)
+    cfg.policy = replace(cfg.policy, **paths)
     run = tmp_path / "run"
     tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=1, num_workers=0, image_every=0,
                      progress=False)  # fmt: skip

@@ -131,6 +131,12 @@ class PolicyConfig:
     # (docs/scripts/grounding_probe.py) put the right arm's first target within a voxel on 93% of held-out
     # first frames with this (8 voxels), against 52-68% from d0 at the voxel or in the same column; trained
     # with it (run AS) dual_push_buttons went from AR's 26% closed loop to 80% and 88% on two seed sets
+    lang_readout: int = 0  # > 0: the rotation/gripper/collision MLP also reads the instruction: the centred
+    # mean token m - c (as lang_contrast's, `lang_centre`) projected to this many dims and layer-normed, so
+    # one instruction alone reads as zero. Multi-task runs AX and AY close the right gripper one keyframe
+    # early on lift_tray (37-50 of 50 episodes): push_box and dual_push_buttons close it at the hover, where
+    # lift_tray descends open first, and the MLP's pools and the features at the target voxel (empty air
+    # above a handle or a button) do not say which task it is. 0 = off (every run so far)
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -280,6 +286,16 @@ class BimanualPerceiver(nn.Module):
             self.contrast_voxel_keys = nn.Conv3d(keyed, NUM_ARMS * cfg.lang_contrast, 1)
             self.contrast_word_keys = nn.Linear(lang_dim, NUM_ARMS * cfg.lang_contrast, bias=False)
             nn.init.zeros_(self.contrast_word_keys.weight)
+        if cfg.lang_readout < 0:
+            raise UserError(
+                f"policy: lang_readout must be 0 (off) or a number of dims, got {cfg.lang_readout}"
+            )
+        if cfg.lang_readout:  # no bias and no affine: an instruction at the centre reads as exactly zero
+            self.readout_words = nn.Sequential(
+                nn.Linear(lang_dim, cfg.lang_readout, bias=False),
+                nn.LayerNorm(cfg.lang_readout, elementwise_affine=False),
+            )
+        if cfg.lang_contrast or cfg.lang_readout:
             # saved with the weights, so evaluation centres as training did; the trainer sets it
             self.register_buffer("lang_centre", torch.zeros(lang_dim))
 
@@ -341,7 +357,7 @@ class BimanualPerceiver(nn.Module):
             self.register_buffer("refine_offsets", offsets, persistent=False)
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
-        flat = feature_channels + d_in + fd + d_lat + ic
+        flat = feature_channels + d_in + fd + d_lat + ic + cfg.lang_readout
         if cfg.local_features:
             flat += feature_channels * cfg.local_patch**3 + fd
         # LayerNorm: the pools mix scales (std-1 latents, ReLU volumes); without it a large early step left
@@ -492,6 +508,10 @@ class BimanualPerceiver(nn.Module):
             at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
             at_d0 = local_cubes(features, idx, cfg.local_patch).flatten(2)  # [B, 2, C k^3]
             parts += [at_hid[..., 0], at_d0]  # [B, 2, fd], [B, 2, C k^3]
+        if cfg.lang_readout:
+            centre = self.lang_centre.to(lang_tokens.dtype)
+            centred = mean_tokens(lang_tokens, lang_mask) - centre  # [B, lang_dim]
+            parts.append(self.readout_words(centred.to(hid.dtype))[:, None].expand(-1, NUM_ARMS, -1))
         pooled = torch.cat(parts, dim=-1)
         heads = torch.stack([self.mlp[a](pooled[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 3R + 4]
         return PolicyOutput(

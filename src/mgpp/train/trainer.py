@@ -330,7 +330,8 @@ class Trainer:
                 f"text encoder {self.language.path} gives {self.language.dim}-d tokens but lang_dim is "
                 f"{cfg.lang_dim}; set lang_dim to match"
             )
-        if cfg.policy.lang_contrast and self._resume_from is None:  # a resumed run has it in its weights
+        # the centre of the instruction paths; a resumed run has it in its weights
+        if (cfg.policy.lang_contrast or cfg.policy.lang_readout) and self._resume_from is None:
             centre = instruction_centre(self.language, training_instructions(tc.data))
             self.agent.policy.lang_centre.copy_(centre.to(self.agent.policy.lang_centre))
 
