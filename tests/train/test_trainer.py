@@ -389,7 +389,7 @@ def test_retarget_settled_and_keyframe_starts_reach_the_sample_index(tmp_path, t
     [{"lang_contrast": 4}, {"lang_contrast": 4, "lang_contrast_column": 2}, {"lang_readout": 4}],
     ids=["contrast", "contrast_column", "readout"],
 )
-def test_lang_contrast_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
+def test_instruction_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
     tmp_path, tiny_config, tiny_dataset, paths
 ):
     from dataclasses import replace
