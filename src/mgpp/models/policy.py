@@ -136,7 +136,8 @@ class PolicyConfig:
     # one instruction alone reads as zero. Multi-task runs AX and AY close the right gripper one keyframe
     # early on lift_tray (37-50 of 50 episodes): push_box and dual_push_buttons close it at the hover, where
     # lift_tray descends open first, and the MLP's pools and the features at the target voxel (empty air
-    # above a handle or a button) do not say which task it is. 0 = off (every run so far)
+    # above a handle or a button) do not say which task it is. 0 = off: with 16 (run AZ) the five-task run
+    # fell from AY's 13.6% to 5.2%, its right arm starting every grasping episode closed
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
