@@ -349,6 +349,41 @@ def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the
     assert agent.background.grad is not None and agent.background.grad.abs().sum() > 0  # L_Recon reaches it
 
 
+def test_own_gripper_reads_each_arms_end_effector_in_grid_coordinates(dataset, language, tiny_config):
+    from dataclasses import replace
+
+    cfg = tiny_config("peract2")
+    cfg.policy = replace(cfg.policy, own_gripper=True, input_dropout=0.0, attn_dropout=0.0)
+    agent = MGPPAgent(cfg).eval()
+    batch = _inputs(dataset, cfg, language)
+    seen = []
+    original = agent.policy.forward
+
+    def spy(*args, **kwargs):  # records own_position, the 7th positional argument the agent passes
+        seen.append(args[6])
+        return original(*args, **kwargs)
+
+    agent.policy.forward = spy
+    with torch.no_grad():
+        v = agent.encode(batch)
+        agent.act(v, batch)
+    want = world_to_grid(batch["pose"]["pos"].double().numpy(), cfg.inputs.bounds, cfg.inputs.voxel_size)
+    np.testing.assert_allclose(seen[-1].numpy(), want, atol=1e-4)
+    agent.policy.forward = original
+    torch.manual_seed(0)
+    for layer in agent.policy.own[::2]:  # as after some training
+        torch.nn.init.normal_(layer.weight)
+    moved = {**batch, "pose": {**batch["pose"], "pos": batch["pose"]["pos"].clone()}}
+    moved["pose"]["pos"][:, 1] += torch.tensor([0.0, 0.1, 0.05])  # the left gripper moves
+    with torch.no_grad():
+        a, b = agent.act(v, batch).trans, agent.act(v, moved).trans
+    assert torch.equal(a[:, 0], b[:, 0]) and (a[:, 1] - b[:, 1]).abs().max() > 1e-4
+    agent.train()  # the training path reads it too (teacher-forced local features)
+    loss, _ = agent(batch, step=0)
+    loss.backward()
+    assert agent.policy.own[2].weight.grad.abs().max() > 0
+
+
 @pytest.mark.parametrize("option", ["plain", "arm_conditioning", "refine"])
 def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms_cube(
     dataset, language, tiny_config, option

@@ -355,6 +355,38 @@ def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() ->
     assert all(p.grad.abs().max() > 0 for p in model.condition.parameters())
 
 
+def test_own_gripper_moves_each_arm_with_its_own_end_effector_only() -> None:
+    feats, lang, mask, proprio = _inputs(b=2)
+    assert not hasattr(_tiny(), "own")
+    here = torch.tensor([[[3.2, 4.5, 6.0], [12.7, 15.1, 6.4]]] * 2)
+    fresh = _tiny(own_gripper=True, local_features=True).eval()
+    assert "voxel_coords" not in fresh.state_dict()
+    with torch.no_grad():  # the zero-initialized last layer: training starts from the plain heads
+        plain = _tiny(local_features=True).eval()(feats, lang, mask, proprio)
+        torch.testing.assert_close(fresh(feats, lang, mask, proprio, own_position=here).trans, plain.trans)
+    with pytest.raises(ValueError, match="own_position"):
+        fresh(feats, lang, mask, proprio)
+    model = _tiny(own_gripper=True, local_features=True).eval()
+    torch.manual_seed(1)
+    for layer in model.own[::2]:  # as after some training
+        torch.nn.init.normal_(layer.weight)
+    moved = here.clone()
+    moved[:, 0] += torch.tensor([5.0, -2.5, 1.0])  # the right arm's gripper moves, the left arm's does not
+    shifted = here + torch.tensor([1.0, 1.0, 1.0])  # both grippers one voxel further along every axis
+    with torch.no_grad():
+        a = model(feats, lang, mask, proprio, own_position=here)
+        b = model(feats, lang, mask, proprio, own_position=moved)
+        # the term reads offsets only: it moves with the gripper, the same rule wherever the arm is
+        c, d = model._own_offsets(here), model._own_offsets(shifted)  # [B, 2, fd, S, S, S]
+    assert (a.trans[:, 0] - b.trans[:, 0]).abs().max() > 1e-4  # the right arm reads where it is
+    assert torch.equal(a.trans[:, 1], b.trans[:, 1])  # the left arm's heatmap ignores the right gripper
+    assert not torch.equal(a.gripper[:, 0], b.gripper[:, 0])  # the pools and MLP see it too
+    torch.testing.assert_close(d[..., 1:, 1:, 1:], c[..., :-1, :-1, :-1])
+    model.train()  # both arms' losses train their own group of the term
+    model(feats, lang, mask, proprio, own_position=here).trans.sum().backward()
+    assert all(p.grad.abs().max() > 0 for p in model.own.parameters())
+
+
 def test_fit_single_target() -> None:
     s = 10  # 2^3 tokens, 1000 translation classes: small enough to stay fast on a busy machine
     model = _tiny(s, input_dropout=0.0, attn_dropout=0.0)

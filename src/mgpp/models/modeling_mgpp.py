@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
-from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_voxel
+from mgpp.geometry.voxel import grid_to_world, split_bounds, voxel_extent, world_to_voxel
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -198,7 +198,12 @@ class MGPPAgent(nn.Module):
                 [proprio, pose_features(pose["pos"], pose["quat"], self.cfg.inputs.bounds)], -1
             )
         voxels = batch["voxels"] if self.cfg.policy.lang_contrast_column else None
-        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index, voxels)
+        own = None
+        if self.cfg.policy.own_gripper:  # continuous grid coordinates of each arm's end effector now
+            pos = batch["pose"]["pos"].to(v.dtype)
+            lo, hi = split_bounds(self.cfg.inputs.bounds, pos.device, pos.dtype)
+            own = (pos - lo) * (self.cfg.inputs.voxel_size / (hi - lo))
+        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index, voxels, own)
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator | None = None) -> Gaussians:
         """Gaussians of the encoded scene ``v``; anchors drawn with ``generator`` (default: the stream for

@@ -138,6 +138,15 @@ class PolicyConfig:
     # lift_tray descends open first, and the MLP's pools and the features at the target voxel (empty air
     # above a handle or a button) do not say which task it is. 0 = off: with 16 (run AZ) the five-task run
     # fell from AY's 13.6% to 5.2%, its right arm starting every grasping episode closed
+    own_gripper: bool = False  # each arm's hidden volume (its translation head and, through the pools and
+    # local_features, its rotation/gripper MLP) also reads a learned function of each voxel's offset from
+    # that arm's own end effector, where it is now. PerAct's grid shows both grippers alike and the proprio
+    # says nothing of where either is, so a head that learned "go where a gripper is" cannot tell its own
+    # gripper from the other's: with `--keyframe-starts` the five-task run AY sent the right arm to the left
+    # gripper's x-y in 26 of its 41 dual_push_buttons failures. Offsets, not positions (pose_proprio's
+    # absolute pose lost on lift_tray, run F): the same rule holds wherever the arm is. Zero-initialised
+    # last layer: training starts from the plain heads. At the quickstart's budget on lift_tray (run BA)
+    # 1/25 against AF's 6/25, its arms still out of step
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -331,6 +340,16 @@ class BimanualPerceiver(nn.Module):
             self.condition = nn.Sequential(nn.Conv3d(3, fd, 1), nn.ReLU(inplace=True), nn.Conv3d(fd, fd, 1))
             nn.init.zeros_(self.condition[2].weight)
             nn.init.zeros_(self.condition[2].bias)
+        if cfg.own_gripper:  # per arm (grouped): offsets from its own gripper -> fd channels, zero at init
+            n = NUM_ARMS
+            self.own = nn.Sequential(
+                nn.Conv3d(3 * n, fd * n, 1, groups=n),
+                nn.ReLU(inplace=True),
+                nn.Conv3d(fd * n, fd * n, 1, groups=n),
+            )
+            nn.init.zeros_(self.own[2].weight)
+            nn.init.zeros_(self.own[2].bias)
+        if cfg.arm_conditioning or cfg.own_gripper:
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
         # every voxel has a grid corner at least half the (voxel-centre) diagonal away, so up to that
         # distance each arm kept at its peak leaves the other somewhere to go
@@ -415,8 +434,13 @@ class BimanualPerceiver(nn.Module):
         trans_index: Tensor | None = None,  # [B, 2, 3] voxels read by local_features and (arm 0's)
         # arm_conditioning: the targets in training; None = the predicted peaks
         voxels: Tensor | None = None,  # [B, 10, S, S, S] the input grid; needed by lang_contrast_column
+        own_position: Tensor | None = None,  # [B, 2, 3] each arm's end effector now, in continuous grid
+        # coordinates (voxel i spans [i, i + 1)); needed by own_gripper
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio, voxels)
+        if self.cfg.own_gripper and (own_position is None or own_position.shape != (features.shape[0], 2, 3)):
+            got = "none" if own_position is None else list(own_position.shape)
+            raise ValueError(f"BimanualPerceiver: own_gripper needs own_position [B, 2, 3], got {got}")
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
         L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
         if cfg.lang_film:
@@ -452,6 +476,8 @@ class BimanualPerceiver(nn.Module):
         fd = up.shape[1]
         up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
         pre = up_part + self.final_feat(features)[:, None]  # [B, 2, fd, S, S, S], d0 part broadcast
+        if cfg.own_gripper:
+            pre = pre + self._own_offsets(own_position).to(pre.dtype)
         hid = F.relu(pre)
         words = 0.0
         if cfg.lang_voxels:
@@ -525,6 +551,15 @@ class BimanualPerceiver(nn.Module):
             fine_factor=max(cfg.refine_factor, 1),
             peak=peak if trans_index is None else None,
         )
+
+    def _own_offsets(self, own_position: Tensor) -> Tensor:  # [B, 2, 3] -> [B, 2, fd, S, S, S]
+        """`own_gripper`'s term: per arm, a learned function of every voxel centre's offset from that arm's
+        end effector (in fractions of S, as arm_conditioning's offsets)."""
+        B, S = own_position.shape[0], self.voxel_size
+        centres = self.voxel_coords + 0.5 / S  # [3, S, S, S]
+        here = own_position.to(centres.dtype) / S  # [B, 2, 3]
+        offsets = centres[None, None] - here[..., None, None, None]  # [B, 2, 3, S, S, S]
+        return self.own(offsets.flatten(1, 2)).view(B, NUM_ARMS, -1, S, S, S)
 
     def _refine(self, features: Tensor, hid: Tensor, centre: Tensor) -> Tensor:
         """Refine-stage logits [B, 2, F, F, F] in the cube around each arm's voxel ``centre`` [B, 2, 3]."""
