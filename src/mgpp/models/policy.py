@@ -146,7 +146,7 @@ class PolicyConfig:
     # gripper's x-y in 26 of its 41 dual_push_buttons failures. Offsets, not positions (pose_proprio's
     # absolute pose lost on lift_tray, run F): the same rule holds wherever the arm is. Zero-initialised
     # last layer: training starts from the plain heads. At the quickstart's budget on lift_tray (run BA)
-    # 1/25 against AF's 6/25, its arms still out of step; AY with it (run BB) 14.8% against 13.6%, the right
+    # 1/50 against AV's 10/50, its arms still out of step; AY with it (run BB) 14.8% against 13.6%, the right
     # arm still sent to the left gripper's position (39 of 113 failures, AY 36 of 117)
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
