@@ -15,6 +15,7 @@ from mgpp.geometry.voxel import (
     voxel_centers,
     voxel_to_world,
     voxelize,
+    world_to_grid,
     world_to_voxel,
 )
 from mgpp.sim.cameras import intrinsics, look_at
@@ -177,3 +178,13 @@ def test_cuda_matches_cpu():
     cpu = voxelize(pts, rgb, BOUNDS, SIZE)
     gpu = voxelize(pts.cuda(), rgb.cuda(), BOUNDS, SIZE)
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=0, atol=1e-5)
+
+
+def test_world_to_grid_floors_to_world_to_voxel_for_arrays_and_tensors():
+    pts = np.array([[-0.3, 0.1, 0.9], [0.2, -0.5, 1.3]])
+    grid = world_to_grid(pts, SCENE_BOUNDS, 50)
+    assert grid.dtype == np.float64
+    np.testing.assert_array_equal(np.floor(grid).astype(np.int64), world_to_voxel(pts, SCENE_BOUNDS, 50))
+    t = world_to_grid(torch.tensor(pts, dtype=torch.float32), SCENE_BOUNDS, 50)  # a tensor stays a tensor
+    assert isinstance(t, torch.Tensor) and t.dtype == torch.float32
+    np.testing.assert_allclose(t.numpy(), grid, atol=1e-4)

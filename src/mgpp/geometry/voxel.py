@@ -88,10 +88,14 @@ def world_to_voxel(points: Tensor | np.ndarray, bounds: Bounds | Tensor, size: i
     return idx.numpy() if is_np else idx
 
 
-def world_to_grid(points: np.ndarray, bounds: Bounds, size: int) -> np.ndarray:
-    """Continuous grid coordinates [..., 3] (float64) of world points [..., 3]: voxel i spans [i, i + 1), so
-    floor() of an in-bounds point's coordinates is its `world_to_voxel` index. Not clamped."""
+def world_to_grid(points: Tensor | np.ndarray, bounds: Bounds, size: int) -> Tensor | np.ndarray:
+    """Continuous grid coordinates [..., 3] of world points [..., 3]: voxel i spans [i, i + 1), so floor() of
+    an in-bounds point's coordinates is its `world_to_voxel` index. Not clamped. Numpy in, float64 numpy out;
+    a tensor keeps its device and dtype."""
     size = _check_size(size)
+    if isinstance(points, Tensor):
+        lo, hi = split_bounds(bounds, points.device, points.dtype)
+        return (points - lo) * (size / (hi - lo))
     lo, hi = (np.asarray(b, np.float64) for b in (bounds[:3], bounds[3:]))
     return (np.asarray(points, np.float64) - lo) * (size / (hi - lo))
 

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
-from mgpp.geometry.voxel import grid_to_world, split_bounds, voxel_extent, world_to_voxel
+from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_grid, world_to_voxel
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -200,9 +200,9 @@ class MGPPAgent(nn.Module):
         voxels = batch["voxels"] if self.cfg.policy.lang_contrast_column else None
         own = None
         if self.cfg.policy.own_gripper:  # continuous grid coordinates of each arm's end effector now
-            pos = batch["pose"]["pos"].to(v.dtype)
-            lo, hi = split_bounds(self.cfg.inputs.bounds, pos.device, pos.dtype)
-            own = (pos - lo) * (self.cfg.inputs.voxel_size / (hi - lo))
+            own = world_to_grid(
+                batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
+            )
         return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index, voxels, own)
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator | None = None) -> Gaussians:
