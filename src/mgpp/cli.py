@@ -13,6 +13,18 @@ from mgpp import __version__
 from mgpp.errors import UserError
 
 
+def _task_weight(text: str) -> tuple[str, float]:
+    """argparse type: TASK=W with W a number > 0 (`mgpp train --task-weights`)."""
+    name, sep, value = text.partition("=")
+    try:
+        w = float(value)
+    except ValueError:
+        w = float("nan")
+    if not sep or not name or not (w > 0 and w < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected TASK=W with W > 0, got {text!r}")
+    return name, w
+
+
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1 (a count of steps, episodes, demos, workers)."""
     try:
@@ -118,6 +130,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             chosen[f.name] = getattr(args, dest)
     if args.no_augment:
         chosen["augment"] = False
+    if "task_weights" in chosen:
+        chosen["task_weights"] = dict(chosen["task_weights"])
     tc = TrainConfig(data=list(args.data), out=args.out, progress=not args.no_progress, **chosen)
     given = set(chosen) | {k for k in ("method", "preset", "config") if getattr(args, k) is not None}
     if args.config:
@@ -431,6 +445,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="draw samples whose target opens or closes a gripper this many times as often (default 4; 1 = off)",
+    )
+    s.add_argument(
+        "--task-weights",
+        nargs="+",
+        type=_task_weight,
+        default=None,
+        metavar="TASK=W",
+        help="relative share of the draws per task in a multi-task run (tasks not named: 1; default: every "
+        "task equally often), e.g. bimanual_handover_item=0.25",
     )
     s.add_argument(
         "--merge-keyframes",

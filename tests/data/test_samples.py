@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from mgpp.data.collect import CollectConfig, collect
@@ -193,6 +194,21 @@ def test_sampler_is_uniform_over_tasks():
     # within a task, samples are drawn uniformly too: task "a" has 5 samples, each ~1/15
     within = Counter(i for i in sampler if fake.samples[i].task == "a")
     assert len(within) == 5 and min(within.values()) > 0.5 * max(within.values())
+
+
+def test_task_weights_set_each_tasks_share_of_the_draws():
+    counts = {"a": 5, "b": 50, "c": 500}
+    fake = SampleIndex(
+        [Sample(f"{t}.h5", t, i, i, i + 1, i + 1) for t, n in counts.items() for i in range(n)]
+    )
+    w = task_uniform_weights(fake, task_weights={"c": 0.25, "a": 2.0})
+    share = {t: float(sum(w[i] for i, s in enumerate(fake.samples) if s.task == t)) for t in counts}
+    assert share == pytest.approx({"a": 2 / 3.25, "b": 1 / 3.25, "c": 0.25 / 3.25})
+    assert torch.equal(task_uniform_weights(fake, task_weights={}), task_uniform_weights(fake))
+    with pytest.raises(ValueError, match="'bimanual_x': no sample of that task"):
+        task_uniform_weights(fake, task_weights={"bimanual_x": 1.0})
+    with pytest.raises(ValueError, match="expected a finite value > 0"):
+        task_uniform_weights(fake, task_weights={"a": 0.0})
 
 
 def test_ignore_collisions_comes_from_the_move_before_the_keyframe():

@@ -265,6 +265,15 @@ def test_bad_arguments_are_refused_before_the_model_is_built(tmp_path, tiny_conf
     res = subprocess.run([*MGPP, "train", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"), "--steps", "0"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert res.returncode == 2 and "--steps: must be >= 1, got 0" in res.stderr
+    for weights, message in (
+        ("bimanual_push_box", "expected TASK=W with W > 0"),
+        ("bimanual_nope=0.5", "--task-weights: task weight for 'bimanual_nope': no sample of that task"),
+    ):
+        res = subprocess.run([*MGPP, "train", "--data", str(tiny_dataset), "--out", str(tmp_path / "r"),
+                              "--steps", "1", "--workers", "0", "--task-weights", weights],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert res.returncode == 2 and message in res.stderr, res.stderr[-2000:]
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr  # the trainer's refusal: one line
 
 
 def _copy_dataset(src: Path, dst: Path) -> Path:

@@ -404,19 +404,33 @@ def collate(items: list):
     return torch.from_numpy(np.stack([np.asarray(it) for it in items]))
 
 
-def task_uniform_weights(index: SampleIndex, gripper_change_weight: float = 1.0) -> torch.Tensor:
+def task_uniform_weights(
+    index: SampleIndex, gripper_change_weight: float = 1.0, task_weights: dict[str, float] | None = None
+) -> torch.Tensor:
     """Per-sample weights [N] so every task is drawn equally often whatever its number of samples.
 
     ``gripper_change_weight``: within a task, a sample whose target changes a gripper's state (the one
     or two "close here" / "open here" frames per grasp) is drawn this many times as often as the others;
     at 1.0 a head that copies the current gripper state was right on ~86% of lift_tray samples and never
     closed a gripper (measured: 0% on those samples, held-out and training alike).
+
+    ``task_weights``: task name -> relative share (default 1 each), so a multi-task run can spend its
+    steps where they buy success; each task is then drawn with probability weight / sum of weights.
+    A name no sample has raises ValueError (a misspelt task would otherwise change nothing silently).
     """
     tasks = [s.task for s in index.samples]
     raw = [gripper_change_weight if s.gripper_change else 1.0 for s in index.samples]
     totals: dict[str, float] = {}
     for t, w in zip(tasks, raw, strict=True):
         totals[t] = totals.get(t, 0.0) + w
+    share = dict.fromkeys(totals, 1.0)
+    for name, w in (task_weights or {}).items():
+        if name not in totals:
+            raise ValueError(f"task weight for {name!r}: no sample of that task (tasks: {sorted(totals)})")
+        if not (w > 0 and np.isfinite(w)):
+            raise ValueError(f"task weight for {name!r}: expected a finite value > 0, got {w}")
+        share[name] = float(w)
+    norm = sum(share.values())
     return torch.tensor(
-        [w / (len(totals) * totals[t]) for t, w in zip(tasks, raw, strict=True)], dtype=torch.float64
+        [w * share[t] / (norm * totals[t]) for t, w in zip(tasks, raw, strict=True)], dtype=torch.float64
     )

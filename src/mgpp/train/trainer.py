@@ -76,6 +76,8 @@ class TrainConfig:
     aug_yaw: float = YAW_DEG  # augmentation's yaw range, +- degrees (PerAct2: 45)
     aug_shift: float = 1.0  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC)
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
+    task_weights: dict[str, float] = field(default_factory=dict)  # task -> relative share of the draws
+    # (tasks not named: 1); empty = every task drawn equally often
     merge_keyframes_m: float = 0.01  # near-duplicate keyframe runs are one step (data.samples.keyframe_runs)
     skip_actuating: bool = False  # no start frames mid gripper actuation (data.samples.actuating_steps)
     retarget_settled: bool = False  # start frames already within a voxel of their target aim one keyframe on
@@ -280,6 +282,10 @@ class Trainer:
         if not len(index):
             raise TrainingError(f"no training samples in {tc.data}")
         self.index = index
+        try:
+            weights = task_uniform_weights(index, tc.gripper_change_weight, tc.task_weights)
+        except ValueError as e:
+            raise UserError(f"--task-weights: {e}") from None
         self.dataset_info = dataset_info(tc.data)
         transform = SampleAugmentation(
             cfg.inputs.bounds,
@@ -315,7 +321,7 @@ class Trainer:
         self.model = wrap_ddp(self.agent, dist, find_unused_parameters=self.agent.world_model is not None)
         self.loader = step_loader(
             ds,
-            task_uniform_weights(index, tc.gripper_change_weight),
+            weights,
             tc.batch_size,
             tc.seed,
             tc.num_workers,
