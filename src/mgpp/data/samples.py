@@ -407,7 +407,8 @@ def collate(items: list):
 def task_uniform_weights(
     index: SampleIndex, gripper_change_weight: float = 1.0, task_weights: dict[str, float] | None = None
 ) -> torch.Tensor:
-    """Per-sample weights [N] so every task is drawn equally often whatever its number of samples.
+    """Per-sample weights [N] so every task is drawn equally often (or in ``task_weights``' shares)
+    whatever its number of samples.
 
     ``gripper_change_weight``: within a task, a sample whose target changes a gripper's state (the one
     or two "close here" / "open here" frames per grasp) is drawn this many times as often as the others;
