@@ -3,12 +3,14 @@ its own first K action keyframes (discretized as a policy's would be, or as stor
 executor, observe, and decode the policy there as `mgpp eval` does (time feature = K actions taken). Beside
 it, the policy decoded on the demo's own stored frame at that keyframe (what `mgpp diagnose` scores). Prints
 per demo whether each decode closes in place (both arms' targets within 3 cm of where they are, both
-grippers closed) or goes elsewhere. Used for run BD in docs/experiments.md.
+grippers closed) or goes elsewhere, and counts two hybrids: the reached state's images with the stored
+frame's arm states (proprio and pose), and the other way round. Used for run BD in docs/experiments.md.
 
 .venv/bin/python docs/scripts/handle_probe.py CHECKPOINT DATA_DIR [K=2] [--stored]
 """
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +53,7 @@ def decode(obs, instruction: str, taken: int):  # noqa: ANN001, ANN201
 
 
 env = None
-counts = {"live": 0, "stored": 0, "n": 0}
+counts = {"live": 0, "stored": 0, "live_images+stored_arms": 0, "stored_images+live_arms": 0, "n": 0}
 manifest = load_manifest(data)
 for entry in manifest["episodes"]:
     path = entry_path(data, entry)
@@ -77,5 +79,11 @@ for entry in manifest["episodes"]:
         spos = np.stack([frame.arms[a].eef_pos for a in ARMS])
         line += f" | stored {describe(spos, stored)}"
         counts["stored"] += describe(spos, stored).startswith("CLOSE")
+        # hybrids: which half of the observation carries the difference, the images or the arm states
+        # (proprio: gripper bit, finger joints; pose)?
+        live_imgs = decode(replace(obs, arms=frame.arms), env.instruction(), K)
+        stored_imgs = decode(replace(frame, arms=obs.arms), env.instruction(), K)
+        counts["live_images+stored_arms"] += describe(spos, live_imgs).startswith("CLOSE")
+        counts["stored_images+live_arms"] += describe(live_pos, stored_imgs).startswith("CLOSE")
     print(line, flush=True)
 print(counts)
