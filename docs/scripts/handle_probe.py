@@ -37,11 +37,22 @@ language = LanguageEncoder.from_config(cfg.language)
 cams = list(dict.fromkeys((*cfg.inputs.cameras, *cfg.inputs.anchor_sources)))
 
 
+def stays(obs_pos: np.ndarray, action) -> bool:  # noqa: ANN001
+    return all(np.linalg.norm(action.arms[a].pos - obs_pos[j]) < 0.03 for j, a in enumerate(ARMS))
+
+
+def closes_in_place(obs_pos: np.ndarray, action) -> bool:  # noqa: ANN001
+    return stays(obs_pos, action) and all(action.arms[a].gripper_open < 0.5 for a in ARMS)
+
+
 def describe(obs_pos: np.ndarray, action) -> str:  # noqa: ANN001
-    stays = all(np.linalg.norm(action.arms[a].pos - obs_pos[j]) < 0.03 for j, a in enumerate(ARMS))
     closed = [action.arms[a].gripper_open < 0.5 for a in ARMS]
     z = "/".join(f"{action.arms[a].pos[2]:.2f}" for a in ARMS)
-    kind = "CLOSE-IN-PLACE" if stays and all(closed) else ("stay" if stays else "move")
+    kind = (
+        "CLOSE-IN-PLACE"
+        if closes_in_place(obs_pos, action)
+        else ("stay" if stays(obs_pos, action) else "move")
+    )
     return f"{kind:14s} z {z} closed {closed}"
 
 
@@ -65,7 +76,8 @@ for entry in manifest["episodes"]:
         res = env.step(action, images=False)
         obs = res.obs
     obs.cameras = env.observe(cams).cameras
-    live = decode(obs, env.instruction(), K)
+    instruction = env.instruction()
+    live = decode(obs, instruction, K)
     live_pos = np.stack([obs.arms[a].eef_pos for a in ARMS])
     # the demo's stored frame at its K-th action keyframe (the start frame training and diagnose use)
     step = int(action_keyframes(rec)[K - 1])
@@ -73,17 +85,19 @@ for entry in manifest["episodes"]:
     frame = frame_observation(rec, where[step]) if step in where else None
     line = f"seed {rec.seed}: live  {describe(live_pos, live)}"
     counts["n"] += 1
-    counts["live"] += describe(live_pos, live).startswith("CLOSE")
+    counts["live"] += closes_in_place(live_pos, live)
     if frame is not None:
-        stored = decode(frame, env.instruction(), K)
+        stored = decode(frame, instruction, K)
         spos = np.stack([frame.arms[a].eef_pos for a in ARMS])
         line += f" | stored {describe(spos, stored)}"
-        counts["stored"] += describe(spos, stored).startswith("CLOSE")
+        counts["stored"] += closes_in_place(spos, stored)
         # hybrids: which half of the observation carries the difference, the images or the arm states
         # (proprio: gripper bit, finger joints; pose)?
-        live_imgs = decode(replace(obs, arms=frame.arms), env.instruction(), K)
-        stored_imgs = decode(replace(frame, arms=obs.arms), env.instruction(), K)
-        counts["live_images+stored_arms"] += describe(spos, live_imgs).startswith("CLOSE")
-        counts["stored_images+live_arms"] += describe(live_pos, stored_imgs).startswith("CLOSE")
+        live_imgs = decode(replace(obs, arms=frame.arms), instruction, K)
+        stored_imgs = decode(replace(frame, arms=obs.arms), instruction, K)
+        counts["live_images+stored_arms"] += closes_in_place(spos, live_imgs)
+        counts["stored_images+live_arms"] += closes_in_place(live_pos, stored_imgs)
     print(line, flush=True)
+if env is not None:
+    env.close()
 print(counts)
