@@ -120,3 +120,12 @@ def test_eval_and_render_on_a_device_that_is_absent(tmp_path):
     line = _error_line(_run("render", "--checkpoint", str(tmp_path / "none"), "--data", str(tmp_path), "--device",
                             "cuda", "--out", str(tmp_path / "png")), "render")  # fmt: skip
     assert "'cuda' requested but CUDA is not available" in line
+
+
+def test_a_reader_that_goes_away_is_not_an_internal_error():
+    # `mgpp tasks | head -1`: the pipe closes before mgpp has imported the tasks and printed them
+    proc = subprocess.Popen([*MGPP, "tasks"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=300) in (0, 141)
+    assert "Traceback" not in err and "internal error" not in err, err[-2000:]

@@ -4,7 +4,7 @@ executor, observe, and decode the policy there as `mgpp eval` does (time feature
 it, the policy decoded on the demo's own stored frame at that keyframe (what `mgpp diagnose` scores). Prints
 per demo whether each decode closes in place (both arms' targets within 3 cm of where they are, both
 grippers closed) or goes elsewhere, and counts two hybrids: the reached state's images with the stored
-frame's arm states (proprio and pose), and the other way round. Used for run BD in docs/experiments.md.
+frame's arm states (proprio and pose), and the other way round. Used for runs BD and BF in docs/experiments.md.
 
 .venv/bin/python docs/scripts/handle_probe.py CHECKPOINT DATA_DIR [K=2] [--stored]
 """
@@ -18,8 +18,8 @@ import torch
 
 from mgpp.data.dataset import entry_path, load_manifest
 from mgpp.data.episode import frame_observation, read_episode
+from mgpp.data.replayed import replay_actions
 from mgpp.data.samples import action_keyframes
-from mgpp.eval.replay import replay_actions
 from mgpp.eval.rollout import load_agent, observation_batch
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder

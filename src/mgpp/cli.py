@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import textwrap
 import time
@@ -76,7 +77,11 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         keep_failed=args.keep_failed,
         fast_render=not args.no_fast_render,
         expert_jitter=args.expert_jitter,
+        replay_from=None if args.replay_from is None else Path(args.replay_from),
+        **({} if args.voxel_size is None else {"voxel_size": args.voxel_size}),
     )
+    if args.replay_from is None and args.voxel_size is not None:
+        raise UserError("collect: --voxel-size only applies with --replay-from")
     t0 = time.time()
     try:
         collect(cfg)
@@ -288,7 +293,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
 
     cfg = QuickstartConfig(
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
-        workers=args.workers, method=args.method, resolution=args.resolution,
+        workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
     )  # fmt: skip
     default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (20, 1000, 10, 128)
     print(
@@ -373,6 +378,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="DART-style noise: the expert offsets the waypoints its task marks as tolerant by up to M metres "
         "(bimanual_lift_tray: pregrasp in x, y and grasp along the bar, at most 0.02), so the demos also show "
         "states a little off the exact path and the way on from there (default 0: exact demos)",
+    )
+    s.add_argument(
+        "--replay-from",
+        metavar="DIR",
+        default=None,
+        help="instead of the expert, replay each demo of dataset DIR (same task) through the keyframe executor, "
+        "its action keyframes discretized as a policy's, and store what the executor observes after each "
+        "keyframe step: training samples from the states a closed-loop policy is in (up to ~1.5 cm off the "
+        "demo's). Episodes come from DIR's demos in order, from their own seeds",
+    )
+    s.add_argument(
+        "--voxel-size",
+        type=_positive_int,
+        default=None,
+        help="with --replay-from: grid side the replayed actions are discretized at (default 50, the cpu "
+        "preset; paper 100)",
     )
     s.set_defaults(func=_cmd_collect)
 
@@ -704,6 +725,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
     s.add_argument("--workers", type=_positive_int, default=2, help="evaluation processes (default 2)")
+    s.add_argument(
+        "--replayed",
+        action="store_true",
+        help="also replay the demos through the keyframe executor (`mgpp collect --replay-from`, ~1 s a demo) "
+        "and train on both: the states a closed-loop policy is in",
+    )
     s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     s.set_defaults(func=_cmd_quickstart)
     return p
@@ -720,6 +747,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:  # a mistake in what was given: one line, no traceback
         print(f"mgpp {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`mgpp dataset inspect DIR | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit-time flush stays quiet
+        return 141  # what a shell reports for a process ended by SIGPIPE
     except Exception:  # anything else is ours to fix: keep the traceback
         traceback.print_exc()
         print(

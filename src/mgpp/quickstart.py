@@ -26,6 +26,7 @@ class QuickstartConfig:
     steps: int = 1000  # training steps at the cpu preset
     lr: float = 1e-3  # AdamW peak learning rate (mgpp train's default)
     augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
+    replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)
     episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
     workers: int = 2  # evaluation processes
@@ -52,14 +53,21 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     log(f"[1/4] collecting {cfg.demos} expert demos of {cfg.task} -> {demos}")
     t = time.perf_counter()
     collect(CollectConfig(cfg.task, cfg.demos, demos, resolution=cfg.resolution))
+    data = [demos]
+    if cfg.replayed:  # the states the executor reaches with the demos' discretized actions (~1 s a demo)
+        log(f"      replaying them through the keyframe executor -> {out / 'reached'}")
+        collect(
+            CollectConfig(cfg.task, cfg.demos, out / "reached", resolution=cfg.resolution, replay_from=demos)
+        )
+        data.append(out / "reached")
     times["collect"] = time.perf_counter() - t
 
     log(f"[2/4] training {cfg.method} (cpu preset) for {cfg.steps} steps -> {run_dir}")
     t = time.perf_counter()
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
     agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
-    tc = TrainConfig(data=[str(demos)], out=str(run_dir), steps=cfg.steps, lr=cfg.lr, seed=cfg.seed,
-                     augment=cfg.augment,
+    tc = TrainConfig(data=[str(d) for d in data], out=str(run_dir), steps=cfg.steps, lr=cfg.lr,
+                     seed=cfg.seed, augment=cfg.augment,
                      save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
     if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
         chosen = ("method", "preset", "lr", "seed", "augment")
@@ -104,7 +112,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
         _report(
             cfg,
             info,
-            format_summary(summarize(demos)),
+            "\n\n".join(format_summary(summarize(d)) for d in data),
             grids,
             curves,
             times,

@@ -197,3 +197,59 @@ def test_second_collection_on_one_folder_exits_at_once(tmp_path):
     killed.wait()
     subprocess.run(_collect_cmd(out, n + 1), check=True, capture_output=True)
     assert len(load_manifest(out)["episodes"]) == n + 1
+
+
+def test_replayed_collection_records_the_executor_states_with_the_sent_targets(tmp_path):
+    from mgpp.data.replayed import replay_actions
+    from mgpp.data.samples import SampleDataset, action_keyframes, build_samples
+    from mgpp.errors import UserError
+    from mgpp.geometry.discretize import discretize_arm
+    from mgpp.geometry.voxel import SCENE_BOUNDS
+    from mgpp.sim.types import ARMS
+
+    task, src, out = "bimanual_lift_tray", tmp_path / "demos", tmp_path / "reached"
+    collect(CollectConfig(task, 2, src, resolution=16, cameras=("front",), progress=False))
+    cfg = CollectConfig(task, 2, out, resolution=16, cameras=("front",), progress=False, replay_from=src)
+    collect(cfg)
+    assert validate_dataset(out) == []
+    manifest = load_manifest(out)
+    assert manifest["replayed_from"]["voxel_size"] == 50
+    demos = [read_episode(src / e["file"], load_images=False) for e in load_manifest(src)["episodes"]]
+    index = build_samples(out, cameras=["front"])
+    dataset = SampleDataset(index, ["front"])
+    for n, entry in enumerate(manifest["episodes"]):
+        rec, demo = read_episode(out / entry["file"], load_images=False), demos[n]
+        assert rec.replayed and rec.success and (rec.seed, rec.variation) == (demo.seed, demo.variation)
+        # stored: the start and each state the executor observed again, where it ended a keyframe step
+        assert rec.frame_index.tolist() == [0, *rec.keyframes.tolist()]
+        assert rec.keyframes.tolist() == rec.waypoints["reached_step"].tolist()
+        sent = replay_actions(demo, True, 50, SCENE_BOUNDS)[: len(rec.keyframes)]
+        reached = rec.dense["eef_pos"][rec.keyframes]  # [K, 2, 3]
+        commanded = np.stack([[a.arms[arm].pos for arm in ARMS] for a in sent])
+        assert np.abs(reached - commanded).max() < 0.02  # the executor's reach tolerance ...
+        demo_states = demo.dense["eef_pos"][action_keyframes(demo)[: len(reached)]]
+        assert np.abs(reached - demo_states).max() > 1e-3  # ... and not the demo's own states
+        # every sample targets the bins the replay sent, not those of the pose it reached
+        for i in [i for i, s in enumerate(index.samples) if s.file.endswith(entry["file"])]:
+            target = dataset[i]["target"]
+            action = sent[index.samples[i].actions_taken]
+            bins = [discretize_arm(action.arms[arm], SCENE_BOUNDS, 50) for arm in ARMS]
+            assert target["trans_index"].tolist() == [b.trans_index.tolist() for b in bins]
+            assert target["gripper_open"].tolist() == [b.gripper_open for b in bins]
+    with pytest.raises(UserError, match="holds bimanual_lift_tray demos, not bimanual_push_box"):
+        collect(
+            CollectConfig(
+                "bimanual_push_box", 1, tmp_path / "x", resolution=16, progress=False, replay_from=src
+            )
+        )
+    with pytest.raises(UserError, match="2 of 2 replayed demos .* fewer than --episodes 3"):
+        collect(
+            CollectConfig(task, 3, out, resolution=16, cameras=("front",), progress=False, replay_from=src)
+        )
+    flag = subprocess.run(
+        [*MGPP, "collect", "--task", task, "--episodes", "1", "--out", str(tmp_path / "y")]
+        + ["--voxel-size", "100"],
+        capture_output=True,
+        text=True,
+    )
+    assert flag.returncode == 2 and "only applies with --replay-from" in flag.stderr

@@ -22,7 +22,17 @@ from mgpp.data.episode import (
 
 
 def assert_records_equal(a, b):
-    for k in ("task", "seed", "variation", "instruction", "success", "resolution", "cameras", "roles"):
+    for k in (
+        "task",
+        "seed",
+        "variation",
+        "instruction",
+        "success",
+        "resolution",
+        "cameras",
+        "roles",
+        "replayed",
+    ):
         assert getattr(a, k) == getattr(b, k), k
         assert type(getattr(a, k)) is type(getattr(b, k)), k
     assert a.instance_names == b.instance_names
@@ -49,6 +59,17 @@ def test_round_trip(tmp_path, record):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000000.h5"]
     validate_episode(path)
     assert_records_equal(read_episode(path), record)
+
+
+def test_replayed_flag_round_trips_and_files_without_it_are_expert_demos(tmp_path, record):
+    path = tmp_path / "e.h5"
+    record.replayed = True
+    write_episode(path, record)
+    assert read_episode(path, load_images=False).replayed
+    with h5py.File(path, "r+") as h5:  # a file written before the attribute existed
+        del h5.attrs["replayed"]
+    validate_episode(path)
+    assert not read_episode(path, load_images=False).replayed
 
 
 def test_round_trip_empty_sim_state_and_no_waypoints(tmp_path, record):

@@ -6,11 +6,13 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from mgpp.data.dataset import load_manifest
 from mgpp.errors import UserError
 from mgpp.eval.report import compare, comparison, markdown_table
 from mgpp.eval.rollout import EvalConfig, check_seeds, evaluate, load_agent, run_episode
@@ -47,6 +49,14 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     assert "| `mgpp` |" in report and "![render grid](renders/" in report
     assert "Decoding: a no-op repeated on the next step is decoded again" in report  # avoid_noop, the default
     assert (quickstart / "training_curves.png").exists()
+    # trained on the demo and on its replay through the executor, both listed in the report
+    reached = load_manifest(quickstart / "reached")
+    assert len(reached["episodes"]) == 1 and reached["replayed_from"]["data"] == str(
+        (quickstart / "demos").resolve()
+    )
+    saved = json.loads((quickstart / "train" / "config.json").read_text())["train"]["data"]
+    assert [Path(d).name for d in saved] == ["demos", "reached"]
+    assert report.count("episodes 1") >= 2 and "replayed through the executor" in report
 
 
 def test_seeds_of_training_demos_are_refused(quickstart):

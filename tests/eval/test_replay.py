@@ -13,8 +13,9 @@ import pytest
 from mgpp.data.collect import CollectConfig, collect
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import read_episode
+from mgpp.data.replayed import replay_actions
 from mgpp.data.samples import action_keyframes
-from mgpp.eval.replay import ReplayConfig, replay, replay_actions
+from mgpp.eval.replay import ReplayConfig, replay
 from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.sim.executor import WORKSPACE_BOUNDS
 from mgpp.sim.tasks import task_names

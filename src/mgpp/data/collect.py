@@ -7,6 +7,11 @@ control step) re-rendered by restoring their states. So no camera is rendered fo
 Resuming: attempts are made with seeds ``seed, seed + 1, ...``; the manifest records every attempt,
 so a rerun of the same command continues with the next untried seed and ends with exactly N kept
 episodes. A file that was renamed into place but not yet entered in the manifest is adopted.
+
+``replay_from``: instead of the expert, each attempt replays the next demo of another dataset, its
+action keyframes discretized as a policy's, through the keyframe executor (`mgpp.data.replayed`), from
+that demo's seed and variation. Its keyframes are where the executor observed again, and only those
+frames are stored: the states a closed-loop policy that predicts the right bins is asked from.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from mgpp.data.episode import (
 )
 from mgpp.data.keyframes import discover_keyframes, stored_frame_indices
 from mgpp.errors import UserError
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
 from mgpp.sim.types import ARMS, CAMERAS
 
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
@@ -61,13 +67,23 @@ class CollectConfig:
     fast_render: bool = True  # decimated meshes, no shadows/MSAA
     expert_jitter: float = 0.0  # metres of DART-style noise on the expert's tolerant waypoints (0 = exact)
     progress: bool = True
+    replay_from: Path | None = None  # a dataset of this task whose demos are replayed instead of the expert
+    voxel_size: int = CPU_VOXEL_SIZE  # replay_from: grid side the replayed actions are discretized at
+    bounds: tuple[float, ...] = SCENE_BOUNDS  # replay_from: that grid's bounds
 
 
-def record_episode(env, seed: int, frame_every: int = 10) -> tuple[EpisodeRecord, str | None]:
-    """Run the task expert from `seed` and return the episode (images rendered at stored frames only)."""
+def record_episode(
+    env, seed: int, frame_every: int = 10, replay: tuple[int, list] | None = None
+) -> tuple[EpisodeRecord, str | None]:
+    """Run the task expert from `seed` and return the episode (images rendered at stored frames only).
+
+    ``replay`` (variation, BimanualActions): send those keyframe actions instead (`run_replay`); the
+    keyframes are then the steps where the executor observed again, and only they (and step 0) are
+    stored, whatever ``frame_every``."""
+    from mgpp.data.replayed import run_replay
     from mgpp.sim.experts import run_expert
 
-    env.reset(seed, images=False)
+    env.reset(seed, variation=None if replay is None else replay[0], images=False)
     observations = [env.observe([])]
     states = [env.sim_state()]
 
@@ -75,10 +91,14 @@ def record_episode(env, seed: int, frame_every: int = 10) -> tuple[EpisodeRecord
         observations.append(env.observe([]))
         states.append(env.sim_state())
 
-    run = run_expert(env, on_step)
+    run = run_expert(env, on_step) if replay is None else run_replay(env, replay[1], on_step)
     dense = dense_from_observations(observations, np.stack(states))
-    keyframes = discover_keyframes(dense["gripper_open"], dense["joint_vel"])
-    stored = stored_frame_indices(len(observations), keyframes, every=frame_every)
+    if replay is None:
+        keyframes = discover_keyframes(dense["gripper_open"], dense["joint_vel"])
+        stored = stored_frame_indices(len(observations), keyframes, every=frame_every)
+    else:
+        keyframes = sorted({s for s in run.reached_steps if s > 0})
+        stored = [0, *keyframes]
     frames: dict[str, dict[str, list]] = {cam: {} for cam in env.cameras}
     for i in stored:
         env.set_sim_state(states[i])
@@ -101,6 +121,7 @@ def record_episode(env, seed: int, frame_every: int = 10) -> tuple[EpisodeRecord
         waypoints=waypoints,
         instance_names=dict(env.instance_names),
         roles={"stabilizing": env.info.stabilizing_arm, "acting": env.info.acting_arm},
+        replayed=replay is not None,
     )
     return rec, run.error
 
@@ -137,6 +158,18 @@ def _new_manifest(cfg: CollectConfig, env) -> dict:
         "attempts": [],  # every expert attempt: seed, success, error (failed ones are not stored)
         "first_seed": cfg.seed,
         "expert_jitter": cfg.expert_jitter,
+        "replayed_from": _replay_source(cfg),
+    }
+
+
+def _replay_source(cfg: CollectConfig) -> dict | None:
+    """What the manifest records of ``replay_from`` (None for expert demos)."""
+    if cfg.replay_from is None:
+        return None
+    return {
+        "data": str(Path(cfg.replay_from).resolve()),
+        "voxel_size": cfg.voxel_size,
+        "bounds": list(cfg.bounds),
     }
 
 
@@ -146,14 +179,15 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
         "resolution": cfg.resolution,
         "cameras": list(cfg.cameras),
         "expert_jitter": cfg.expert_jitter,
+        "replayed_from": _replay_source(cfg),
     }
-    held = {"expert_jitter": 0.0, **manifest}  # datasets from before the option hold exact demos
+    held = {"expert_jitter": 0.0, "replayed_from": None, **manifest}  # older datasets: exact expert demos
     for key, value in want.items():
         if held[key] != value:
             raise UserError(
                 f"{out}: holds {key}={held[key]!r} but this collection asks for {value!r}; use another --out"
             )
-    if manifest.get("first_seed", cfg.seed) != cfg.seed:
+    if cfg.replay_from is None and manifest.get("first_seed", cfg.seed) != cfg.seed:
         raise UserError(
             f"{out}: was collected from --seed {manifest['first_seed']}, not {cfg.seed}; "
             "resume with the same seed or use another --out"
@@ -196,6 +230,26 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
             manifest["attempts"].append({"seed": rec.seed, "success": rec.success, "error": None})
 
 
+def _replay_demos(cfg: CollectConfig) -> list:
+    """One loader per demo of ``cfg.replay_from``: () -> (seed, variation, discretized keyframe actions)."""
+    from mgpp.data.dataset import entry_path
+    from mgpp.data.replayed import replay_actions
+
+    src = Path(cfg.replay_from)
+    manifest = load_manifest(src)
+    if manifest["task"] != cfg.task:
+        raise UserError(f"collect: --replay-from {src} holds {manifest['task']} demos, not {cfg.task}")
+
+    def loader(entry: dict):
+        def load() -> tuple[int, int, list]:
+            rec = read_episode(entry_path(src, entry), load_images=False)
+            return rec.seed, rec.variation, replay_actions(rec, True, cfg.voxel_size, cfg.bounds)
+
+        return load
+
+    return [loader(e) for e in manifest["episodes"]]
+
+
 def collect(cfg: CollectConfig) -> dict:
     """Collect until `cfg.episodes` episodes are stored; returns the manifest. Safe to rerun; a second
     collection on the same folder raises DatasetBusy at once (one writer per folder)."""
@@ -230,6 +284,9 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
         _adopt_orphans(out, manifest)
         write_manifest(out, manifest)
         max_attempts = cfg.episodes * cfg.max_attempts_factor + 5
+        source = _replay_demos(cfg) if cfg.replay_from is not None else None
+        if source is not None:
+            max_attempts = len(source)
         bar = tqdm(
             total=cfg.episodes,
             initial=min(len(manifest["episodes"]), cfg.episodes),
@@ -239,14 +296,23 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
         )
         while len(manifest["episodes"]) < cfg.episodes:
             tried = len(manifest["attempts"])
+            if tried >= max_attempts and source is not None:
+                raise UserError(
+                    f"{cfg.task}: {len(manifest['episodes'])} of {tried} replayed demos of {cfg.replay_from} "
+                    f"succeeded, fewer than --episodes {cfg.episodes} (the failures are in the manifest)"
+                )
             if tried >= max_attempts:
                 raise UserError(
                     f"{cfg.task}: only {len(manifest['episodes'])} successful demos in {tried} attempts; "
                     "the expert fails too often"
                 )
-            seed = cfg.seed + tried
             t0 = time.time()
-            rec, error = record_episode(env, seed, cfg.frame_every)
+            if source is None:
+                seed = cfg.seed + tried
+                rec, error = record_episode(env, seed, cfg.frame_every)
+            else:
+                seed, variation, actions = source[tried]()
+                rec, error = record_episode(env, seed, replay=(variation, actions))
             if rec.success:
                 index = len(manifest["episodes"])
                 write_episode(episode_path(out, index), rec)

@@ -171,6 +171,7 @@ def summarize(dataset_dir: Path) -> dict:
         "resolution": m["resolution"],
         "instruction_variations": len(m["instruction_variations"]),
         "mib": _disk_bytes(dataset_dir) / 2**20,
+        "replayed_from": (m.get("replayed_from") or {}).get("data"),  # collect --replay-from's source
         "per_episode": [{k: e[k] for k in ENTRY_FIELDS} for e in eps],
     }
 
@@ -180,6 +181,11 @@ def format_summary(summary: dict, max_rows: int = 20) -> str:
     s = summary
     lines = [
         f"dataset {s['dir']}  task {s['task']}",
+        *(
+            [f"  the demos of {s['replayed_from']} replayed through the executor"]
+            if s.get("replayed_from")
+            else []
+        ),
         f"  episodes {s['episodes']}  success {s['successes']}/{s['episodes']}"
         f" ({100 * s['success_rate']:.1f}%)",
         f"  stored frames {s['stored_frames']}  keyframes/episode {s['keyframes_mean']:.1f}"

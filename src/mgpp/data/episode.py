@@ -2,7 +2,8 @@
 
 Layout (SCHEMA_VERSION 1), arm axis in ``ARMS`` order (right, left):
   attrs      schema_version, task, seed, variation, instruction, success, num_control_steps, resolution,
-             cameras (JSON list), instance_names (JSON {id: name}), roles (JSON), complete (written last)
+             cameras (JSON list), instance_names (JSON {id: name}), roles (JSON), complete (written last);
+             optional: replayed (bool, default false: see EpisodeRecord.replayed)
   dense/     DENSE_FIELDS, one row per control step
   keyframes  [K] int64 control steps;  frame_index [F] int64 control step of each stored frame
   frames/<camera>/  FRAME_FIELDS, one row per stored frame (proprio of a frame is dense[frame_index])
@@ -87,6 +88,10 @@ class EpisodeRecord:
     waypoints: dict[str, np.ndarray]  # WAYPOINT_FIELDS, [W, ...]
     instance_names: dict[int, str] = field(default_factory=dict)  # seg id -> name
     roles: dict[str, str] = field(default_factory=dict)  # {"stabilizing": arm, "acting": arm}
+    # a demo replayed through the keyframe executor (mgpp.data.replayed): its keyframe actions are the
+    # waypoints it sent, not the poses it reached (those sit up to the executor's tolerance off, sometimes
+    # a voxel over)
+    replayed: bool = False
 
     @property
     def num_control_steps(self) -> int:
@@ -208,6 +213,7 @@ def write_episode(path: Path, rec: EpisodeRecord) -> None:
             a["cameras"] = json.dumps(list(rec.cameras))
             a["instance_names"] = json.dumps({str(k): v for k, v in rec.instance_names.items()})
             a["roles"] = json.dumps(rec.roles)
+            a["replayed"] = bool(rec.replayed)
             dense = h5.create_group("dense")
             for k, (_, dtype) in DENSE_FIELDS.items():
                 _create(dense, k, rec.dense[k], dtype)
@@ -333,6 +339,7 @@ def read_episode(
                 waypoints={k: h5[f"waypoints/{k}"][()] for k in WAYPOINT_FIELDS},
                 instance_names={int(k): v for k, v in json.loads(_str(a["instance_names"])).items()},
                 roles=json.loads(_str(a["roles"])),
+                replayed=bool(a.get("replayed", False)),
             )
         except (OSError, KeyError) as e:  # corrupt chunk or missing dataset
             raise EpisodeError(path, f"read failed ({e})") from e

@@ -236,7 +236,19 @@ def ignore_collisions_at(rec: EpisodeRecord, step: int) -> np.ndarray:
 
 
 def keyframe_action(rec: EpisodeRecord, step: int) -> dict[str, np.ndarray]:
-    """Both arms' expert action at keyframe control step ``step``: what a sample targets and replay sends."""
+    """Both arms' expert action at keyframe control step ``step``: what a sample targets and replay sends.
+
+    An expert demo's is the pose it reached there (PerAct2); a replayed demo's (``rec.replayed``) is the
+    action the replay sent, the waypoint that ended at ``step``."""
+    if rec.replayed:
+        w = rec.waypoints
+        (row,) = np.flatnonzero(w["reached_step"] == step)
+        return {
+            "pos": w["arm_pos"][row].astype(np.float32),
+            "quat": w["arm_quat"][row].astype(np.float32),
+            "gripper_open": w["gripper_open"][row].astype(np.float32),
+            "ignore_collisions": w["ignore_collisions"][row].astype(np.float32),
+        }
     d = rec.dense
     return {
         "pos": d["eef_pos"][step].astype(np.float32),  # [2, 3]

@@ -3,9 +3,9 @@ representation.
 
 Each episode is reset from its own seed and sent its expert keyframe actions (the targets training
 uses) one keyframe step at a time, as a policy would send them, until the task succeeds or the
-keyframes run out. With ``discretize`` every action first goes through the policy's representation:
-voxel index at the grid size, Euler bins, 0/1 flags, then back to bin centres and clipped into the
-workspace, exactly as `mgpp.models.modeling_mgpp.decode_actions` decodes a prediction. A task whose
+keyframes run out. With ``discretize`` every action first goes through the policy's representation
+(`mgpp.data.replayed.replay_actions`), exactly as `mgpp.models.modeling_mgpp.decode_actions` decodes a
+prediction. A task whose
 discretized replay fails cannot be solved by a policy that predicts the right bins.
 """
 
@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mgpp.data.replayed import replay_actions
 from mgpp.errors import UserError
 from mgpp.fileio import atomic_write_json
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
@@ -45,34 +46,6 @@ class ReplayEpisode:
     pos_error_cm: list[dict[str, float]] = field(default_factory=list)  # per step, per arm: reached - target
     rot_error_deg: list[dict[str, float]] = field(default_factory=list)
     target_shift_cm: list[dict[str, float]] = field(default_factory=list)  # sent - stored (discretization)
-
-
-def replay_actions(
-    rec: Any, discretize: bool, voxel_size: int, bounds: Any, merge_pos_m: float = 0.01
-) -> list[Any]:
-    """The BimanualActions a replay sends for episode record ``rec``, one per action keyframe."""
-    from mgpp.data.samples import action_keyframes, keyframe_action
-    from mgpp.geometry.discretize import clip_to_bounds, continuous_arm, discretize_arm
-    from mgpp.sim.executor import WORKSPACE_BOUNDS
-    from mgpp.sim.types import ARMS, ArmAction, BimanualAction
-
-    out = []
-    for step in action_keyframes(rec, merge_pos_m).tolist():
-        a = keyframe_action(rec, int(step))
-        arms = {}
-        for j, arm in enumerate(ARMS):
-            act = ArmAction(
-                np.asarray(a["pos"][j], np.float64),
-                np.asarray(a["quat"][j], np.float64),
-                float(a["gripper_open"][j]),
-                float(a["ignore_collisions"][j]),
-            )
-            if discretize:
-                act = continuous_arm(discretize_arm(act, bounds, voxel_size), bounds, voxel_size)
-                act.pos = clip_to_bounds(act.pos, WORKSPACE_BOUNDS)
-            arms[arm] = act
-        out.append(BimanualAction(arms))
-    return out
 
 
 def replay_episode(env: Any, rec: Any, cfg: ReplayConfig) -> ReplayEpisode:
