@@ -242,7 +242,10 @@ def keyframe_action(rec: EpisodeRecord, step: int) -> dict[str, np.ndarray]:
     action the replay sent, the waypoint that ended at ``step``."""
     if rec.replayed:
         w = rec.waypoints
-        (row,) = np.flatnonzero(w["reached_step"] == step)
+        ended = np.flatnonzero(w["reached_step"] == step)
+        if not ended.size:
+            raise ValueError(f"replayed episode: no waypoint ended at keyframe {step}")
+        row = int(ended[-1])  # the last one sent, should a move have ended where the one before it did
         return {
             "pos": w["arm_pos"][row].astype(np.float32),
             "quat": w["arm_quat"][row].astype(np.float32),
