@@ -21,7 +21,8 @@ for folder in sys.argv[1:]:
     for s in build_samples(folder).samples:
         rec = records.get(s.file) or records.setdefault(s.file, read_episode(s.file, load_images=False))
         start, target = (
-            world_to_voxel(rec.dense["eef_pos"][t], SCENE_BOUNDS, CPU_VOXEL_SIZE) for t in (s.start_step, s.next_step)
+            world_to_voxel(rec.dense["eef_pos"][t], SCENE_BOUNDS, CPU_VOXEL_SIZE)
+            for t in (s.start_step, s.next_step)
         )
         grips = [rec.dense["gripper_open"][t] > 0.5 for t in (s.start_step, s.next_step)]
         stays = (np.abs(start - target).max(-1) <= 1) & (grips[0] == grips[1])  # [2] per arm

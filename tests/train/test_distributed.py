@@ -63,6 +63,7 @@ WORKER = textwrap.dedent(
     barrier(info)
     with open(f"{out}/rank{info.rank}.json", "w") as f:
         json.dump(result, f)
+    del model, opt  # the DDP wrapper holds the process group (see cleanup)
     cleanup(info)
     """
 )

@@ -348,6 +348,7 @@ class Trainer:
         try:
             return self._fit(dist)
         finally:
+            self.model = getattr(self, "agent", None)  # the DDP wrapper holds the process group
             cleanup(dist)
 
     def _fit(self, dist: DistInfo) -> dict[str, Any]:
