@@ -63,12 +63,13 @@ def test_non_positive_counts(tmp_path, args):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("flag", ["--min-arm-separation", "--keep-arm-order"])
 @pytest.mark.parametrize("value", ["-0.1", "nan", "inf", "ten"])
-def test_min_arm_separation_must_be_a_distance(tmp_path, value):
-    res = _run("eval", "--checkpoint", "c", "--task", "bimanual_push_box", "--min-arm-separation", value,
+def test_decoding_distances_must_be_distances(tmp_path, value, flag):
+    res = _run("eval", "--checkpoint", "c", "--task", "bimanual_push_box", flag, value,
                "--out", str(tmp_path / "o"))  # fmt: skip
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert res.stderr.splitlines()[-1].startswith("mgpp eval: error: argument --min-arm-separation: ")
+    assert res.stderr.splitlines()[-1].startswith(f"mgpp eval: error: argument {flag}: ")
     assert not (tmp_path / "o").exists()
 
 

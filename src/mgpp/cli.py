@@ -197,6 +197,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         device=args.device,
         min_arm_separation=args.min_arm_separation,
         avoid_noop=args.avoid_noop,
+        keep_arm_order=args.keep_arm_order,
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -645,6 +646,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="decode the two arms' targets jointly when their peaks lie closer than M metres (two grippers "
         "cannot share one grasp; at most half the grid's diagonal); default: the checkpoint's "
         "policy.min_arm_separation (0 = off)",
+    )
+    s.add_argument(
+        "--keep-arm-order",
+        type=_metres,
+        default=None,
+        metavar="M",
+        help="keep the arms' current left-right order: decode the two targets jointly when they would swap "
+        "sides or lie closer than M metres along y (arms side by side collide when one reaches past the "
+        "other); default: the checkpoint's policy.keep_arm_order (0 = off)",
     )
     s.add_argument(
         "--avoid-noop",

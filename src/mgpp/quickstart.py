@@ -184,7 +184,16 @@ def _decoding(info: dict) -> str:
     else:
         noop = "plain argmax (`--no-avoid-noop`)"
     sep = info.get("min_arm_separation") or 0.0
-    return noop + (f"; arms' targets at least {sep:g} m apart (`--min-arm-separation`)" if sep else "")
+    order = info.get("keep_arm_order") or 0.0
+    return (
+        noop
+        + (f"; arms' targets at least {sep:g} m apart (`--min-arm-separation`)" if sep else "")
+        + (
+            f"; arms kept in their left-right order, {order:g} m apart in y (`--keep-arm-order`)"
+            if order
+            else ""
+        )
+    )
 
 
 def _render_section(cfg, grids, rel) -> str:  # noqa: ANN001

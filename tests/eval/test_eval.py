@@ -141,6 +141,10 @@ def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun
     assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0  # on: the checkpoint's (the default)
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["avoid_noop"] for r in records] == [False, False, True]  # a third decoding: rerun
+    ordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.1}), progress=False)
+    assert ordered["keep_arm_order"] == 0.1 and plain["keep_arm_order"] == 0.0
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["keep_arm_order"] for r in records] == [0.0, 0.0, 0.0, 0.1]  # a fourth: rerun
 
 
 def test_episodes_logged_before_a_decoding_setting_count_as_decoded_without_it(tmp_path):
@@ -155,6 +159,7 @@ def test_episodes_logged_before_a_decoding_setting_count_as_decoded_without_it(t
     ]
     assert _done_episodes(log, "C", 25, {"min_arm_separation": 0.1}) == {}
     assert _done_episodes(log, "C", 25, {"avoid_noop": True}) == {}
+    assert _done_episodes(log, "C", 25, {"keep_arm_order": 0.1}) == {}
 
 
 def _info(method: str, seed: int, rates: dict[str, float]) -> dict:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -453,3 +455,48 @@ def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms
             kept = agent.act(v, batch)
             assert agent._avoid_noop(v, batch, kept) is kept
         assert agent.noop_repairs == 2
+
+
+@pytest.mark.parametrize("option", ["plain", "arm_conditioning"])
+def test_keep_arm_order_decodes_a_pair_that_would_swap_the_arms_sides_again(
+    dataset, language, tiny_config, option
+):
+    from dataclasses import replace
+
+    from mgpp.geometry.voxel import world_to_voxel
+
+    cfg = tiny_config("peract2")
+    extra = {"arm_conditioning": True} if option == "arm_conditioning" else {}
+    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0, **extra)
+    agent = MGPPAgent(cfg).eval()
+    batch = _inputs(dataset, cfg, language)
+    S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
+    gap_m = 0.1
+    voxel_y = (bounds[4] - bounds[1]) / S
+
+    def y_index(action, arm: str) -> int:
+        return int(world_to_voxel(torch.from_numpy(action.arms[arm].pos).float(), bounds, S)[1])
+
+    with torch.no_grad():
+        plain = agent.select_action(batch)[0]
+        plain_gap = y_index(plain, ARMS[1]) - y_index(plain, ARMS[0])
+        assert plain_gap != 0  # the fixture's pair lies in two y slices: both orders can be asked
+        # put the arms now in the order the plain pair does not keep by the gap (the left arm on the
+        # other side of the right one, or the plain pair too close)
+        order = -1 if plain_gap >= 0 else 1
+        batch["pose"]["pos"][0, 1, 1] = batch["pose"]["pos"][0, 0, 1] + 0.2 * order
+        agent.cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=gap_m))
+        kept = agent.select_action(batch)[0]
+    assert agent.order_repairs == 1
+    gap = (y_index(kept, ARMS[1]) - y_index(kept, ARMS[0])) * order
+    # in their current order, the gap apart (the workspace clip may move a border voxel by one)
+    assert gap >= math.ceil(gap_m / voxel_y) - 1
+    if option == "arm_conditioning":  # the left arm's heatmap read the right arm's peak, which stays
+        assert kept.arms[ARMS[0]].pos.tolist() == plain.arms[ARMS[0]].pos.tolist()
+    # the arms now in the plain pair's own order, far enough apart: it is left as it is
+    batch["pose"]["pos"][0, 1, 1] = batch["pose"]["pos"][0, 0, 1] - 0.2 * order
+    agent.cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=voxel_y * 0.5))
+    with torch.no_grad():
+        again = agent.select_action(batch)[0]
+    assert agent.order_repairs == 1
+    assert [again.arms[a].pos.tolist() for a in ARMS] == [plain.arms[a].pos.tolist() for a in ARMS]

@@ -18,6 +18,7 @@ from mgpp.models.policy import (
     gaussian_voxel_target,
     language_film,
     local_cubes,
+    ordered_peaks,
     policy_losses,
     pose_features,
     refine_centre,
@@ -665,6 +666,49 @@ def test_separated_peaks_moves_the_less_costly_arm_off_a_shared_voxel() -> None:
     pair = separated_peaks(rand, m, 0.05)
     gap = ((pair[:, 0] - pair[:, 1]).float() * torch.tensor(m)).norm(dim=-1)
     assert (gap >= 0.05).all()
+
+
+def test_ordered_peaks_keeps_the_arms_current_left_right_order() -> None:
+    s = 10
+    trans = torch.zeros(1, 2, s, s, s)
+    trans[0, 0, 4, 7, 2] = 9.0  # arm 0 (right) sure of y 7 ...
+    trans[0, 0, 3, 2, 1] = 7.0  # ... its best voxel below y 5 is 2 nats worse
+    trans[0, 1, 5, 3, 6] = 8.0  # arm 1 (left) sure of y 3: the two would swap sides
+    trans[0, 1, 6, 8, 4] = 3.0  # its best voxel above y 7 is 5 nats worse
+    right_of = torch.tensor([1])  # arm 1 now at larger y
+    assert translation_argmax(trans)[0].tolist() == [[4, 7, 2], [5, 3, 6]]
+    # the cheapest ordered pair one voxel apart in y: the right arm moves to y 2 (2 nats)
+    got = ordered_peaks(trans, translation_argmax(trans), right_of, 1)
+    assert got[0].tolist() == [[3, 2, 1], [5, 3, 6]]
+    # two voxels apart, y 2 and 3 no longer do: both arms move (7 nats; the right arm alone below y 2: 9)
+    assert ordered_peaks(trans, translation_argmax(trans), right_of, 2)[0].tolist() == [[3, 2, 1], [6, 8, 4]]
+    # only the left arm may move (arm_conditioning): it goes above the right arm's y 7
+    assert ordered_peaks(trans, translation_argmax(trans), right_of, 1, movable=(1,))[0].tolist() == [
+        [4, 7, 2],
+        [6, 8, 4],
+    ]
+    # the arms the other way round now: the plain pair keeps that order and stays
+    assert (
+        ordered_peaks(trans, translation_argmax(trans), -right_of, 2).tolist()
+        == translation_argmax(trans).tolist()
+    )
+    # every repaired pair keeps the order by the gap (random heatmaps, both orders)
+    rand = torch.randn(6, 2, s, s, s) * 3
+    order = torch.tensor([1, -1, 1, -1, 1, -1])
+    pair = ordered_peaks(rand, translation_argmax(rand), order, 3)
+    assert ((pair[:, 1, 1] - pair[:, 0, 1]) * order >= 3).all()
+    kept = ((translation_argmax(rand)[:, 1, 1] - translation_argmax(rand)[:, 0, 1]) * order >= 3).tolist()
+    for b, ok in enumerate(kept):  # rows already in order are left as they were
+        if ok:
+            assert pair[b].tolist() == translation_argmax(rand)[b].tolist()
+    # only the left arm movable and the right arm's peak on the grid's +y edge: no ordered pair, no repair
+    edge = torch.zeros(1, 2, s, s, s)
+    edge[0, 0, 1, s - 1, 1] = 5.0
+    edge[0, 1, 2, 4, 2] = 5.0
+    peak = translation_argmax(edge)
+    assert ordered_peaks(edge, peak, right_of, 1, movable=(1,)).tolist() == peak.tolist()
+    with pytest.raises(ValueError, match="keep_arm_order"):
+        _tiny(10, keep_arm_order=float("nan"))
 
 
 def test_min_arm_separation_decodes_the_arms_apart_at_inference_only() -> None:

@@ -32,7 +32,7 @@ EPISODES = 25  # episodes per task (RLBench2)
 START_SEED = 1000  # first evaluation seed; collection starts at 0, so defaults never overlap
 # inference-only policy settings an evaluation decodes with (`PolicyConfig`), with their off values: each
 # episode record carries them, and a rerun reuses only the episodes decoded the same way
-DECODING = {"min_arm_separation": 0.0, "avoid_noop": False}
+DECODING = {"min_arm_separation": 0.0, "keep_arm_order": 0.0, "avoid_noop": False}
 
 
 @dataclass
@@ -52,6 +52,8 @@ class EvalConfig:
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
     min_arm_separation: float | None = None  # metres between the arms' decoded targets
     # (policy.min_arm_separation, inference only); None = the checkpoint's own value
+    keep_arm_order: float | None = None  # metres along y the targets keep the arms' left-right order by
+    # (policy.keep_arm_order, inference only); None = the checkpoint's own value
     avoid_noop: bool | None = None  # decode again an action that would leave both arms as they are
     # (policy.avoid_noop, inference only); None = the checkpoint's own value
 
@@ -79,10 +81,11 @@ def load_agent(
     device: str = "cpu",
     min_arm_separation: float | None = None,
     avoid_noop: bool | None = None,
+    keep_arm_order: float | None = None,
 ) -> tuple[Any, dict, Path, int]:
     """(agent in eval mode, the run's full config dict, checkpoint folder, its training step);
-    ``min_arm_separation`` (metres) and ``avoid_noop`` replace the checkpoint's inference-only policy
-    settings (None keeps them)."""
+    ``min_arm_separation``, ``keep_arm_order`` (metres) and ``avoid_noop`` replace the checkpoint's
+    inference-only policy settings (None keeps them)."""
     from mgpp.models.configuration_mgpp import AgentConfig
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
@@ -97,6 +100,8 @@ def load_agent(
         cfg = replace(cfg, policy=replace(cfg.policy, min_arm_separation=float(min_arm_separation)))
     if avoid_noop is not None:
         cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=bool(avoid_noop)))
+    if keep_arm_order is not None:
+        cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=float(keep_arm_order)))
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
@@ -309,7 +314,9 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
     torch.set_num_threads(threads)
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, cfg.min_arm_separation, cfg.avoid_noop)
+    agent, _, _, _ = load_agent(
+        cfg.checkpoint, cfg.device, cfg.min_arm_separation, cfg.avoid_noop, cfg.keep_arm_order
+    )
     language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
     _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
 
@@ -389,7 +396,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
-    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", cfg.min_arm_separation, cfg.avoid_noop)
+    agent, full, ckpt, step = load_agent(
+        cfg.checkpoint, "cpu", cfg.min_arm_separation, cfg.avoid_noop, cfg.keep_arm_order
+    )
     decoding = {k: getattr(agent.cfg.policy, k) for k in DECODING}  # the values every worker decodes with
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)
@@ -492,6 +501,7 @@ def eval_info(
         "train_seed": full.get("train", {}).get("seed"),
         "max_steps": cfg.max_steps,
         "min_arm_separation": cfg.min_arm_separation or 0.0,
+        "keep_arm_order": cfg.keep_arm_order or 0.0,
         "avoid_noop": bool(cfg.avoid_noop),
         "start_seed": cfg.start_seed,
         "per_task": per_task,

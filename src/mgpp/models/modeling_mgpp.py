@@ -15,6 +15,7 @@ representation (upstream's only reached a 1x1 conv). World-model actions are the
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -32,6 +33,7 @@ from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
 from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyOutput,
+    ordered_peaks,
     policy_losses,
     pose_features,
     stay_cubes,
@@ -77,6 +79,7 @@ class MGPPAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.rank = 0  # data-parallel rank (set by the trainer): one draw stream per rank
+        self.order_repairs = 0  # rows `select_action` decoded again under policy.keep_arm_order (eval traces)
         self.noop_repairs = 0  # rows `select_action` decoded again under policy.avoid_noop (eval traces)
         self._noop_before: Tensor | None = None  # [B] bool: each row's last executed action was a no-op
         spec = cfg.spec
@@ -305,9 +308,39 @@ class MGPPAgent(nn.Module):
         """Decode the policy's argmax bins into executor actions, one per batch row (arms in ARMS order)."""
         v = self.encode(batch)
         out = self.act(v, batch)
+        if self.cfg.policy.keep_arm_order > 0:
+            out = self._keep_arm_order(v, batch, out)
         if self.cfg.policy.avoid_noop:
             out = self._avoid_noop(v, batch, out)
         return decode_actions(out, self.cfg)
+
+    def _keep_arm_order(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
+        """`PolicyConfig.keep_arm_order`: rows whose targets would swap the arms' current left-right order
+        (or bring them closer than the gap along y) are decoded again with `ordered_peaks`, rotation,
+        gripper and collision read at the new voxels. A tie in y counts as arm 1 (left) on the +y side,
+        where its base is. With arm_conditioning only the left arm moves (its heatmap read the right's)."""
+        pos = batch["pose"]["pos"]  # [B, 2, 3] world, arms in ARMS order
+        order = torch.where(pos[:, 1, 1] >= pos[:, 0, 1], 1, -1).to(out.trans.device)
+        gap = max(1, math.ceil(self.cfg.policy.keep_arm_order / self.policy.voxel_metres[1] - 1e-6))
+        peak = translation_argmax(out.trans) if out.peak is None else out.peak
+        movable = (1,) if self.cfg.policy.arm_conditioning else (0, 1)
+        index = ordered_peaks(out.trans, peak, order, gap, movable)
+        rows = (index != peak).any(-1).any(-1)  # [B]
+        if not bool(rows.any()):
+            return out
+        self.order_repairs += int(rows.sum())
+        moved = self.act(v, batch, index)
+        return PolicyOutput(
+            trans=torch.where(rows[:, None, None, None, None], moved.trans, out.trans),
+            rot=torch.where(rows[:, None, None, None], moved.rot, out.rot),
+            gripper=torch.where(rows[:, None, None], moved.gripper, out.gripper),
+            collision=torch.where(rows[:, None, None], moved.collision, out.collision),
+            fine=out.fine,
+            fine_origin=out.fine_origin,
+            fine_factor=out.fine_factor,
+            peak=torch.where(rows[:, None, None], index, peak),
+            coarse=rows if out.coarse is None else rows | out.coarse,
+        )
 
     def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
         """`PolicyConfig.avoid_noop`: a row whose decoded action leaves both arms where they are (target

@@ -93,6 +93,12 @@ class PolicyConfig:
     # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
     # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
     # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
+    keep_arm_order: float = 0.0  # metres, inference only (no weights; `mgpp eval --keep-arm-order` sets it
+    # for a trained checkpoint): the two targets keep the arms' current left-right order along y, at least
+    # this far apart there; a pair that swaps or closes it is decoded jointly instead (`ordered_peaks`).
+    # Two arms mounted side by side collide when one reaches past the other: every "unreachable" failure of
+    # the quickstart-budget runs BI, BJ and BK ends with an arm's target on the other arm's half of the table;
+    # 0.1 took them from 28%, 12% to 36%, 24% (docs/experiments.md). 0 = off
     avoid_noop: bool = True  # inference only (no weights; `mgpp eval --avoid-noop / --no-avoid-noop` sets
     # it for a trained checkpoint): when the decoded action would change nothing for the second step in a
     # row, every arm's target within one voxel of where it is and its gripper as it is, each arm takes its
@@ -359,6 +365,11 @@ class BimanualPerceiver(nn.Module):
             raise UserError(
                 f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
                 f"got {cfg.min_arm_separation}"
+            )
+        if not 0 <= cfg.keep_arm_order <= 0.5 * (voxel_size - 1) * self.voxel_metres[1]:  # also refuses NaN
+            raise UserError(
+                f"keep_arm_order: must be between 0 and {0.5 * (voxel_size - 1) * self.voxel_metres[1]:.3f} "
+                f"metres (half the grid's width in y), got {cfg.keep_arm_order}"
             )
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
@@ -678,6 +689,41 @@ def separated_peaks(
     choice = torch.stack(scores, 1).argmax(1)  # [B]
     repaired = torch.stack(pairs, 1)[torch.arange(peak.shape[0], device=peak.device), choice]  # [B, 2, 3]
     return torch.where(close[:, None, None], repaired, peak)
+
+
+def ordered_peaks(
+    trans: Tensor,  # [B, 2, S, S, S] translation logits, arms in ARMS order
+    peak: Tensor,  # [B, 2, 3] int64 the decoded voxels
+    order: Tensor,  # [B] +1 where arm 1 now lies at larger y than arm 0, -1 where at smaller
+    min_gap: int,  # voxels along y between the two targets, >= 1
+    movable: tuple[int, ...] = (0, 1),  # arms a repair may move (arm_conditioning: the left arm only)
+) -> Tensor:  # [B, 2, 3] int64
+    """``peak``, except in rows where arm 1's y index minus arm 0's, times ``order``, is under ``min_gap``:
+    there the pair of best joint log-probability (each arm's log-softmax over the grid) among those that
+    keep the order, each arm at its best voxel of the y slice it takes. A row with no such pair (only one arm
+    movable, the other's peak at the grid's edge) keeps ``peak``."""
+    S = trans.shape[-1]
+    bad = (peak[:, 1, 1] - peak[:, 0, 1]) * order < min_gap  # [B]
+    if not bool(bad.any()):
+        return peak
+    logp = trans.flatten(2).log_softmax(-1).view_as(trans)  # [B, 2, x, y, z]
+    slice_best, where = logp.transpose(2, 3).flatten(3).max(-1)  # [B, 2, y]: best over (x, z) of each slice
+    y = torch.arange(S, device=trans.device)
+    ok = (y[None, :] - y[:, None])[None] * order[:, None, None] >= min_gap  # [B, y0, y1]
+    if 0 not in movable:
+        ok &= y[None, :, None] == peak[:, 0, 1, None, None]
+    if 1 not in movable:
+        ok &= y[None, None, :] == peak[:, 1, 1, None, None]
+    score = (slice_best[:, 0, :, None] + slice_best[:, 1, None, :]).masked_fill(~ok, float("-inf"))
+    best, flat = score.flatten(1).max(-1)  # [B]
+    bad &= torch.isfinite(best)
+    ys = torch.stack([flat // S, flat % S], 1)  # [B, 2]
+    xz = where.gather(2, ys[..., None])[..., 0]  # [B, 2] flat (x, z) within the slice
+    repaired = torch.stack([xz // S, ys, xz % S], -1)  # [B, 2, 3]
+    for arm in (0, 1):
+        if arm not in movable:
+            repaired[:, arm] = peak[:, arm]
+    return torch.where(bad[:, None, None], repaired, peak)
 
 
 def stay_cubes(current: Tensor, size: int) -> Tensor:  # current: [B, 2, 3] int64 -> [B, 2, S, S, S] bool
