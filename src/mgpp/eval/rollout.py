@@ -79,13 +79,11 @@ class EpisodeResult:
 def load_agent(
     checkpoint: str | Path,
     device: str = "cpu",
-    min_arm_separation: float | None = None,
-    avoid_noop: bool | None = None,
-    keep_arm_order: float | None = None,
+    decoding: dict[str, float | bool | None] | None = None,
 ) -> tuple[Any, dict, Path, int]:
     """(agent in eval mode, the run's full config dict, checkpoint folder, its training step);
-    ``min_arm_separation``, ``keep_arm_order`` (metres) and ``avoid_noop`` replace the checkpoint's
-    inference-only policy settings (None keeps them)."""
+    each ``decoding`` entry (a `DECODING` key) replaces the checkpoint's inference-only policy setting
+    (None keeps it)."""
     from mgpp.models.configuration_mgpp import AgentConfig
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
@@ -96,12 +94,9 @@ def load_agent(
         cfg = AgentConfig.from_dict(full["agent"])
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{path / 'config.json'}: {e}") from None
-    if min_arm_separation is not None:
-        cfg = replace(cfg, policy=replace(cfg.policy, min_arm_separation=float(min_arm_separation)))
-    if avoid_noop is not None:
-        cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=bool(avoid_noop)))
-    if keep_arm_order is not None:
-        cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=float(keep_arm_order)))
+    chosen = {k: type(DECODING[k])(v) for k, v in (decoding or {}).items() if v is not None}
+    if chosen:
+        cfg = replace(cfg, policy=replace(cfg.policy, **chosen))
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
@@ -314,9 +309,7 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
     torch.set_num_threads(threads)
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, _, _ = load_agent(
-        cfg.checkpoint, cfg.device, cfg.min_arm_separation, cfg.avoid_noop, cfg.keep_arm_order
-    )
+    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, {k: getattr(cfg, k) for k in DECODING})
     language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
     _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
 
@@ -396,9 +389,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
-    agent, full, ckpt, step = load_agent(
-        cfg.checkpoint, "cpu", cfg.min_arm_separation, cfg.avoid_noop, cfg.keep_arm_order
-    )
+    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", {k: getattr(cfg, k) for k in DECODING})
     decoding = {k: getattr(agent.cfg.policy, k) for k in DECODING}  # the values every worker decodes with
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)

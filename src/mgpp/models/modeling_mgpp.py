@@ -330,17 +330,7 @@ class MGPPAgent(nn.Module):
             return out
         self.order_repairs += int(rows.sum())
         moved = self.act(v, batch, index)
-        return PolicyOutput(
-            trans=torch.where(rows[:, None, None, None, None], moved.trans, out.trans),
-            rot=torch.where(rows[:, None, None, None], moved.rot, out.rot),
-            gripper=torch.where(rows[:, None, None], moved.gripper, out.gripper),
-            collision=torch.where(rows[:, None, None], moved.collision, out.collision),
-            fine=out.fine,
-            fine_origin=out.fine_origin,
-            fine_factor=out.fine_factor,
-            peak=torch.where(rows[:, None, None], index, peak),
-            coarse=rows if out.coarse is None else rows | out.coarse,
-        )
+        return _redecoded(out, moved, moved.trans, rows, index, peak)
 
     def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
         """`PolicyConfig.avoid_noop`: a row whose decoded action leaves both arms where they are (target
@@ -380,18 +370,31 @@ class MGPPAgent(nn.Module):
         left = self.act(v, batch, index).trans if self.cfg.policy.arm_conditioning else out.trans
         index[:, 1] = best(left, 1)
         moved = self.act(v, batch, index)  # rotation, gripper and collision read at the new voxels
-        rows = noop[:, None]
-        return PolicyOutput(
-            trans=torch.where(rows[..., None, None, None], moved.trans.masked_fill(stay, low), out.trans),
-            rot=torch.where(rows[..., None, None], moved.rot, out.rot),
-            gripper=torch.where(rows[..., None], moved.gripper, out.gripper),
-            collision=torch.where(rows[..., None], moved.collision, out.collision),
-            fine=out.fine,
-            fine_origin=out.fine_origin,
-            fine_factor=out.fine_factor,
-            peak=torch.where(rows[..., None], index, peak),
-            coarse=noop if out.coarse is None else noop | out.coarse,
-        )
+        return _redecoded(out, moved, moved.trans.masked_fill(stay, low), noop, index, peak)
+
+
+def _redecoded(
+    out: PolicyOutput,
+    moved: PolicyOutput,  # the policy read at the new voxels
+    trans: Tensor,  # [B, 2, S, S, S] the heatmaps the repaired rows keep
+    rows: Tensor,  # [B] bool: the repaired rows
+    index: Tensor,  # [B, 2, 3] int64 their new voxels
+    peak: Tensor,  # [B, 2, 3] int64 every row's decoded voxels before the repair
+) -> PolicyOutput:
+    """``out`` with the repaired ``rows`` taken from ``moved``; they go to their voxel's centre even with the
+    refine stage (its window sat on the old peak)."""
+    r = rows[:, None]
+    return PolicyOutput(
+        trans=torch.where(r[..., None, None, None], trans, out.trans),
+        rot=torch.where(r[..., None, None], moved.rot, out.rot),
+        gripper=torch.where(r[..., None], moved.gripper, out.gripper),
+        collision=torch.where(r[..., None], moved.collision, out.collision),
+        fine=out.fine,
+        fine_origin=out.fine_origin,
+        fine_factor=out.fine_factor,
+        peak=torch.where(r[..., None], index, peak),
+        coarse=rows if out.coarse is None else rows | out.coarse,
+    )
 
 
 def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:

@@ -366,10 +366,11 @@ class BimanualPerceiver(nn.Module):
                 f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
                 f"got {cfg.min_arm_separation}"
             )
-        if not 0 <= cfg.keep_arm_order <= 0.5 * (voxel_size - 1) * self.voxel_metres[1]:  # also refuses NaN
+        half_y = 0.5 * (voxel_size - 1) * self.voxel_metres[1]
+        if not 0 <= cfg.keep_arm_order <= half_y:  # also refuses NaN
             raise UserError(
-                f"keep_arm_order: must be between 0 and {0.5 * (voxel_size - 1) * self.voxel_metres[1]:.3f} "
-                f"metres (half the grid's width in y), got {cfg.keep_arm_order}"
+                f"keep_arm_order: must be between 0 and {half_y:.3f} metres (half the grid's width in y), "
+                f"got {cfg.keep_arm_order}"
             )
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:

@@ -105,7 +105,7 @@ def cleanup(info: DistInfo) -> None:
 
     Drop the DistributedDataParallel wrappers first: each holds the group, and a group still referenced
     at exit is torn down during interpreter finalization, where gloo's threads can abort the process
-    ("terminate called without an active exception": 1 in 20 two-rank CPU runs here, 0 in 40 without).
+    ("terminate called without an active exception": 1 in 60 two-rank CPU runs here, 0 in 100 without).
     """
     if info.distributed:
         gc.collect()  # wrappers left in reference cycles
