@@ -425,3 +425,22 @@ def test_retarget_settled_moves_exactly_the_settled_start_frames_one_keyframe_on
     assert settled_on(rec, a, b, grid)
     rec.dense["gripper_open"][b] = 1.0 - rec.dense["gripper_open"][a]
     assert not settled_on(rec, a, b, grid)
+
+
+def test_in_place_marks_the_arms_that_flip_their_gripper_within_a_voxel_of_where_they_are(index):
+    """`PolicyConfig.in_place_head`'s label, recomputed from each episode's own record."""
+    size = 50
+    ds = SampleDataset(index, CAMS, voxel_size=size)
+    cell = (np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])) / size
+    counts = Counter()
+    for k, s in enumerate(index.samples):
+        rec = read_episode(Path(s.file), load_images=False)
+        here = np.floor((rec.dense["eef_pos"][s.start_step] - SCENE_BOUNDS[:3]) / cell)
+        there = ds[k]["target"]["trans_index"]
+        flips = (rec.dense["gripper_open"][s.start_step] > 0.5) != (
+            rec.dense["gripper_open"][s.next_step] > 0.5
+        )
+        want = flips & (np.abs(there - here).max(-1) <= 1)
+        assert np.array_equal(ds[k]["target"]["in_place"], want.astype(np.int64)), (s, here, there)
+        counts.update(zip(flips.tolist(), want.tolist(), strict=True))
+    assert counts[(True, True)] > 0 and counts[(False, False)] > 0, counts  # both labels occur

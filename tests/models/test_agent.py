@@ -500,3 +500,33 @@ def test_keep_arm_order_decodes_a_pair_that_would_swap_the_arms_sides_again(
         again = agent.select_action(batch)[0]
     assert agent.order_repairs == 1
     assert [again.arms[a].pos.tolist() for a in ARMS] == [plain.arms[a].pos.tolist() for a in ARMS]
+
+
+def test_in_place_head_sends_the_arm_it_calls_in_place_to_its_current_voxel(dataset, language, tiny_config):
+    from dataclasses import replace
+
+    from mgpp.geometry.discretize import clip_to_bounds
+    from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
+    from mgpp.sim.executor import WORKSPACE_BOUNDS
+
+    cfg = tiny_config("peract2")
+    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0)
+    plain_agent = MGPPAgent(cfg).eval()
+    cfg = replace(cfg, policy=replace(cfg.policy, in_place_head=True))
+    agent = MGPPAgent(cfg).eval()
+    agent.load_state_dict({**agent.state_dict(), **plain_agent.state_dict()})  # the same policy + the head
+    batch = _inputs(dataset, cfg, language)
+    S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
+    with torch.no_grad():
+        for arm, (moves, stays) in enumerate([(-9.0, 9.0), (9.0, -9.0)]):  # the right arm "in place"
+            head = agent.policy.in_place[arm][-1]
+            head.weight.zero_()
+            head.bias.copy_(torch.tensor([moves, stays]))
+        plain = plain_agent.select_action(batch)[0]
+        acted = agent.select_action(batch)[0]
+    assert agent.in_place_repairs == 1
+    here = world_to_voxel(batch["pose"]["pos"][0, 0], bounds, S)
+    centre = clip_to_bounds(voxel_to_world(here, bounds, S).numpy(), WORKSPACE_BOUNDS)
+    assert acted.arms[ARMS[0]].pos == pytest.approx(centre, abs=1e-5)  # the right arm stays where it is
+    assert acted.arms[ARMS[1]].pos.tolist() == plain.arms[ARMS[1]].pos.tolist()  # the left arm as decoded
+    assert np.abs(plain.arms[ARMS[0]].pos - centre).max() > 0.02  # (the plain decode went elsewhere)

@@ -950,3 +950,40 @@ def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel(
     )
     loss.backward()
     assert column.contrast_voxel_keys.weight.grad.abs().sum() > 0
+
+
+def test_in_place_head_reads_each_arms_current_voxel_not_the_target() -> None:
+    feats, lang, mask, proprio = _inputs(b=2)
+    assert _tiny(local_features=True)(feats, lang, mask, proprio).in_place is None
+    model = _tiny(in_place_head=True, local_features=True).eval()
+    here = torch.tensor([[[3.2, 4.5, 6.0], [12.7, 15.1, 6.4]]] * 2)
+    with pytest.raises(ValueError, match="own_position"):
+        model(feats, lang, mask, proprio)
+    other = torch.tensor([[[1, 2, 3], [9, 9, 9]]] * 2)
+    with torch.no_grad():
+        a = model(feats, lang, mask, proprio, own_position=here)
+        # teacher forcing moves the gripper MLP's read, not the in-place head's
+        b = model(feats, lang, mask, proprio, trans_index=other, own_position=here)
+        moved = here.clone()
+        moved[:, 0] += torch.tensor([4.0, 3.0, 2.0])  # the right gripper moves
+        c = model(feats, lang, mask, proprio, own_position=moved)
+    assert a.in_place.shape == (2, 2, 2)
+    torch.testing.assert_close(a.in_place, b.in_place)
+    assert not torch.equal(a.gripper, b.gripper)
+    assert (a.in_place[:, 0] - c.in_place[:, 0]).abs().max() > 1e-5  # the right arm reads where it is
+    torch.testing.assert_close(a.in_place[:, 1], c.in_place[:, 1])  # the left arm's does not see it
+    model.train()
+    out = model(feats, lang, mask, proprio, trans_index=other, own_position=here)
+    target = {
+        "trans_index": other,
+        "rot_bins": torch.zeros(2, 2, 3, dtype=torch.long),
+        "gripper_open": torch.ones(2, 2, dtype=torch.long),
+        "ignore_collisions": torch.zeros(2, 2, dtype=torch.long),
+    }
+    with pytest.raises(ValueError, match="in_place"):
+        policy_losses(out, target)
+    loss, info = policy_losses(out, {**target, "in_place": torch.tensor([[1, 0], [0, 0]])})
+    want = torch.nn.functional.cross_entropy(out.in_place.flatten(0, 1), torch.tensor([1, 0, 0, 0]))
+    assert info["loss_in_place"] == pytest.approx(2 * float(want), rel=1e-5)  # summed over arms
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().max() > 0 for p in model.in_place.parameters())

@@ -24,7 +24,7 @@ from mgpp.data.dataset import check_belongs, entry_path, load_manifest
 from mgpp.data.episode import IMAGE_FIELDS, READ_ERRORS, EpisodeError, EpisodeRecord, read_episode
 from mgpp.data.labels import DEFAULT_CLASSES, instance_labels
 from mgpp.geometry.discretize import ROTATION_RESOLUTION, discretize_arm
-from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, world_to_grid
+from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS, Bounds, world_to_grid, world_to_voxel
 from mgpp.sim.types import ARMS, ArmAction
 
 log = logging.getLogger(__name__)
@@ -372,11 +372,12 @@ class SampleDataset(Dataset):
             sample["draw"] = draw
         if self.transform is not None:  # before discretizing: an augmentation moves the actions too
             sample = self.transform(sample)
-        sample["target"] = self._target(sample["action"], s.file, nxt)
+        sample["target"] = self._target(sample, s.file, nxt)
         return sample
 
-    def _target(self, action: dict, file: str, step: int) -> dict[str, np.ndarray]:
+    def _target(self, sample: dict, file: str, step: int) -> dict[str, np.ndarray]:
         """Per-arm discretized targets of the (possibly transformed) next-keyframe actions."""
+        action = sample["action"]
         try:
             disc = [
                 discretize_arm(
@@ -398,8 +399,13 @@ class SampleDataset(Dataset):
         # the same targets as continuous grid coordinates (for the refine stage), kept inside their voxel
         coord = world_to_grid(action["pos"], self.bounds, self.voxel_size)
         coord = np.clip(coord, index, index + 1 - 1e-4).astype(np.float32)
+        # the arm flips its gripper where it is: target within one voxel of its voxel now (policy.in_place_head)
+        here = world_to_voxel(sample["pose"]["pos"], self.bounds, self.voxel_size)
+        flips = np.array([x.gripper_open for x in disc]) != (sample["proprio"][:, 0] > 0.5)
+        in_place = flips & (np.abs(index - here).max(-1) <= 1)
         return {
             "trans_index": index,
+            "in_place": in_place.astype(np.int64),  # [2] 1: the gripper changes in place
             "trans_coord": coord,  # [2, 3] float32, floor() = trans_index
             "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
             "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]

@@ -225,9 +225,9 @@ def run_episode(
             batch = build_inputs(
                 observation_batch(obs, instruction, k, cams), cfg.inputs, language, agent_device(agent)
             )
-            repairs = agent.noop_repairs
+            before = _repair_counts(agent)
             (action,) = agent.select_action(batch)
-            repaired = agent.noop_repairs > repairs  # policy.avoid_noop decoded it again
+            repaired = {k: n > before[k] for k, n in _repair_counts(agent).items()}
         t_inf += time.perf_counter() - t
         t, grabbed = time.perf_counter(), video.seconds if video else 0.0
         res = env.step(action, on_control_step=video.on_control_step if video else None, images=False)
@@ -235,7 +235,7 @@ def run_episode(
         t_sim += time.perf_counter() - t - in_step_video
         steps = k + 1
         if trace_path is not None:
-            trace.append(_trace_step(k, obs, action, res, repaired))
+            trace.append(_trace_step(k, obs, action, res, **repaired))
         if res.error is not None:
             failure = f"executor: {res.error}"
             break
@@ -272,11 +272,27 @@ def run_episode(
     )
 
 
+def _repair_counts(agent: Any) -> dict[str, int]:
+    """How many rows each decoding repair of `select_action` has changed so far (trace flags)."""
+    return {
+        "noop_avoided": agent.noop_repairs,  # policy.avoid_noop
+        "order_kept": agent.order_repairs,  # policy.keep_arm_order
+        "in_place": agent.in_place_repairs,  # policy.in_place_head
+    }
+
+
 def _trace_step(
-    k: int, obs: Observation, action: Any, res: Any, noop_avoided: bool = False
+    k: int,
+    obs: Observation,
+    action: Any,
+    res: Any,
+    noop_avoided: bool = False,
+    order_kept: bool = False,
+    in_place: bool = False,
 ) -> dict[str, Any]:
     """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached;
-    ``noop_avoided``: the plain decoding was a no-op that policy.avoid_noop replaced."""
+    the flags say which decoding repair changed the plain argmax: ``noop_avoided`` (policy.avoid_noop),
+    ``order_kept`` (policy.keep_arm_order), ``in_place`` (an arm sent in place by policy.in_place_head)."""
     arms = {}
     for a in ARMS:
         act, err = action.arms[a], res.pos_error.get(a)
@@ -294,6 +310,8 @@ def _trace_step(
         "error": res.error,
         "success": bool(res.success),
         "noop_avoided": bool(noop_avoided),
+        "order_kept": bool(order_kept),
+        "in_place": bool(in_place),
     }
 
 

@@ -81,6 +81,7 @@ class MGPPAgent(nn.Module):
         self.rank = 0  # data-parallel rank (set by the trainer): one draw stream per rank
         self.order_repairs = 0  # rows `select_action` decoded again under policy.keep_arm_order (eval traces)
         self.noop_repairs = 0  # rows `select_action` decoded again under policy.avoid_noop (eval traces)
+        self.in_place_repairs = 0  # rows `select_action` sent in place under policy.in_place_head
         self._noop_before: Tensor | None = None  # [B] bool: each row's last executed action was a no-op
         spec = cfg.spec
         torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
@@ -202,7 +203,8 @@ class MGPPAgent(nn.Module):
             )
         voxels = batch["voxels"] if self.cfg.policy.lang_contrast_column else None
         own = None
-        if self.cfg.policy.own_gripper:  # continuous grid coordinates of each arm's end effector now
+        if self.cfg.policy.own_gripper or self.cfg.policy.in_place_head:  # each arm's end effector now, in
+            # continuous grid coordinates
             own = world_to_grid(
                 batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
             )
@@ -310,6 +312,8 @@ class MGPPAgent(nn.Module):
         out = self.act(v, batch)
         if self.cfg.policy.keep_arm_order > 0:
             out = self._keep_arm_order(v, batch, out)
+        if self.cfg.policy.in_place_head:
+            out = self._in_place(v, batch, out)
         if self.cfg.policy.avoid_noop:
             out = self._avoid_noop(v, batch, out)
         return decode_actions(out, self.cfg)
@@ -329,6 +333,23 @@ class MGPPAgent(nn.Module):
         if not bool(rows.any()):
             return out
         self.order_repairs += int(rows.sum())
+        moved = self.act(v, batch, index)
+        return _redecoded(out, moved, moved.trans, rows, index, peak)
+
+    def _in_place(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
+        """`PolicyConfig.in_place_head`: an arm the head calls "in place" goes to the voxel it is in now,
+        rotation, gripper and collision read there (the close at the handles, which the translation head
+        skips for the lift after it)."""
+        here = world_to_voxel(
+            batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
+        )
+        peak = translation_argmax(out.trans) if out.peak is None else out.peak
+        stays = out.in_place.argmax(-1) == 1  # [B, 2]
+        index = torch.where(stays[..., None], here.to(peak.device), peak)
+        rows = (index != peak).any(-1).any(-1)  # [B]
+        if not bool(rows.any()):
+            return out
+        self.in_place_repairs += int(rows.sum())
         moved = self.act(v, batch, index)
         return _redecoded(out, moved, moved.trans, rows, index, peak)
 
@@ -394,6 +415,7 @@ def _redecoded(
         fine_factor=out.fine_factor,
         peak=torch.where(r[..., None], index, peak),
         coarse=rows if out.coarse is None else rows | out.coarse,
+        in_place=out.in_place,
     )
 
 

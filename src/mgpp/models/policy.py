@@ -154,6 +154,14 @@ class PolicyConfig:
     # last layer: training starts from the plain heads. At the quickstart's budget on lift_tray (run BA)
     # 1/50 against AV's 10/50, its arms still out of step; AY with it (run BB) 14.8% against 13.6%, the right
     # arm still sent to the left gripper's position (39 of 113 failures, AY 36 of 117)
+    in_place_head: bool = False  # a per-arm head says whether the arm changes its gripper where it is now
+    # (the target within one voxel of its current voxel and the gripper command flipped: the close at the
+    # handles); it reads the pools and the arm's *current* voxel, the same input in training and at
+    # inference, where the rotation/gripper MLP reads the target voxel (teacher-forced) and so learns
+    # nothing of "here". Decoded, an arm it calls "in place" goes to its current voxel, rotation and
+    # gripper read there. lift_tray's closed-loop failures at 50 demos skip that close: 31 of 35 out-of-steps
+    # episodes go from open at the handles to closed at the lift height in one move (runs BI-BM), every
+    # lift_tray gripper change being in place (144 of 144 arm changes in 50 demos). Off = no such head
     pose_proprio: bool = False  # proprio also holds each arm's current end-effector pose (position in the
     # bounds, 6D rotation: POSE_FEATURES more per arm), beyond PerAct2's gripper + time. Off: on lift_tray it
     # fell from 60% to 8% closed loop, the arms falling out of step (docs/experiments.md, run F).
@@ -172,6 +180,8 @@ class PolicyOutput:
     # `separated_peaks` with min_arm_separation); None in training
     coarse: Tensor | None = None  # [B] bool: rows that go to the centre of `peak`'s voxel even with the
     # refine stage (its window sat on another peak: avoid_noop's repairs); None = no such row
+    in_place: Tensor | None = None  # [B, 2, 2] (moves, changes its gripper in place) logits per arm
+    # (`PolicyConfig.in_place_head`); None without the head
 
 
 def pose_features(pos: Tensor, quat: Tensor, bounds: tuple[float, ...]) -> Tensor:
@@ -391,6 +401,17 @@ class BimanualPerceiver(nn.Module):
         if cfg.local_patch < 1 or cfg.local_patch % 2 == 0:
             raise UserError(f"local_patch: must be a positive odd number of voxels, got {cfg.local_patch}")
         flat = feature_channels + d_in + fd + d_lat + ic + cfg.lang_readout
+        if cfg.in_place_head:  # the pools + the arm's hidden volume and d0 at its current voxel
+            here = flat + fd + feature_channels
+            self.in_place = nn.ModuleList(
+                nn.Sequential(
+                    nn.LayerNorm(here),
+                    nn.Linear(here, cfg.mlp_dim),
+                    nn.LeakyReLU(0.02, inplace=True),
+                    nn.Linear(cfg.mlp_dim, 2),
+                )
+                for _ in range(NUM_ARMS)
+            )
         if cfg.local_features:
             flat += feature_channels * cfg.local_patch**3 + fd
         # LayerNorm: the pools mix scales (std-1 latents, ReLU volumes); without it a large early step left
@@ -448,12 +469,15 @@ class BimanualPerceiver(nn.Module):
         # arm_conditioning: the targets in training; None = the predicted peaks
         voxels: Tensor | None = None,  # [B, 10, S, S, S] the input grid; needed by lang_contrast_column
         own_position: Tensor | None = None,  # [B, 2, 3] each arm's end effector now, in continuous grid
-        # coordinates (voxel i spans [i, i + 1)); needed by own_gripper
+        # coordinates (voxel i spans [i, i + 1)); needed by own_gripper and in_place_head
     ) -> PolicyOutput:
         self._check(features, lang_tokens, lang_mask, proprio, voxels)
-        if self.cfg.own_gripper and (own_position is None or own_position.shape != (features.shape[0], 2, 3)):
+        needs = self.cfg.own_gripper or self.cfg.in_place_head
+        if needs and (own_position is None or own_position.shape != (features.shape[0], 2, 3)):
             got = "none" if own_position is None else list(own_position.shape)
-            raise ValueError(f"BimanualPerceiver: own_gripper needs own_position [B, 2, 3], got {got}")
+            raise ValueError(
+                f"BimanualPerceiver: own_gripper and in_place_head need own_position [B, 2, 3], got {got}"
+            )
         cfg, B, S, g = self.cfg, features.shape[0], self.voxel_size, self.grid
         L, half, R = lang_tokens.shape[1], cfg.num_latents // NUM_ARMS, cfg.rotation_bins
         if cfg.lang_film:
@@ -542,17 +566,23 @@ class BimanualPerceiver(nn.Module):
             torch.stack([h.amax(dim=1) for h in arm_latents], 1),  # [B, 2, d_lat]
             prop_vec[:, None].expand(-1, NUM_ARMS, -1),  # [B, 2, ic]
         ]
+        pools = list(parts)
         if cfg.local_features:
             idx = peak if trans_index is None else trans_index
-            flat_idx = ravel_voxel(idx, S)  # [B, 2]
-            at_hid = hid.flatten(3).gather(3, flat_idx[:, :, None, None].expand(-1, -1, fd, 1))
             at_d0 = local_cubes(features, idx, cfg.local_patch).flatten(2)  # [B, 2, C k^3]
-            parts += [at_hid[..., 0], at_d0]  # [B, 2, fd], [B, 2, C k^3]
+            parts += [_at_voxels(hid, idx), at_d0]  # [B, 2, fd], [B, 2, C k^3]
         if cfg.lang_readout:
             centre = self.lang_centre.to(lang_tokens.dtype)
             centred = mean_tokens(lang_tokens, lang_mask) - centre  # [B, lang_dim]
-            parts.append(self.readout_words(centred.to(hid.dtype))[:, None].expand(-1, NUM_ARMS, -1))
+            words_read = self.readout_words(centred.to(hid.dtype))[:, None].expand(-1, NUM_ARMS, -1)
+            parts.append(words_read)
+            pools.append(words_read)
         pooled = torch.cat(parts, dim=-1)
+        in_place = None
+        if cfg.in_place_head:
+            here = own_position.detach().floor().long().clamp(0, S - 1)  # [B, 2, 3] the arms' voxels now
+            reads = torch.cat([*pools, _at_voxels(hid, here), local_cubes(features, here, 1).flatten(2)], -1)
+            in_place = torch.stack([self.in_place[a](reads[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 2]
         heads = torch.stack([self.mlp[a](pooled[:, a]) for a in range(NUM_ARMS)], 1)  # [B, 2, 3R + 4]
         return PolicyOutput(
             trans=trans,
@@ -563,6 +593,7 @@ class BimanualPerceiver(nn.Module):
             fine_origin=origin,
             fine_factor=max(cfg.refine_factor, 1),
             peak=peak if trans_index is None else None,
+            in_place=in_place,
         )
 
     def _own_offsets(self, own_position: Tensor) -> Tensor:  # [B, 2, 3] -> [B, 2, fd, S, S, S]
@@ -586,6 +617,12 @@ class BimanualPerceiver(nn.Module):
             x = F.interpolate(x, scale_factor=f, mode="trilinear", align_corners=False)
         x = torch.cat([x, self.refine_offsets.to(x.dtype).expand(x.shape[0], -1, -1, -1, -1)], 1)
         return self.refine(x).view(B, NUM_ARMS, k * f, k * f, k * f)
+
+
+def _at_voxels(hid: Tensor, idx: Tensor) -> Tensor:  # [B, 2, fd, S, S, S], [B, 2, 3] -> [B, 2, fd]
+    """Each arm's hidden volume at its voxel ``idx``."""
+    flat = ravel_voxel(idx, hid.shape[-1])[:, :, None, None].expand(-1, -1, hid.shape[2], 1)
+    return hid.flatten(3).gather(3, flat)[..., 0]
 
 
 def exclude_other_arm(trans: Tensor, weight: Tensor) -> Tensor:
@@ -837,6 +874,13 @@ def _check_target(out: PolicyOutput, target: dict) -> None:
             raise ValueError(
                 f"target[{key!r}]: values must lie in 0..{n - 1}, got {int(t.min())}..{int(t.max())}"
             )
+    if out.in_place is not None:
+        t = target.get("in_place")
+        if t is None or tuple(t.shape) != (B, A) or t.dtype != torch.int64:
+            got = "missing" if t is None else f"{t.dtype} {list(t.shape)}"
+            raise ValueError(
+                f"target['in_place']: expected int64 [{B}, {A}] (in_place_head is on), got {got}"
+            )
     if out.fine is not None:
         if "trans_coord" not in target:
             raise ValueError("target: missing 'trans_coord' (the refine stage is on)")
@@ -870,6 +914,8 @@ def policy_losses(
     int64. Each term is summed over arms (and rotation axes) and averaged over the batch; the loss is their
     sum. With ``trans_sigma`` > 0 the translation term is the cross-entropy against
     `gaussian_voxel_target` instead of the one-hot voxel (its floor is then that target's entropy, not 0).
+    With ``out.in_place`` (`PolicyConfig.in_place_head`), loss_in_place is its cross-entropy against
+    target["in_place"] [B, 2] int64 (1: the arm changes its gripper where it is).
     With a refine stage (``out.fine``) a fifth term, loss_refine, is the cross-entropy over the window's
     cells against the cell holding target["trans_coord"] [B, 2, 3] (continuous grid coordinates).
     info: the terms, `loss_bc`, and accuracies (trans_acc: exact voxel of the coarse peak; refine_acc: of
@@ -897,6 +943,8 @@ def policy_losses(
         "loss_grip": ce(out.gripper, grip),
         "loss_coll": ce(out.collision, coll),
     }
+    if out.in_place is not None:
+        terms["loss_in_place"] = ce(out.in_place, target["in_place"])
     if out.fine is not None:
         n = out.fine.shape[-1]
         # float32 whatever the logits' dtype: fp16 / bf16 grid coordinates lose the sub-voxel position
@@ -914,6 +962,8 @@ def policy_losses(
         info["rot_acc_all"] = float(rot_ok.all(-1).float().mean())
         info["grip_acc"] = float((out.gripper.argmax(-1) == grip).float().mean())
         info["coll_acc"] = float((out.collision.argmax(-1) == coll).float().mean())
+        if out.in_place is not None:
+            info["in_place_acc"] = float((out.in_place.argmax(-1) == target["in_place"]).float().mean())
         if out.fine is not None:  # the refined target's voxel is the expert's (trans_acc: the coarse peak's)
             info["refine_acc"] = float((translation_coords(out).floor().long() == ti).all(-1).float().mean())
     return loss, info
