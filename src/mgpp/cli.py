@@ -141,6 +141,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     given = set(chosen) | {k for k in ("method", "preset", "config") if getattr(args, k) is not None}
     if args.config:
         import json
+        from dataclasses import replace
 
         from mgpp.models.configuration_mgpp import AgentConfig
 
@@ -149,6 +150,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         except (OSError, json.JSONDecodeError) as e:
             raise UserError(f"--config {args.config}: cannot read JSON ({e})") from None
         cfg = AgentConfig.from_dict(raw.get("agent", raw))  # a run's config.json or a bare agent config
+        if "seed" in chosen:  # --seed sets the init too, as it does without --config
+            cfg = replace(cfg, seed=tc.seed)
     else:
         cfg = make_config(args.method or "mgpp", args.preset or "cpu", seed=tc.seed)
     try:
@@ -295,8 +298,9 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
     cfg = QuickstartConfig(
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
+        in_place_head=not args.no_in_place_head, keep_arm_order=args.keep_arm_order,
     )  # fmt: skip
-    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (20, 1000, 10, 128)
+    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1500, 10, 128)
     print(
         f"mgpp quickstart: {cfg.demos} demos of {cfg.task} -> train {cfg.method} for {cfg.steps} steps -> "
         f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
@@ -729,8 +733,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"
     )
-    s.add_argument("--demos", type=_positive_int, default=20, help="expert demos to collect (default 20)")
-    s.add_argument("--steps", type=_positive_int, default=1000, help="training steps (default 1000)")
+    s.add_argument("--demos", type=_positive_int, default=50, help="expert demos to collect (default 50)")
+    s.add_argument("--steps", type=_positive_int, default=1500, help="training steps (default 1500)")
     s.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
@@ -740,6 +744,20 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also replay the demos through the keyframe executor (`mgpp collect --replay-from`, ~1 s a demo) "
         "and train on both: the states a closed-loop policy is in",
+    )
+    s.add_argument(
+        "--no-in-place-head",
+        action="store_true",
+        help="train without policy.in_place_head, the head that keeps an arm where it is to close or open "
+        "its gripper (on by default: docs/experiments.md, runs CA and CA1)",
+    )
+    s.add_argument(
+        "--keep-arm-order",
+        type=_metres,
+        default=0.1,
+        metavar="M",
+        help="decode the arms' targets in their current left-right order, M metres apart in y (default 0.1; "
+        "0 = off); the checkpoint carries it",
     )
     s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     s.set_defaults(func=_cmd_quickstart)

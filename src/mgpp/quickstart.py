@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,11 +20,16 @@ EXPECTED_MINUTES = 15  # default run measured on the 2-core development machine 
 @dataclass
 class QuickstartConfig:
     task: str = "bimanual_lift_tray"  # the one task of the demo
-    demos: int = 20  # expert demonstrations to collect (seeds 0..demos-1)
+    demos: int = 50  # expert demonstrations to collect (seeds 0..demos-1)
     resolution: int = 128  # camera image size
     method: str = "mgpp"  # agent (--method of `mgpp train`)
-    steps: int = 1000  # training steps at the cpu preset
-    lr: float = 1e-3  # AdamW peak learning rate (mgpp train's default)
+    steps: int = 1500  # training steps at the cpu preset
+    lr: float = 2e-3  # AdamW peak learning rate (mgpp train's default: 1e-3; 2e-3 fits more in 1500 steps)
+    in_place_head: bool = True  # policy.in_place_head: the head that keeps an arm where it is to close
+    # its gripper (docs/experiments.md, runs CA and CA1: 48% and 52% where the same recipe without it,
+    # runs BI and BI1, gave 36% and 0%)
+    keep_arm_order: float = 0.1  # policy.keep_arm_order, metres: the arms' targets keep their left-right
+    # order (the checkpoint carries it, so `mgpp eval` decodes with it too); 0 = off
     augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
     replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)
     episodes: int = 10  # evaluation episodes (seeds 1000..)
@@ -66,11 +71,13 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     t = time.perf_counter()
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
     agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
+    policy = replace(agent_cfg.policy, in_place_head=cfg.in_place_head, keep_arm_order=cfg.keep_arm_order)
+    agent_cfg = replace(agent_cfg, policy=policy)
     tc = TrainConfig(data=[str(d) for d in data], out=str(run_dir), steps=cfg.steps, lr=cfg.lr,
                      seed=cfg.seed, augment=cfg.augment,
                      save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
     if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
-        chosen = ("method", "preset", "lr", "seed", "augment")
+        chosen = ("method", "preset", "config", "lr", "seed", "augment")  # config: the in-place head too
         conflicts = resume_conflicts(read_config(resolve_checkpoint(run_dir)), agent_cfg, tc, chosen)
         if conflicts:
             raise UserError(
@@ -141,8 +148,8 @@ def _report(cfg, info, dataset_summary, grids, curves, times, table) -> str:  # 
     return f"""# mgpp quickstart report
 
 `mgpp quickstart --task {cfg.task} --demos {cfg.demos} --steps {cfg.steps} --episodes {cfg.episodes}`
-(method `{cfg.method}`, cpu preset, AdamW lr {cfg.lr} with warm-up and cosine decay, augmentation
-{"on" if cfg.augment else "off"}, seed {cfg.seed}); total {total / 60:.1f} min:
+(method `{cfg.method}`, cpu preset{" with the in-place head" if cfg.in_place_head else ""}, AdamW lr {cfg.lr} with
+warm-up and cosine decay, augmentation {"on" if cfg.augment else "off"}, seed {cfg.seed}); total {total / 60:.1f} min:
 collect {times["collect"]:.0f} s, train {times["train"]:.0f} s, evaluate {times["eval"]:.0f} s,
 render {times["render"]:.0f} s.
 
@@ -160,7 +167,7 @@ Last logged step: {_fmt(last)}
 
 ## Evaluation ({agg["n_episodes"]} episodes, at most {cfg.max_steps} keyframe steps, seeds from {info["start_seed"]})
 
-Decoding: {_decoding(info)}.
+Decoding: {_decoding(info, cfg.in_place_head)}.
 
 {table}
 | episode | seed | success | steps | failure | seconds | video |
@@ -178,7 +185,7 @@ Full results: `eval/eval_info.json`.
 """
 
 
-def _decoding(info: dict) -> str:
+def _decoding(info: dict, in_place: bool = False) -> str:
     if info.get("avoid_noop"):
         noop = "a no-op repeated on the next step is decoded again outside the arms' voxels (`--avoid-noop`)"
     else:
@@ -193,6 +200,11 @@ def _decoding(info: dict) -> str:
             if order
             else ""
         )
+        + (
+            "; an arm the in-place head calls in place stays to act on its gripper (`policy.in_place_head`)"
+            if in_place
+            else ""
+        )  # fmt: skip
     )
 
 

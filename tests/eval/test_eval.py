@@ -48,6 +48,10 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     report = (quickstart / "report.md").read_text()
     assert "| `mgpp` |" in report and "![render grid](renders/" in report
     assert "Decoding: a no-op repeated on the next step is decoded again" in report  # avoid_noop, the default
+    # the quickstart's recipe: the in-place head trained, the arms' order kept, both named in the report
+    agent = json.loads((quickstart / "train" / "config.json").read_text())["agent"]["policy"]
+    assert agent["in_place_head"] is True and agent["keep_arm_order"] == 0.1
+    assert "`--keep-arm-order`" in report and "`policy.in_place_head`" in report
     assert (quickstart / "training_curves.png").exists()
     # trained on the demo and on its replay through the executor, both listed in the report
     reached = load_manifest(quickstart / "reached")
@@ -107,6 +111,9 @@ def test_executor_failure_is_a_recorded_failure_not_a_crash_and_traced(quickstar
             (step,) = json.loads(trace.read_text())["steps"]
             assert step["step"] == 0 and not step["success"] and r.failure.endswith(step["error"])
             assert step["noop_avoided"] is False  # select_action repaired nothing (policy.avoid_noop)
+            assert (
+                step["order_kept"] is False and step["in_place"] is False
+            )  # (keep_arm_order, in_place_head)
             for arm, act in arms.items():
                 assert step["arms"][arm]["target"] == pytest.approx(act.pos.tolist())
                 assert step["arms"][arm]["gripper_open"] == 1.0 and len(step["arms"][arm]["from"]) == 3
@@ -141,10 +148,10 @@ def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun
     assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0  # on: the checkpoint's (the default)
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["avoid_noop"] for r in records] == [False, False, True]  # a third decoding: rerun
-    ordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.1}), progress=False)
-    assert ordered["keep_arm_order"] == 0.1 and plain["keep_arm_order"] == 0.0
+    unordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.0}), progress=False)
+    assert unordered["keep_arm_order"] == 0.0 and plain["keep_arm_order"] == 0.1  # the quickstart's default
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert [r["keep_arm_order"] for r in records] == [0.0, 0.0, 0.0, 0.1]  # a fourth: rerun
+    assert [r["keep_arm_order"] for r in records] == [0.1, 0.1, 0.1, 0.0]  # a fourth: rerun
 
 
 def test_episodes_logged_before_a_decoding_setting_count_as_decoded_without_it(tmp_path):

@@ -424,3 +424,13 @@ def test_instruction_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
     expected = mean_tokens(tokens, mask).mean(0)
     assert expected.abs().sum() > 0
     torch.testing.assert_close(agent.policy.lang_centre, expected)
+
+
+def test_seed_with_config_sets_the_init_seed_too(tmp_path, config_file, tiny_dataset):
+    """`--seed` is the seed of data order, augmentation and init, with --config as without it."""
+    run = tmp_path / "seeded"
+    args = _train_args(config_file, tiny_dataset, run, 1, "--workers", "0", "--seed", "3")
+    subprocess.run([*MGPP, *args], check=True, capture_output=True, timeout=300)
+    saved = json.loads((run / "config.json").read_text())
+    assert json.loads(config_file.read_text())["seed"] == 0
+    assert saved["train"]["seed"] == 3 and saved["agent"]["seed"] == 3
