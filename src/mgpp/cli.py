@@ -300,7 +300,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
         in_place_head=not args.no_in_place_head, keep_arm_order=args.keep_arm_order,
     )  # fmt: skip
-    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1500, 10, 128)
+    default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1200, 10, 128)
     print(
         f"mgpp quickstart: {cfg.demos} demos of {cfg.task} -> train {cfg.method} for {cfg.steps} steps -> "
         f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
@@ -727,14 +727,14 @@ def build_parser() -> argparse.ArgumentParser:
         "quickstart",
         help="the main job at a small scale (what `make demo` runs)",
         description="Collect demos of one task, train the agent at the cpu preset, evaluate a few episodes "
-        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 15 minutes on a "
+        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 18 minutes on a "
         "2-core CPU; flags scale it up. Every stage resumes when the command is rerun.",
     )
     s.add_argument(
         "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"
     )
     s.add_argument("--demos", type=_positive_int, default=50, help="expert demos to collect (default 50)")
-    s.add_argument("--steps", type=_positive_int, default=1500, help="training steps (default 1500)")
+    s.add_argument("--steps", type=_positive_int, default=1200, help="training steps (default 1200)")
     s.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")

@@ -14,7 +14,8 @@ from typing import Any
 
 from mgpp.errors import UserError
 
-EXPECTED_MINUTES = 15  # default run measured on the 2-core development machine (14.1 min), rounded up
+EXPECTED_MINUTES = 18  # default run on the 2-core development machine, without the install: ~14 min at its
+# usual ~2 training steps/s, 18-19.5 on a slow spell (1.3-1.4 steps/s; README)
 
 
 @dataclass
@@ -23,8 +24,9 @@ class QuickstartConfig:
     demos: int = 50  # expert demonstrations to collect (seeds 0..demos-1)
     resolution: int = 128  # camera image size
     method: str = "mgpp"  # agent (--method of `mgpp train`)
-    steps: int = 1500  # training steps at the cpu preset
-    lr: float = 2e-3  # AdamW peak learning rate (mgpp train's default: 1e-3; 2e-3 fits more in 1500 steps)
+    steps: int = 1200  # training steps at the cpu preset (runs CB, CB1: 60% and 48%; 1500 steps, CA and CA1:
+    # 48% and 52%, in a quarter more minutes)
+    lr: float = 2e-3  # AdamW peak learning rate (mgpp train's default: 1e-3; 2e-3 fits more in few steps)
     in_place_head: bool = True  # policy.in_place_head: the head that keeps an arm where it is to close
     # its gripper (docs/experiments.md, runs CA and CA1: 48% and 52% where the same recipe without it,
     # runs BI and BI1, gave 36% and 0%)
