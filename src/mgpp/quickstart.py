@@ -14,8 +14,8 @@ from typing import Any
 
 from mgpp.errors import UserError
 
-EXPECTED_MINUTES = 18  # default run on the 2-core development machine, without the install: ~14 min at its
-# usual ~2 training steps/s, 18-19.5 on a slow spell (1.3-1.4 steps/s; README)
+EXPECTED_MINUTES = 18  # default run on the 2-core development machine, without the install: 11.7 min at
+# ~2.1 training steps/s, 18-19.5 on a slow spell of the host (1.3-1.4 steps/s; README)
 
 
 @dataclass
