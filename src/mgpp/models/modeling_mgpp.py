@@ -328,13 +328,11 @@ class MGPPAgent(nn.Module):
         gap = max(1, math.ceil(self.cfg.policy.keep_arm_order / self.policy.voxel_metres[1] - 1e-6))
         peak = translation_argmax(out.trans) if out.peak is None else out.peak
         movable = (1,) if self.cfg.policy.arm_conditioning else (0, 1)
-        index = ordered_peaks(out.trans, peak, order, gap, movable)
-        rows = (index != peak).any(-1).any(-1)  # [B]
-        if not bool(rows.any()):
-            return out
-        self.order_repairs += int(rows.sum())
-        moved = self.act(v, batch, index)
-        return _redecoded(out, moved, moved.trans, rows, index, peak)
+        out, repaired = self._read_at(
+            v, batch, out, ordered_peaks(out.trans, peak, order, gap, movable), peak
+        )
+        self.order_repairs += repaired
+        return out
 
     def _in_place(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
         """`PolicyConfig.in_place_head`: an arm the head calls "in place" goes to the voxel it is in now,
@@ -345,13 +343,23 @@ class MGPPAgent(nn.Module):
         )
         peak = translation_argmax(out.trans) if out.peak is None else out.peak
         stays = out.in_place.argmax(-1) == 1  # [B, 2]
-        index = torch.where(stays[..., None], here.to(peak.device), peak)
+        out, repaired = self._read_at(
+            v, batch, out, torch.where(stays[..., None], here.to(peak.device), peak), peak
+        )
+        self.in_place_repairs += repaired
+        return out
+
+    def _read_at(
+        self, v: Tensor, batch: dict, out: PolicyOutput, index: Tensor, peak: Tensor
+    ) -> tuple[PolicyOutput, int]:
+        """``out`` with the rows whose new voxels ``index`` [B, 2, 3] differ from their decoded ``peak``
+        read again there (rotation, gripper and collision at the new voxels, `_redecoded`), and how many
+        rows that was."""
         rows = (index != peak).any(-1).any(-1)  # [B]
         if not bool(rows.any()):
-            return out
-        self.in_place_repairs += int(rows.sum())
+            return out, 0
         moved = self.act(v, batch, index)
-        return _redecoded(out, moved, moved.trans, rows, index, peak)
+        return _redecoded(out, moved, moved.trans, rows, index, peak), int(rows.sum())
 
     def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
         """`PolicyConfig.avoid_noop`: a row whose decoded action leaves both arms where they are (target
