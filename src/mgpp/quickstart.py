@@ -32,6 +32,8 @@ class QuickstartConfig:
     # runs BI and BI1, gave 36% and 0%)
     keep_arm_order: float = 0.1  # policy.keep_arm_order, metres: the arms' targets keep their left-right
     # order (the checkpoint carries it, so `mgpp eval` decodes with it too); 0 = off
+    sharp_gaussians: bool = True  # one pixel-aligned Gaussian per in-bounds front/overhead pixel
+    # (configuration_mgpp.sharp_gaussians; run CD: current renders ~26 dB in bounds, 15.6 without)
     augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
     replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)
     episodes: int = 10  # evaluation episodes (seeds 1000..)
@@ -48,7 +50,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.eval.figures import render_episode
     from mgpp.eval.report import comparison, markdown_table, training_curves
     from mgpp.eval.rollout import EvalConfig, evaluate
-    from mgpp.models.configuration_mgpp import make_config
+    from mgpp.models.configuration_mgpp import make_config, sharp_gaussians
     from mgpp.train.checkpoint import list_checkpoints, read_config, resolve_checkpoint
     from mgpp.train.trainer import TrainConfig, Trainer, resume_conflicts
 
@@ -75,11 +77,13 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
     policy = replace(agent_cfg.policy, in_place_head=cfg.in_place_head, keep_arm_order=cfg.keep_arm_order)
     agent_cfg = replace(agent_cfg, policy=policy)
+    if cfg.sharp_gaussians and agent_cfg.spec.gaussians:
+        agent_cfg = sharp_gaussians(agent_cfg)
     tc = TrainConfig(data=[str(d) for d in data], out=str(run_dir), steps=cfg.steps, lr=cfg.lr,
                      seed=cfg.seed, augment=cfg.augment,
                      save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
     if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
-        chosen = ("method", "preset", "config", "lr", "seed", "augment")  # config: the in-place head too
+        chosen = ("method", "preset", "config", "lr", "seed", "augment")  # config: heads, Gaussians too
         conflicts = resume_conflicts(read_config(resolve_checkpoint(run_dir)), agent_cfg, tc, chosen)
         if conflicts:
             raise UserError(
@@ -150,7 +154,7 @@ def _report(cfg, info, dataset_summary, grids, curves, times, table) -> str:  # 
     return f"""# mgpp quickstart report
 
 `mgpp quickstart --task {cfg.task} --demos {cfg.demos} --steps {cfg.steps} --episodes {cfg.episodes}`
-(method `{cfg.method}`, cpu preset{" with the in-place head" if cfg.in_place_head else ""}, AdamW lr {cfg.lr} with
+(method `{cfg.method}`, cpu preset{_options(cfg)}, AdamW lr {cfg.lr} with
 warm-up and cosine decay, augmentation {"on" if cfg.augment else "off"}, seed {cfg.seed}); total {total / 60:.1f} min:
 collect {times["collect"]:.0f} s, train {times["train"]:.0f} s, evaluate {times["eval"]:.0f} s,
 render {times["render"]:.0f} s.
@@ -187,6 +191,13 @@ Full results: `eval/eval_info.json`.
 """
 
 
+def _options(cfg: QuickstartConfig) -> str:
+    parts = ["the in-place head"] if cfg.in_place_head else []
+    if cfg.sharp_gaussians and cfg.method != "peract2":
+        parts.append("sharp pixel-aligned Gaussians")
+    return f" with {' and '.join(parts)}" if parts else ""
+
+
 def _decoding(info: dict, in_place: bool = False) -> str:
     if info.get("avoid_noop"):
         noop = "a no-op repeated on the next step is decoded again outside the arms' voxels (`--avoid-noop`)"
@@ -217,10 +228,17 @@ def _render_section(cfg, grids, rel) -> str:  # noqa: ANN001
             "scene to render; the `mgpp` and ablation methods with Gaussians get a render grid here."
         )
     grid = grids[min(len(grids) - 1, len(grids) // 2)]
+    sharp = (
+        "\n\nThe Gaussians sit at the front and overhead cameras' pixels inside the scene bounds and only those two\n"
+        "cameras supervise them (sharp pixel-aligned Gaussians), so the other four rows show what those splats\n"
+        "cover from elsewhere, with holes, and the floor and walls beyond the bounds stay black."
+        if cfg.sharp_gaussians
+        else ""
+    )
     return f"""Rows: the six cameras (front, overhead, over-shoulder left/right, wrist left/right); the model's input
 grid merges them all, and every panel is rendered from that camera's real pose. Columns: ground truth |
 current render | rendered instance map | leader's prediction (stabilizing arm's move) | follower's
-prediction (both arms) | true next keyframe.
+prediction (both arms) | true next keyframe.{sharp}
 
 ![render grid]({rel(grid)})
 

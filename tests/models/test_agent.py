@@ -351,6 +351,75 @@ def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the
     assert agent.background.grad is not None and agent.background.grad.abs().sum() > 0  # L_Recon reaches it
 
 
+def test_render_eps2d_lets_pixel_aligned_gaussians_render_their_anchor_camera_sharply(
+    dataset, language, tiny_config
+):
+    import copy
+
+    from mgpp.train.validation import _inbounds, _psnr
+
+    sharp = tiny_config("gs")
+    sharp.gaussians.anchor_colour = True
+    sharp.gaussians.num_points = 1024  # more than the front view's in-bounds pixels
+    sharp.gaussians.init_scale, sharp.gaussians.init_opacity = 0.001, 0.99
+    sharp.render.eps2d = 0.03
+    wide = copy.deepcopy(sharp)
+    wide.render.eps2d = 0.3  # 3DGS's low-pass: each splat spreads over its neighbours' pixels
+    batch = _inputs(dataset, sharp, language, rows=(0,))
+    agents = [MGPPAgent(c).eval() for c in (sharp, wide)]
+    agents[1].load_state_dict(agents[0].state_dict())
+    one = {k: batch["obs"]["front"][k][:1] for k in batch["obs"]["front"]}
+    mask = _inbounds(batch["obs"]["front"], 0, sharp.inputs.bounds)
+    with torch.no_grad():
+        psnr = []
+        for agent in agents:
+            view = agent.camera_view(one, "front")
+            g = agent.gaussians(agent.encode(batch), batch)
+            psnr.append(_psnr(agent.render_views(g.select(0), view)["rgb"][0, 0], view["rgb"][0, 0], mask))
+    assert psnr[0] > 30 and psnr[0] > psnr[1] + 5, psnr  # at init: the anchors' own colours, one splat each
+    with pytest.raises(ValueError, match=r"render.eps2d must be > 0"):
+        AgentConfig.from_dict({**sharp.to_dict(), "render": {**sharp.to_dict()["render"], "eps2d": 0.0}})
+
+
+def test_beyond_bounds_ignore_and_empty_do_not_read_the_images_beyond_the_scene_bounds(
+    dataset, language, tiny_config
+):
+    import copy
+
+    from mgpp.geometry.pointcloud import pixels_in_bounds
+
+    plain = tiny_config("mgpp")
+    configs = {}
+    for mode in ("score", "ignore", "empty"):
+        configs[mode] = copy.deepcopy(plain)
+        configs[mode].render.beyond_bounds = mode
+    batch = _inputs(dataset, plain, language, rows=(0, 5))
+    repainted = copy.deepcopy(batch)  # the images beyond the bounds repainted; the inputs are built already
+    for key in ("obs", "next_obs"):
+        for name, f in repainted[key].items():
+            out = ~pixels_in_bounds(f["depth"], f["intrinsics"], f["extrinsics"], plain.inputs.bounds)
+            assert (~out).any() and (out.any() or name.startswith("wrist")), name  # wrists see only the table
+            f["rgb"][out] = 255 - f["rgb"][out]
+    terms = ("loss_recon", "loss_pred_next", "loss_pred_leader")
+    losses = {}
+    for mode, cfg in configs.items():
+        agent = MGPPAgent(cfg).eval()
+        with torch.no_grad():
+            a, b = agent(batch, step=10)[1], agent(repainted, step=10)[1]  # past the tiny L_Pred warm-up
+        for term in terms:
+            assert (a[term] == pytest.approx(b[term], rel=1e-6)) == (mode != "score"), (mode, term)
+        losses[mode] = a
+    # "empty" still scores those pixels (against the black background), "ignore" does not
+    assert all(losses["empty"][t] != pytest.approx(losses["ignore"][t], rel=1e-3) for t in terms)
+    with pytest.raises(ValueError, match="unknown render.beyond_bounds 'mask'"):
+        AgentConfig.from_dict(
+            {**plain.to_dict(), "render": {**plain.to_dict()["render"], "beyond_bounds": "mask"}}
+        )
+    with pytest.raises(ValueError, match="leaves nothing for render.learned_background"):
+        render = {**plain.to_dict()["render"], "beyond_bounds": "empty", "learned_background": 8}
+        AgentConfig.from_dict({**plain.to_dict(), "render": render})
+
+
 def test_own_gripper_reads_each_arms_end_effector_in_grid_coordinates(dataset, language, tiny_config):
     from dataclasses import replace
 

@@ -3,18 +3,18 @@
 import pytest
 import torch
 
-from mgpp.render import rasterize
+from mgpp.render import EPS2D, rasterize
 
 INPUTS = ("means", "quats", "scales", "opacities", "colors")
 
 
-def render_with_grads(g, viewmats, Ks, width, height, backend, dtype=torch.float32, seed=1):
+def render_with_grads(g, viewmats, Ks, width, height, backend, dtype=torch.float32, seed=1, eps2d=EPS2D):
     params = {k: g[k].to(dtype).clone().requires_grad_() for k in INPUTS}
     bg = torch.rand(len(viewmats), g["colors"].shape[1], generator=torch.Generator().manual_seed(seed)).to(
         dtype
     )
     out, depth, alpha = rasterize(**params, viewmats=viewmats.to(dtype), Ks=Ks.to(dtype), width=width,
-                                  height=height, backgrounds=bg, backend=backend)  # fmt: skip
+                                  height=height, backgrounds=bg, backend=backend, eps2d=eps2d)  # fmt: skip
     # Arbitrary but fixed weights so every output pixel and channel matters to the loss.
     gen = torch.Generator().manual_seed(seed + 1)
     w_out, w_depth, w_alpha = (torch.randn(t.shape, generator=gen).to(dtype) for t in (out, depth, alpha))
@@ -28,12 +28,14 @@ def rel_err(a, b):
     return ((a - b).norm() / b.norm().clamp(min=1e-12)).item()
 
 
-@pytest.mark.parametrize("n, width, height", [(4096, 80, 64), (16384, 128, 128)])
-def test_cpu_matches_torch_reference(tabletop, n, width, height):
+@pytest.mark.parametrize(
+    "n, width, height, eps2d", [(4096, 80, 64, EPS2D), (16384, 128, 128, EPS2D), (4096, 80, 64, 0.03)]
+)
+def test_cpu_matches_torch_reference(tabletop, n, width, height, eps2d):
     g, viewmats, Ks = tabletop(n, width, height)
-    ref = render_with_grads(g, viewmats, Ks, width, height, "torch")
-    cpu = render_with_grads(g, viewmats, Ks, width, height, "cpu")
-    assert ref["alpha"].mean() > 0.3  # the scene really covers the image
+    ref = render_with_grads(g, viewmats, Ks, width, height, "torch", eps2d=eps2d)
+    cpu = render_with_grads(g, viewmats, Ks, width, height, "cpu", eps2d=eps2d)
+    assert ref["alpha"].mean() > (0.3 if eps2d == EPS2D else 0.15)  # the scene really covers the image
     for key, value in ref.items():
         assert value.norm() > 0, key
         assert rel_err(cpu[key], value) < 1e-4, (key, rel_err(cpu[key], value))
@@ -48,7 +50,8 @@ def test_cpu_backward_is_deterministic(tabletop):
 
 
 @pytest.mark.parametrize("backend", ["torch", "cpu"])
-def test_gradcheck_float64(backend):
+@pytest.mark.parametrize("eps2d", [EPS2D, 0.03])
+def test_gradcheck_float64(backend, eps2d):
     torch.manual_seed(0)
     n = 5
     # The last one sits outside the frustum (x/z = 0.81 > 0.6, the clamped-Jacobian branch) but is wide
@@ -65,7 +68,8 @@ def test_gradcheck_float64(backend):
     bg = torch.tensor([[0.2, 0.7]], dtype=torch.float64)
 
     def fn(m, q, s, o, c):
-        out, depth, alpha = rasterize(m, q, s, o, c, viewmats, Ks, 13, 10, backgrounds=bg, backend=backend)
+        out, depth, alpha = rasterize(m, q, s, o, c, viewmats, Ks, 13, 10, backgrounds=bg, backend=backend,
+                                      eps2d=eps2d)  # fmt: skip
         return out, depth, alpha
 
     inputs = tuple(t.requires_grad_() for t in (means, quats, scales, opacities, colors))

@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from mgpp.render import ALPHA_MAX, EPS2D, RenderInputError, rasterize
+from mgpp.render import ALPHA_MAX, ALPHA_MIN, EPS2D, RenderInputError, rasterize
 
 BACKENDS = ["torch", "cpu"]
 W = H = 33  # odd: the principal point (16.5, 16.5) is the centre of pixel (16, 16)
@@ -27,19 +27,22 @@ def gaussians(means, scales, opacities, colors):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_isotropic_gaussian_peak_and_falloff(backend):
+@pytest.mark.parametrize("eps2d", [EPS2D, 0.03])
+def test_isotropic_gaussian_peak_and_falloff(backend, eps2d):
     z, s, op = 2.0, 0.02, 0.8
     g = gaussians([[0.0, 0.0, z]], [[s, s, s]], [op], [[1.0, 0.5]])
     bg = torch.tensor([[0.2, 0.0]])
     out, depth, alpha = rasterize(
-        **g, viewmats=camera()[0], Ks=camera()[1], width=W, height=H, backgrounds=bg, backend=backend
-    )
-    var2d = (F * s / z) ** 2 + EPS2D  # EWA on the optical axis: J = f/z, plus the low-pass dilation
+        **g, viewmats=camera()[0], Ks=camera()[1], width=W, height=H, backgrounds=bg, backend=backend,
+        **({} if eps2d == EPS2D else {"eps2d": eps2d}),  # the default is EPS2D
+    )  # fmt: skip
+    var2d = (F * s / z) ** 2 + eps2d  # EWA on the optical axis: J = f/z, plus the low-pass dilation
     assert alpha[0, 16, 16, 0].item() == pytest.approx(op, rel=1e-5)
     assert out[0, 16, 16, 0].item() == pytest.approx(op * 1.0 + (1 - op) * 0.2, rel=1e-5)
     assert depth[0, 16, 16, 0].item() == pytest.approx(z, rel=1e-5)
     for dx in (1, 2):
         expected = op * math.exp(-0.5 * dx * dx / var2d)
+        expected = expected if expected >= ALPHA_MIN else 0.0  # below 1/255 a splat is skipped
         assert alpha[0, 16, 16 + dx, 0].item() == pytest.approx(expected, rel=1e-4)
         assert alpha[0, 16 - dx, 16, 0].item() == pytest.approx(expected, rel=1e-4)
     assert alpha[0, 0, 0, 0].item() == 0.0 and out[0, 0, 0, 0].item() == pytest.approx(0.2)
@@ -162,6 +165,9 @@ def test_bad_camera_and_backend_arguments():
         rasterize(**g, viewmats=camera()[0], Ks=camera()[1], width=W, height=H, backgrounds=torch.zeros(1, 3))
     with pytest.raises(RenderInputError, match="width and height"):
         rasterize(**g, viewmats=camera()[0], Ks=camera()[1], width=0, height=H)
+    for eps2d in (0.0, -0.1, float("nan")):
+        with pytest.raises(RenderInputError, match="eps2d must be a finite number > 0"):
+            rasterize(**g, viewmats=camera()[0], Ks=camera()[1], width=W, height=H, eps2d=eps2d)
     if not torch.cuda.is_available():
         with pytest.raises(RenderInputError, match="'gsplat' needs CUDA"):
             rasterize(**g, viewmats=camera()[0], Ks=camera()[1], width=W, height=H, backend="gsplat")

@@ -9,12 +9,13 @@ from mgpp.render.projection import covariances
 gsplat_torch = pytest.importorskip("gsplat.cuda._torch_impl", reason="gsplat (dev extra) is not installed")
 
 
-def test_projection_matches_gsplat_reference(tabletop):
+@pytest.mark.parametrize("eps2d", [0.3, 0.03])
+def test_projection_matches_gsplat_reference(tabletop, eps2d):
     g, viewmats, Ks = tabletop(4000, 96, 80, n_cams=3)
     g["opacities"] = torch.ones_like(g["opacities"])  # gsplat's torch reference ignores opacity in its radii
-    ours = project(g["means"], g["quats"], g["scales"], g["opacities"], viewmats, Ks, 96, 80)
+    ours = project(g["means"], g["quats"], g["scales"], g["opacities"], viewmats, Ks, 96, 80, eps2d=eps2d)
     radii, means2d, depths, conics, _ = gsplat_torch._fully_fused_projection(
-        g["means"], covariances(g["quats"], g["scales"]), viewmats, Ks, 96, 80, eps2d=0.3, near_plane=0.01
+        g["means"], covariances(g["quats"], g["scales"]), viewmats, Ks, 96, 80, eps2d=eps2d, near_plane=0.01
     )
     both = (ours.radii > 0).all(-1) & (radii > 0).all(-1)
     assert both.float().mean() > 0.5
@@ -26,11 +27,13 @@ def test_projection_matches_gsplat_reference(tabletop):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="gsplat's rasterizer needs CUDA")
-def test_gsplat_backend_matches_torch_backend_on_cuda(tabletop):
+@pytest.mark.parametrize("eps2d", [0.3, 0.03])
+def test_gsplat_backend_matches_torch_backend_on_cuda(tabletop, eps2d):
     g, viewmats, Ks = tabletop(8000, 128, 96)
     g["opacities"] = g["opacities"].clamp(max=0.95)  # away from the 0.99 (mgpp) vs 0.999 (gsplat) clamp
     cuda = {k: v.cuda() for k, v in g.items()}
-    a = rasterize(**cuda, viewmats=viewmats.cuda(), Ks=Ks.cuda(), width=128, height=96, backend="gsplat")
-    b = rasterize(**cuda, viewmats=viewmats.cuda(), Ks=Ks.cuda(), width=128, height=96, backend="torch")
+    cam = dict(viewmats=viewmats.cuda(), Ks=Ks.cuda(), width=128, height=96, eps2d=eps2d)
+    a = rasterize(**cuda, **cam, backend="gsplat")
+    b = rasterize(**cuda, **cam, backend="torch")
     for x, y in zip(a, b, strict=True):
         assert ((x - y).norm() / y.norm()).item() < 1e-3

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -55,3 +57,16 @@ def backproject_batch(
     cam = torch.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], dim=-1).reshape(b, h * w, 3)
     world = cam @ extrinsics[:, :3, :3].transpose(1, 2) + extrinsics[:, None, :3, 3]
     return world, valid.reshape(b, h * w)
+
+
+def pixels_in_bounds(
+    depth: Tensor,  # [B, H, W] metres along the optical axis
+    intrinsics: Tensor,  # [B, 3, 3]
+    extrinsics: Tensor,  # [B, 4, 4] camera-to-world, OpenCV axes
+    bounds: Any,  # (xmin, ymin, zmin, xmax, ymax, zmax) or a [6] tensor
+) -> Tensor:  # [B, H, W] bool
+    """Pixels whose depth back-projects inside the bounds: where Gaussians anchored in them can be seen."""
+    from mgpp.geometry.voxel import in_bounds
+
+    pts, valid = backproject_batch(depth.float(), intrinsics.float(), extrinsics.float())
+    return (valid & in_bounds(pts, bounds)).view(depth.shape)

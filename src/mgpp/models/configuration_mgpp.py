@@ -20,6 +20,7 @@ from mgpp.models.inputs import InputConfig
 from mgpp.models.language import LanguageConfig
 from mgpp.models.policy import PolicyConfig
 from mgpp.models.world_model import DeformationConfig
+from mgpp.render.projection import EPS2D
 from mgpp.sim.types import CAMERAS
 
 
@@ -44,6 +45,7 @@ METHOD_SPECS: dict[str, MethodSpec] = {
 }
 METHODS = tuple(METHOD_SPECS)
 PRESETS = ("cpu", "paper")
+BEYOND_BOUNDS = ("score", "ignore", "empty")  # render.beyond_bounds
 
 
 @dataclass
@@ -59,6 +61,16 @@ class RenderConfig:
     # uniform, a constant ln K in L_Task with no gradient (argmax still says background); > 0 makes empty
     # space background but every covered pixel must outvote it (measured: 5 kept the map all background)
     backend: str = "auto"  # mgpp.render backend: gsplat on CUDA, the C++ kernel on CPU
+    beyond_bounds: str = (
+        "score"  # L_Recon's and L_Pred's pixels whose depth lies beyond the scene bounds, where
+    )
+    # no Gaussian is: "score" them against the image (so the floor and walls pull the Gaussians at the
+    # table's edge to grow and shift over them), "ignore" them (nothing then stops a prediction covering
+    # them), or score them against the "empty" background: render the bounds, leave the rest empty
+    # (runs CC, CD, CE in docs/experiments.md)
+    eps2d: float = EPS2D  # px^2 low-pass added to every splat's 2D covariance: 0.3 (3DGS, gsplat) spreads
+    # even a point over ~1 px, which caps pixel-aligned renders near 22 dB; 0.03 lets a splat stay within
+    # its pixel (bench/render_ceiling.py --eps2d; docs/experiments.md, "Render ceiling")
 
 
 @dataclass
@@ -98,6 +110,17 @@ class AgentConfig:
             raise UserError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.render.views_per_step < 1:
             raise UserError(f"render.views_per_step must be >= 1, got {self.render.views_per_step}")
+        if self.render.beyond_bounds not in BEYOND_BOUNDS:
+            raise UserError(
+                f"unknown render.beyond_bounds {self.render.beyond_bounds!r}; choose one of {', '.join(BEYOND_BOUNDS)}"
+            )
+        if self.render.beyond_bounds != "score" and self.render.learned_background:
+            raise UserError(
+                f"render.beyond_bounds {self.render.beyond_bounds!r} leaves nothing for render.learned_background "
+                "to learn; use one of them"
+            )
+        if not self.render.eps2d > 0:
+            raise UserError(f"render.eps2d must be > 0 (px^2), got {self.render.eps2d}")
 
     @property
     def spec(self) -> MethodSpec:
@@ -174,3 +197,33 @@ def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> Age
     cfg.deformation = DeformationConfig(leader_hidden=64, follower_hidden=128, single_hidden=128, blocks=3)
     cfg.loss = LossConfig(pred_warmup_steps=200, task_warmup_steps=500)
     return cfg
+
+
+def sharp_gaussians(cfg: AgentConfig) -> AgentConfig:
+    """`cfg` with one sharp, pixel-aligned Gaussian per in-bounds pixel of the front and overhead cameras.
+
+    The cpu preset's 4,096 front-anchored Gaussians cannot render either camera sharply even with their
+    true colours (bench/render_ceiling.py: ~18 dB front, ~9 dB overhead). Here each Gaussian starts as its
+    pixel: its colour (the head predicts a residual), a 1 mm scale, opacity 0.99, and a rasterizer
+    low-pass small enough to keep it within that pixel; only the two anchor cameras supervise the renders,
+    on the pixels inside the scene bounds. docs/experiments.md, run CD: front and overhead current renders
+    25.9 / 26.3 dB in bounds on held-out demos (the preset: ~15.6 front), 68% closed loop on lift_tray.
+    """
+    return dataclasses.replace(
+        cfg,
+        inputs=dataclasses.replace(cfg.inputs, anchor_camera="front", anchor_cameras=("overhead",)),
+        gaussians=dataclasses.replace(
+            cfg.gaussians,
+            num_points=16384,  # front (~6.9k) + overhead (~9.2k) in-bounds pixels at 128 px: every one once
+            anchor_colour=True,  # colour = the anchor pixel's, plus a learned residual
+            init_scale=0.001,  # metres: under a pixel's footprint (~6 mm at 1 m), so a splat stays in it
+            init_opacity=0.99,  # opaque: the front-most splat of each pixel gives it its colour
+        ),
+        render=dataclasses.replace(
+            cfg.render,
+            cameras=("front", "overhead"),  # the anchor cameras: no other view asks to be covered
+            eps2d=0.03,  # 3DGS's 0.3 px^2 would blend each pixel with its neighbours (~22 dB at best)
+            beyond_bounds="ignore",  # no Gaussian reaches the floor and walls: do not score them (run CD;
+            # "empty", run CE, kept the predictions off them but scored lower: 24.2 / 24.9 dB, 44% closed loop)
+        ),
+    )

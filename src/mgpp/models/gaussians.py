@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from mgpp.geometry.voxel import Bounds, split_bounds
 from mgpp.models._checks import shape_error
+from mgpp.render.projection import EPS2D
 from mgpp.render.rasterize import rasterize
 
 # Fixed head layout: [3 offset | 1 opacity | 3 scale | 4 quat wxyz | 3 colour | K logits]
@@ -322,6 +323,7 @@ def render_gaussians(
     background: float = 0.0,  # RGB behind everything
     background_logits: Tensor | None = None,  # [K] logits behind everything (None: 0, i.e. uniform)
     backend: str = "auto",
+    eps2d: float = EPS2D,  # px^2 low-pass added to each splat's 2D covariance (rasterize)
 ) -> dict[str, Tensor]:
     """Render each of the B Gaussian sets into its V cameras; differentiable.
 
@@ -346,7 +348,7 @@ def render_gaussians(
     for i in range(b):  # rasterize takes one Gaussian set; B is small (1-2 per process)
         out, d, a = rasterize(
             g.means[i], g.quats[i], g.scales[i], g.opacities[i], colors[i],
-            viewmats[i].to(dtype), Ks[i].to(dtype), width, height, backgrounds=bg, backend=backend,
+            viewmats[i].to(dtype), Ks[i].to(dtype), width, height, backgrounds=bg, backend=backend, eps2d=eps2d,
         )  # fmt: skip
         rgb.append(out[..., :3])
         logits.append(out[..., 3:])

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
+from mgpp.geometry.pointcloud import pixels_in_bounds
 from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_grid, world_to_voxel
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
@@ -145,6 +146,21 @@ class MGPPAgent(nn.Module):
             pick("rgb"), pick("labels"), pick("intrinsics"), pick("extrinsics"), self.cfg.render.resolution
         )
         view["camera_index"] = views  # [B, V] into render.cameras: which learned background goes behind
+        beyond = self.cfg.render.beyond_bounds
+        if beyond != "score":  # the pixels whose depth lies beyond the scene bounds, where no Gaussian is
+            depth = pick("depth")
+            mask = pixels_in_bounds(
+                depth.flatten(0, 1),
+                pick("intrinsics").flatten(0, 1),
+                pick("extrinsics").flatten(0, 1),
+                self.cfg.inputs.bounds,
+            ).view(depth.shape)  # [B, V, H, W] at the image size
+            f = depth.shape[2] // view["rgb"].shape[2]
+            mask = mask[:, :, f // 2 :: f, f // 2 :: f] if f > 1 else mask  # nearest, as the labels
+            if beyond == "empty":  # scored against the background: render the bounds, leave the rest empty
+                view["rgb"] = torch.where(mask[..., None], view["rgb"], float(self.cfg.render.background))
+            else:  # "ignore": not scored at all
+                view["in_bounds"] = mask
         return view
 
     def camera_view(self, frame: dict, camera: str | None = None) -> dict[str, Tensor | None]:
@@ -177,6 +193,7 @@ class MGPPAgent(nn.Module):
             background=0.0 if learned else r.background,
             background_logits=bg_logits,
             backend=r.backend,
+            eps2d=r.eps2d,
         )
         if learned:  # composite the camera's learned background image behind the Gaussians
             idx = t["camera_index"].to(self.background.device)  # [B, V]
@@ -248,7 +265,7 @@ class MGPPAgent(nn.Module):
         views = self._views(batch, gen)
         cur = self.target_views(batch["obs"], views)
         rend = self.render_views(g, cur)
-        l_recon = photometric_loss(rend["rgb"], cur["rgb"])
+        l_recon = photometric_loss(rend["rgb"], cur["rgb"], cur.get("in_bounds"))
         loss = loss + lc.recon * l_recon
         info["loss_recon"] = float(l_recon.detach())
         if g.logits is not None:
@@ -270,7 +287,7 @@ class MGPPAgent(nn.Module):
         leader, nxt = self.predict_next(g, batch)
         t = self.target_views(batch["next_obs"], views)
         r = self.render_views(nxt, t)
-        l_next = photometric_loss(r["rgb"], t["rgb"])
+        l_next = photometric_loss(r["rgb"], t["rgb"], t.get("in_bounds"))
         info = {"loss_pred_next": float(l_next.detach())}
         if nxt.logits is not None:
             l_lab = instance_loss(r["logits"], t["labels"])
@@ -286,6 +303,8 @@ class MGPPAgent(nn.Module):
             mask = t["labels"] != acting
             static = torch.isclose(cur["c2w"], t["c2w"], atol=1e-5).flatten(-2).all(-1)  # [B, V]
             mask &= ~((cur["labels"] == acting) & static[..., None, None])
+        if t.get("in_bounds") is not None:
+            mask = t["in_bounds"] if mask is None else mask & t["in_bounds"]
         rl = self.render_views(leader, t)
         l_leader = photometric_loss(rl["rgb"], t["rgb"], mask)
         l_pred = lc.leader_share * l_leader + lc.follower_share * l_next

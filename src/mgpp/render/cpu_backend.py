@@ -146,21 +146,21 @@ class _RasterizeToPixels(torch.autograd.Function):
 
 class _Project(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near_plane):  # noqa: ANN001
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, eps2d):  # noqa: ANN001
         args = [t.detach().contiguous() for t in (means, quats, scales, opacities, viewmats, Ks)]
         means2d, conics, depths, radii = load().project_forward(
-            *args, width, height, near_plane, EPS2D, ALPHA_MIN, EXTENT_MAX, FRUSTUM_SLACK, RADIUS_MAX,
+            *args, width, height, near_plane, eps2d, ALPHA_MIN, EXTENT_MAX, FRUSTUM_SLACK, RADIUS_MAX,
             torch.get_num_threads(),
         )  # fmt: skip
         ctx.save_for_backward(args[0], args[1], args[2], args[4], args[5], radii)
-        ctx.dims = (width, height, near_plane)
+        ctx.dims = (width, height, near_plane, eps2d)
         ctx.mark_non_differentiable(radii)
         return means2d, conics, depths, radii
 
     @staticmethod
     def backward(ctx, g_means2d, g_conics, g_depths, _g_radii):  # noqa: ANN001
         means, quats, scales, viewmats, Ks, radii = ctx.saved_tensors
-        width, height, near_plane = ctx.dims
+        width, height, near_plane, eps2d = ctx.dims
         B, N = radii.shape[:2]
         zero = means.new_zeros
         g_means2d = zero(B, N, 2) if g_means2d is None else g_means2d.contiguous()
@@ -168,9 +168,9 @@ class _Project(torch.autograd.Function):
         g_depths = zero(B, N) if g_depths is None else g_depths.contiguous()
         g_means, g_quats, g_scales = load().project_backward(
             means, quats, scales, viewmats, Ks, radii, g_means2d, g_conics, g_depths,
-            width, height, near_plane, EPS2D, FRUSTUM_SLACK, torch.get_num_threads(),
+            width, height, near_plane, eps2d, FRUSTUM_SLACK, torch.get_num_threads(),
         )  # fmt: skip
-        return g_means, g_quats, g_scales, None, None, None, None, None, None
+        return g_means, g_quats, g_scales, None, None, None, None, None, None, None
 
 
 def project(
@@ -183,10 +183,11 @@ def project(
     width: int,
     height: int,
     near_plane: float = 0.01,
+    eps2d: float = EPS2D,
 ) -> Projected:
     """projection.project fused in C++ (no gradient to viewmats or Ks: callers use the PyTorch one then)."""
     means2d, conics, depths, radii = _Project.apply(
-        means, quats, scales, opacities, viewmats, Ks, width, height, near_plane
+        means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, eps2d
     )
     opac = opacities[None].expand(viewmats.shape[0], -1)
     return Projected(means2d=means2d, conics=conics, depths=depths, radii=radii, opacities=opac)

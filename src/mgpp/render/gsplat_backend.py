@@ -1,6 +1,6 @@
 """gsplat's fused CUDA rasterizer behind mgpp's API (optional: `pip install -e ".[gsplat]"`, CUDA only).
 
-Same projection and compositing rules as the other backends (EWA with eps2d = 0.3, alpha >= 1/255,
+Same projection and compositing rules as the other backends (EWA with the given eps2d, alpha >= 1/255,
 T_MIN early stop, "ED" expected depth) with one known difference: gsplat 1.5.3 clamps alpha at 0.999,
 mgpp at 0.99 (projection.ALPHA_MAX), so pixels where a single splat is nearly opaque differ slightly.
 """
@@ -11,8 +11,6 @@ import importlib.util
 
 import torch
 from torch import Tensor
-
-from mgpp.render.projection import EPS2D
 
 
 def available() -> bool:
@@ -32,12 +30,13 @@ def rasterize(
     height: int,
     backgrounds: Tensor,  # [B, C]
     near_plane: float,
+    eps2d: float,
 ) -> tuple[Tensor, Tensor, Tensor]:
     import gsplat
 
     render, alpha, _ = gsplat.rasterization(
         means, quats, scales, opacities, colors, viewmats, Ks, width, height,
-        near_plane=near_plane, eps2d=EPS2D, packed=False, render_mode="RGB+ED", rasterize_mode="classic",
+        near_plane=near_plane, eps2d=eps2d, packed=False, render_mode="RGB+ED", rasterize_mode="classic",
     )  # fmt: skip
     # render: [B, H, W, C + 1] with expected depth last; alpha: [B, H, W, 1]
     out = render[..., :-1] + (1 - alpha) * backgrounds[:, None, None, :]

@@ -4,7 +4,7 @@ constants the backends share.
 `project` is the `torch` backend's projection: its gradients (to means, quats, scales, viewmats, Ks)
 come from autograd. The `cpu` backend projects with its own fused C++ version (`cpu_backend.project`,
 hand-written backward, no gradient to viewmats or Ks) and uses this one only when viewmats or Ks need
-gradients (see `rasterize.rasterize`); `gsplat` projects in its own CUDA kernels and takes only EPS2D
+gradients (see `rasterize.rasterize`); `gsplat` projects in its own CUDA kernels and takes only the eps2d
 from here. The constants below are the 3DGS constants; each says why it has its value.
 """
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-EPS2D = 0.3  # low-pass dilation added to every 2D covariance (px^2): each splat covers >= ~1 pixel
+EPS2D = 0.3  # default low-pass dilation added to every 2D covariance (px^2): each splat covers >= ~1 pixel
 ALPHA_MIN = 1.0 / 255.0  # a Gaussian is skipped at a pixel below this alpha (invisible in 8-bit)
 ALPHA_MAX = 0.99  # alpha clamp (3DGS): transmittance never reaches 0, so backward can divide by 1 - alpha
 T_MIN = 1e-4  # a pixel stops compositing once its transmittance would fall to this
@@ -76,6 +76,7 @@ def project(
     width: int,
     height: int,
     near_plane: float = 0.01,
+    eps2d: float = EPS2D,  # low-pass dilation (px^2) added to each 2D covariance
 ) -> Projected:
     """Project Gaussians into B cameras with the EWA splatting approximation (Zwicker et al. 2001)."""
     rot, trans = viewmats[:, None, :3, :3], viewmats[:, None, :3, 3]  # [B, 1, 3, 3], [B, 1, 3]
@@ -100,9 +101,9 @@ def project(
         [fx / z_safe, zeros, -fx * tx / z_safe**2, zeros, fy / z_safe, -fy * ty / z_safe**2], dim=-1
     ).reshape(z.shape + (2, 3))  # [B, N, 2, 3]
     cov2d = jac @ cov_c @ jac.transpose(-1, -2)  # [B, N, 2, 2]
-    ca = cov2d[..., 0, 0] + EPS2D
+    ca = cov2d[..., 0, 0] + eps2d
     cb = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
-    cc = cov2d[..., 1, 1] + EPS2D
+    cc = cov2d[..., 1, 1] + eps2d
     det = ca * cc - cb * cb
     det_safe = det.clamp(min=1e-10)
     conics = torch.stack([cc / det_safe, -cb / det_safe, ca / det_safe], dim=-1)  # [B, N, 3]

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from mgpp.render import cpu_backend, gsplat_backend, torch_backend
-from mgpp.render.projection import project
+from mgpp.render.projection import EPS2D, project
 
 Backend = Literal["auto", "cpu", "torch", "gsplat"]
 BACKENDS = ("auto", "cpu", "torch", "gsplat")
@@ -144,6 +144,7 @@ def rasterize(
     backgrounds: Tensor | None = None,  # [B, C] colour behind everything; default 0
     near_plane: float = 0.01,  # Gaussians with view depth <= this are culled (metres)
     backend: Backend = "auto",
+    eps2d: float = EPS2D,  # px^2 added to each 2D covariance (3DGS / gsplat: 0.3); smaller = sharper splats
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Render Gaussians into B cameras with 3D Gaussian splatting; differentiable.
 
@@ -153,6 +154,8 @@ def rasterize(
     Gradients flow to means, quats, scales, opacities, colors (and backgrounds).
     """
     validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
+    if not (math.isfinite(eps2d) and eps2d > 0):
+        raise RenderInputError(f"rasterize: eps2d must be a finite number > 0 (px^2), got {eps2d!r}")
     B, C = viewmats.shape[0], colors.shape[1]
     if backgrounds is None:
         backgrounds = colors.new_zeros(B, C)
@@ -162,12 +165,15 @@ def rasterize(
         return out, colors.new_zeros(B, height, width, 1), colors.new_zeros(B, height, width, 1)
     if name == "gsplat":
         return gsplat_backend.rasterize(
-            means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, near_plane
-        )
+            means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, near_plane,
+            eps2d,
+        )  # fmt: skip
     if name == "cpu" and not (viewmats.requires_grad or Ks.requires_grad):  # fused C++ projection
-        proj = cpu_backend.project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane)
+        proj = cpu_backend.project(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, eps2d
+        )
     else:  # autograd also reaches viewmats and Ks here
-        proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane)
+        proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, eps2d)
     features = torch.cat([colors[None].expand(B, -1, -1), proj.depths[..., None]], dim=-1)  # [B, N, C + 1]
     impl = cpu_backend if name == "cpu" else torch_backend
     acc, trans = impl.rasterize_to_pixels(proj, features, width, height)

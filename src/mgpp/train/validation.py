@@ -77,14 +77,12 @@ def _psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = 
 
 def _inbounds(frame: dict, b: int, bounds: Any) -> torch.Tensor:  # [H, W] bool
     """Pixels of row b whose depth back-projects inside the scene bounds (what Gaussians can cover)."""
-    from mgpp.geometry.pointcloud import backproject_batch
-    from mgpp.geometry.voxel import in_bounds
+    from mgpp.geometry.pointcloud import pixels_in_bounds
 
-    depth = frame["depth"][b : b + 1].float()
-    pts, valid = backproject_batch(
-        depth, frame["intrinsics"][b : b + 1].float(), frame["extrinsics"][b : b + 1].float()
-    )
-    return (valid & in_bounds(pts, bounds)).view(depth.shape[1:])
+    rows = slice(b, b + 1)
+    return pixels_in_bounds(
+        frame["depth"][rows], frame["intrinsics"][rows], frame["extrinsics"][rows], bounds
+    )[0]
 
 
 def _angle_deg(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:  # [N, 4] xyzw -> [N]
