@@ -299,7 +299,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
         in_place_head=not args.no_in_place_head, keep_arm_order=args.keep_arm_order,
-        sharp_gaussians=not args.no_sharp_gaussians,
+        sharp_gaussians=args.sharp_gaussians,
     )  # fmt: skip
     default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1200, 10, 128)
     print(
@@ -761,10 +761,11 @@ def build_parser() -> argparse.ArgumentParser:
         "0 = off); the checkpoint carries it",
     )
     s.add_argument(
-        "--no-sharp-gaussians",
+        "--sharp-gaussians",
         action="store_true",
-        help="keep the cpu preset's 4,096 front-anchored Gaussians instead of one sharp Gaussian per in-bounds "
-        "front and overhead pixel (configuration_mgpp.sharp_gaussians; docs/experiments.md, runs CC and CD)",
+        help="one sharp Gaussian per in-bounds front and overhead pixel instead of the cpu preset's 4,096 "
+        "front-anchored ones: current renders ~26 dB instead of ~15.5 inside the scene bounds, ~1.3x the "
+        "time per training step (configuration_mgpp.sharp_gaussians; docs/experiments.md, run CD)",
     )
     s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")
     s.set_defaults(func=_cmd_quickstart)

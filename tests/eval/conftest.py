@@ -15,11 +15,11 @@ TASK = "bimanual_lift_tray"
 @pytest.fixture(scope="session")
 def quickstart(tmp_path_factory) -> Path:
     """`mgpp quickstart` at the tiniest size: 1 demo (and its executor replay), 3 training steps, 1 evaluation
-    episode, 32 px."""
+    episode, 32 px, with the sharp pixel-aligned Gaussians."""
     out = tmp_path_factory.mktemp("qs") / "run"
     res = subprocess.run(
         [*MGPP, "quickstart", "--task", TASK, "--demos", "1", "--steps", "3", "--episodes", "1",
-         "--resolution", "32", "--workers", "1", "--replayed", "--out", str(out)],
+         "--resolution", "32", "--workers", "1", "--replayed", "--sharp-gaussians", "--out", str(out)],
         capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]

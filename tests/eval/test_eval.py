@@ -52,7 +52,7 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     agent = json.loads((quickstart / "train" / "config.json").read_text())["agent"]["policy"]
     assert agent["in_place_head"] is True and agent["keep_arm_order"] == 0.1
     assert "`--keep-arm-order`" in report and "`policy.in_place_head`" in report
-    # and its Gaussians: one sharp splat per in-bounds front/overhead pixel (configuration_mgpp.sharp_gaussians)
+    # --sharp-gaussians: one sharp splat per in-bounds front/overhead pixel (configuration_mgpp.sharp_gaussians)
     saved = json.loads((quickstart / "train" / "config.json").read_text())["agent"]
     assert saved["render"]["eps2d"] == 0.03 and saved["render"]["beyond_bounds"] == "ignore"
     assert saved["render"]["cameras"] == ["front", "overhead"] and saved["gaussians"]["num_points"] == 16384

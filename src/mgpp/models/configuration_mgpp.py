@@ -61,13 +61,11 @@ class RenderConfig:
     # uniform, a constant ln K in L_Task with no gradient (argmax still says background); > 0 makes empty
     # space background but every covered pixel must outvote it (measured: 5 kept the map all background)
     backend: str = "auto"  # mgpp.render backend: gsplat on CUDA, the C++ kernel on CPU
-    beyond_bounds: str = (
-        "score"  # L_Recon's and L_Pred's pixels whose depth lies beyond the scene bounds, where
-    )
-    # no Gaussian is: "score" them against the image (so the floor and walls pull the Gaussians at the
-    # table's edge to grow and shift over them), "ignore" them (nothing then stops a prediction covering
-    # them), or score them against the "empty" background: render the bounds, leave the rest empty
-    # (runs CC, CD, CE in docs/experiments.md)
+    beyond_bounds: str = "score"  # L_Recon's and L_Pred's pixels whose depth lies beyond the scene
+    # bounds, where no Gaussian is: "score" them against the image (so the floor and walls pull the
+    # Gaussians at the table's edge to grow and shift over them), "ignore" them (nothing then stops a
+    # prediction covering them), or score them against the "empty" background: render the bounds and
+    # leave the rest empty (runs CC, CD, CE in docs/experiments.md)
     eps2d: float = EPS2D  # px^2 low-pass added to every splat's 2D covariance: 0.3 (3DGS, gsplat) spreads
     # even a point over ~1 px, which caps pixel-aligned renders near 22 dB; 0.03 lets a splat stay within
     # its pixel (bench/render_ceiling.py --eps2d; docs/experiments.md, "Render ceiling")
@@ -207,7 +205,7 @@ def sharp_gaussians(cfg: AgentConfig) -> AgentConfig:
     pixel: its colour (the head predicts a residual), a 1 mm scale, opacity 0.99, and a rasterizer
     low-pass small enough to keep it within that pixel; only the two anchor cameras supervise the renders,
     on the pixels inside the scene bounds. docs/experiments.md, run CD: front and overhead current renders
-    25.9 / 26.3 dB in bounds on held-out demos (the preset: ~15.6 front), 68% closed loop on lift_tray.
+    25.9 / 26.3 dB in bounds on held-out demos (the preset: ~15.5 front), 68% closed loop on lift_tray.
     """
     return dataclasses.replace(
         cfg,
