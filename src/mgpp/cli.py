@@ -764,7 +764,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--sharp-gaussians",
         action="store_true",
         help="one sharp Gaussian per in-bounds front and overhead pixel instead of the cpu preset's 4,096 "
-        "front-anchored ones: current renders ~26 dB instead of ~15.5 inside the scene bounds, ~1.3x the "
+        "front-anchored ones: current renders ~26 dB instead of 12-14 inside the scene bounds, ~1.3x the "
         "time per training step (configuration_mgpp.sharp_gaussians; docs/experiments.md, run CD)",
     )
     s.add_argument("--out", default="runs/quickstart", help="output folder (default runs/quickstart)")

@@ -33,7 +33,7 @@ class QuickstartConfig:
     keep_arm_order: float = 0.1  # policy.keep_arm_order, metres: the arms' targets keep their left-right
     # order (the checkpoint carries it, so `mgpp eval` decodes with it too); 0 = off
     sharp_gaussians: bool = False  # one pixel-aligned Gaussian per in-bounds front/overhead pixel
-    # (configuration_mgpp.sharp_gaussians; run CD: current renders ~26 dB in bounds, ~15.5 without), at
+    # (configuration_mgpp.sharp_gaussians; run CD: current renders ~26 dB in bounds, 12-14 without), at
     # ~1.3x the time per training step: off so the default demo stays within 20 minutes (README)
     augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
     replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)

@@ -205,7 +205,7 @@ def sharp_gaussians(cfg: AgentConfig) -> AgentConfig:
     pixel: its colour (the head predicts a residual), a 1 mm scale, opacity 0.99, and a rasterizer
     low-pass small enough to keep it within that pixel; only the two anchor cameras supervise the renders,
     on the pixels inside the scene bounds. docs/experiments.md, run CD: front and overhead current renders
-    25.9 / 26.3 dB in bounds on held-out demos (the preset: ~15.5 front), 68% closed loop on lift_tray.
+    25.9 / 26.3 dB in bounds on held-out demos (the preset's, run CB: 13.7 / 12.0), 68% closed loop on lift_tray.
     """
     return dataclasses.replace(
         cfg,
