@@ -193,8 +193,10 @@ Full results: `eval/eval_info.json`.
 
 
 def _options(cfg: QuickstartConfig) -> str:
+    from mgpp.models.configuration_mgpp import METHOD_SPECS
+
     parts = ["the in-place head"] if cfg.in_place_head else []
-    if cfg.sharp_gaussians and cfg.method != "peract2":
+    if cfg.sharp_gaussians and METHOD_SPECS[cfg.method].gaussians:  # as `run` applies them
         parts.append("sharp pixel-aligned Gaussians")
     return f" with {' and '.join(parts)}" if parts else ""
 

@@ -50,6 +50,11 @@ from mgpp.sim.types import ARMS, ArmAction, BimanualAction
 EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
 
 
+def _nearest(x: Tensor, f: int) -> Tensor:  # [B, V, H, W] -> [B, V, H / f, W / f]
+    """Nearest downsampling by the integer factor f: each f x f block's centre pixel (f = 1: x itself)."""
+    return x[:, :, f // 2 :: f, f // 2 :: f]
+
+
 def _view_layout(
     rgb: Tensor, labels: Tensor | None, K: Tensor, c2w: Tensor, resolution: int | None
 ) -> dict[str, Tensor | None]:
@@ -69,7 +74,7 @@ def _view_layout(
             .view(b, v, resolution, resolution, 3)
         )
         if labels is not None:
-            labels = labels[:, :, f // 2 :: f, f // 2 :: f]  # nearest: labels do not average
+            labels = _nearest(labels, f)  # labels do not average
         K = K.clone()
         K[..., :2, :] /= f  # pixel-corner origin: scaling keeps centres at (u + 0.5) / f
     return {"rgb": rgb, "labels": labels, "viewmats": invert_rigid(c2w), "Ks": K, "c2w": c2w}
@@ -155,8 +160,7 @@ class MGPPAgent(nn.Module):
                 pick("extrinsics").flatten(0, 1),
                 self.cfg.inputs.bounds,
             ).view(depth.shape)  # [B, V, H, W] at the image size
-            f = depth.shape[2] // view["rgb"].shape[2]
-            mask = mask[:, :, f // 2 :: f, f // 2 :: f] if f > 1 else mask  # nearest, as the labels
+            mask = _nearest(mask, depth.shape[2] // view["rgb"].shape[2])  # as the labels
             if beyond == "empty":  # scored against the background: render the bounds, leave the rest empty
                 view["rgb"] = torch.where(mask[..., None], view["rgb"], float(self.cfg.render.background))
             else:  # "ignore": not scored at all
