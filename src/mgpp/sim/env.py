@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from mgpp.errors import UserError
 from mgpp.sim.cameras import CameraRenderer
+from mgpp.sim.control import FastControl
 from mgpp.sim.executor import ExecutorConfig, KeyframeExecutor, check_action
 from mgpp.sim.tasks import make_task_env, task_info
 from mgpp.sim.types import ARMS, CAMERAS, ArmState, BimanualAction, Observation, StepResult
@@ -33,10 +34,13 @@ class BimanualEnv:
         executor: ExecutorConfig | None = None,
         fast_render: bool = True,
         expert_jitter: float = 0.0,
+        fast_control: bool = True,
     ):
         """``expert_jitter`` (metres): the scripted expert offsets the waypoints its task marks as tolerant
         by up to this much, drawn per episode from the seed, so demos also show states a little off the
-        exact path and what to do from there (DART-style noise injection; 0 = exact demos)."""
+        exact path and what to do from there (DART-style noise injection; 0 = exact demos).
+        ``fast_control``: step the physics through `control.FastControl` (the same trajectory as
+        robosuite's `env.step`, ~4x faster); False keeps robosuite's own step."""
         if not 8 <= int(resolution) <= MAX_RESOLUTION:
             raise UserError(f"resolution {resolution} is outside 8..{MAX_RESOLUTION}")
         unknown = [c for c in cameras if c not in CAMERAS]
@@ -54,7 +58,8 @@ class BimanualEnv:
             raise UserError(f"expert jitter {expert_jitter:g} m for {task}: this task takes {takes}")
         self.expert_jitter = float(expert_jitter)
         self.expert_rng = np.random.default_rng(0)
-        self.executor = KeyframeExecutor(self.env, self.eef_pose, executor)
+        control_step = FastControl(self.env).step if fast_control else None
+        self.executor = KeyframeExecutor(self.env, self.eef_pose, executor, control_step)
         self._renderer: CameraRenderer | None = None
         self.instance_names, self._geom_instance = self._instance_map()
         self.seed: int | None = None

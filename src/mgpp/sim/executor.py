@@ -71,12 +71,21 @@ class KeyframeExecutor:
     """Drives a robosuite two-arm env (absolute OSC_POSE controllers) through keyframe actions.
 
     `arm_pose(arm) -> (pos [3], rot [3,3])` reads the controlled end-effector frame; `on_step()` is
-    called after every control step (the collector records the dense trajectory there).
+    called after every control step (the collector records the dense trajectory there);
+    `control_step(command)` advances the simulation one control step (default: robosuite's `env.step`;
+    `BimanualEnv` passes `control.FastControl.step`, the same physics without robosuite's overhead).
     """
 
-    def __init__(self, env, arm_pose: Callable, config: ExecutorConfig | None = None):
+    def __init__(
+        self,
+        env,
+        arm_pose: Callable,
+        config: ExecutorConfig | None = None,
+        control_step: Callable[[np.ndarray], object] | None = None,
+    ):
         self.env = env
         self.arm_pose = arm_pose
+        self.control_step = control_step or env.step
         self.cfg = config or ExecutorConfig()
         self.gripper_open = {arm: 1.0 for arm in ARMS}
 
@@ -127,7 +136,7 @@ class KeyframeExecutor:
 
         def tick(targets):
             nonlocal steps
-            self.env.step(self._command(targets))
+            self.control_step(self._command(targets))
             steps += 1
             if on_step is not None:
                 on_step()
