@@ -78,6 +78,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         fast_render=not args.no_fast_render,
         expert_jitter=args.expert_jitter,
         replay_from=None if args.replay_from is None else Path(args.replay_from),
+        workers=args.workers,
         **({} if args.voxel_size is None else {"voxel_size": args.voxel_size}),
     )
     if args.replay_from is None and args.voxel_size is not None:
@@ -400,6 +401,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="with --replay-from: grid side the replayed actions are discretized at (default 50, the cpu "
         "preset; paper 100)",
+    )
+    s.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="episode processes (one core each; default 1). Attempts are still stored in seed order, so the "
+        "dataset equals a one-process collection's",
     )
     s.set_defaults(func=_cmd_collect)
 

@@ -253,3 +253,63 @@ def test_replayed_collection_records_the_executor_states_with_the_sent_targets(t
         text=True,
     )
     assert flag.returncode == 2 and "only applies with --replay-from" in flag.stderr
+
+
+def _same_datasets(a: Path, b: Path) -> None:
+    """Same attempts (seed, outcome, error) and the same episode files, array by array."""
+    ma, mb = load_manifest(a), load_manifest(b)
+    strip = lambda m: [{k: v for k, v in x.items() if k != "seconds"} for x in m["attempts"]]  # noqa: E731
+    assert strip(ma) == strip(mb)
+    assert ma["episodes"] == mb["episodes"]
+    for entry in ma["episodes"]:
+        ra, rb = read_episode(a / entry["file"]), read_episode(b / entry["file"])
+        assert np.array_equal(ra.dense["sim_state"], rb.dense["sim_state"])
+        assert np.array_equal(ra.keyframes, rb.keyframes) and np.array_equal(ra.frame_index, rb.frame_index)
+        for cam in ra.frames:
+            for name, value in ra.frames[cam].items():
+                assert np.array_equal(value, rb.frames[cam][name]), f"{entry['file']}: {cam} {name}"
+
+
+def test_two_workers_collect_the_one_process_dataset(tmp_path):
+    """`--workers 2` stores the same attempts and the same episodes, bit for bit, as one process."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    collect(CollectConfig("bimanual_lift_tray", 3, one, resolution=RES, cameras=CAMS, progress=False))
+    collect(
+        CollectConfig("bimanual_lift_tray", 3, two, resolution=RES, cameras=CAMS, progress=False, workers=2)
+    )
+    assert validate_dataset(two) == []
+    _same_datasets(one, two)
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """The multiprocessing spawn children of ``pid`` (not its resource tracker)."""
+    found = []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+        if b"spawn_main" in cmd:
+            found.append(int(child))
+    return found
+
+
+def test_a_killed_worker_loses_nothing(tmp_path):
+    """SIGKILL one of two collection workers mid-run: its attempts are rerun, the dataset is complete and
+    equal to a one-process collection's."""
+    out, ref = tmp_path / "ds", tmp_path / "ref"
+    proc = subprocess.Popen(
+        [*_collect_cmd(out, 3), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline, killed = time.time() + 300, None
+    while time.time() < deadline and killed is None and proc.poll() is None:
+        workers = _pool_workers(proc.pid)
+        if len(workers) == 2 and (out / "manifest.json").exists():
+            time.sleep(3.0)  # into the workers' first attempts
+            os.kill(workers[0], signal.SIGKILL)
+            killed = workers[0]
+        time.sleep(0.2)
+    _, err = proc.communicate(timeout=600)
+    assert killed is not None, "no pool worker to kill appeared"
+    assert proc.returncode == 0, err.decode()[-2000:]
+    collect(
+        CollectConfig("bimanual_handover_item_easy", 3, ref, resolution=RES, cameras=CAMS, progress=False)
+    )
+    _same_datasets(ref, out)

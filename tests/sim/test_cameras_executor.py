@@ -134,3 +134,21 @@ def test_same_seed_same_scene():
         e.close()
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize(
+    "task", ["robosuite_two_arm_lift", "bimanual_put_bottle_in_fridge", "bimanual_straighten_rope"]
+)
+def test_depth_without_segmentation_is_the_same(task):
+    """Without masks the depth comes from the colour pass: equal to the bit, on every camera; seg is None."""
+    env = BimanualEnv(task, resolution=RES)
+    try:
+        env.reset(seed=5, images=False)
+        full, light = env.observe(), env.observe(segmentation=False)
+        for cam in CAMERAS:
+            a, b = full.cameras[cam], light.cameras[cam]
+            assert b.seg is None and a.seg is not None, cam
+            assert np.array_equal(a.depth, b.depth), f"{task} {cam}: depth differs without segmentation"
+            assert np.array_equal(a.rgb, b.rgb), cam
+    finally:
+        env.close()

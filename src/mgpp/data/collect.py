@@ -70,6 +70,8 @@ class CollectConfig:
     replay_from: Path | None = None  # a dataset of this task whose demos are replayed instead of the expert
     voxel_size: int = CPU_VOXEL_SIZE  # replay_from: grid side the replayed actions are discretized at
     bounds: tuple[float, ...] = SCENE_BOUNDS  # replay_from: that grid's bounds
+    workers: int = 1  # episode processes (`collect_pool`); attempts are still stored in attempt order, so
+    # the dataset is the one a single process collects
 
 
 def record_episode(
@@ -230,24 +232,56 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
             manifest["attempts"].append({"seed": rec.seed, "success": rec.success, "error": None})
 
 
-def _replay_demos(cfg: CollectConfig) -> list:
-    """One loader per demo of ``cfg.replay_from``: () -> (seed, variation, discretized keyframe actions)."""
+def _replay_demos(cfg: CollectConfig) -> list[Path]:
+    """The episode files of ``cfg.replay_from``'s demos, in order (one attempt each)."""
     from mgpp.data.dataset import entry_path
-    from mgpp.data.replayed import replay_actions
 
     src = Path(cfg.replay_from)
     manifest = load_manifest(src)
     if manifest["task"] != cfg.task:
         raise UserError(f"collect: --replay-from {src} holds {manifest['task']} demos, not {cfg.task}")
+    return [entry_path(src, e) for e in manifest["episodes"]]
 
-    def loader(entry: dict):
-        def load() -> tuple[int, int, list]:
-            rec = read_episode(entry_path(src, entry), load_images=False)
-            return rec.seed, rec.variation, replay_actions(rec, True, cfg.voxel_size, cfg.bounds)
 
-        return load
+def make_env(cfg: CollectConfig):
+    from mgpp.sim.env import BimanualEnv
 
-    return [loader(e) for e in manifest["episodes"]]
+    return BimanualEnv(
+        cfg.task,
+        resolution=cfg.resolution,
+        cameras=cfg.cameras,
+        fast_render=cfg.fast_render,
+        expert_jitter=cfg.expert_jitter,
+    )
+
+
+def attempt(env, cfg: CollectConfig, k: int, replays: list[Path] | None):
+    """Attempt ``k``: the expert from seed ``cfg.seed + k``, or the k-th demo of ``replays`` replayed.
+    Returns (seed, record, error, seconds)."""
+    from mgpp.data.replayed import replay_actions
+
+    t0 = time.time()
+    if replays is None:
+        seed = cfg.seed + k
+        rec, error = record_episode(env, seed, cfg.frame_every)
+    else:
+        demo = read_episode(replays[k], load_images=False)
+        seed, actions = demo.seed, replay_actions(demo, True, cfg.voxel_size, cfg.bounds)
+        rec, error = record_episode(env, seed, replay=(demo.variation, actions))
+    return seed, rec, error, time.time() - t0
+
+
+def _too_few(cfg: CollectConfig, manifest: dict) -> None:
+    """Every allowed attempt is made and the dataset is still short: say why, in one line."""
+    tried, kept = len(manifest["attempts"]), len(manifest["episodes"])
+    if cfg.replay_from is not None:
+        raise UserError(
+            f"{cfg.task}: {kept} of {tried} replayed demos of {cfg.replay_from} "
+            f"succeeded, fewer than --episodes {cfg.episodes} (the failures are in the manifest)"
+        )
+    raise UserError(
+        f"{cfg.task}: only {kept} successful demos in {tried} attempts; the expert fails too often"
+    )
 
 
 def collect(cfg: CollectConfig) -> dict:
@@ -263,18 +297,10 @@ def collect(cfg: CollectConfig) -> dict:
 
 
 def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
-    from mgpp.sim.env import BimanualEnv
-
     (out / EPISODES).mkdir(parents=True, exist_ok=True)
     for tmp in leftover_tmp_files(out):  # leftovers of a killed write: the episode is simply redone
         tmp.unlink(missing_ok=True)
-    env = BimanualEnv(
-        cfg.task,
-        resolution=cfg.resolution,
-        cameras=cfg.cameras,
-        fast_render=cfg.fast_render,
-        expert_jitter=cfg.expert_jitter,
-    )
+    env = make_env(cfg)
     try:
         if (out / "manifest.json").exists():
             manifest = load_manifest(out)
@@ -283,10 +309,8 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
             manifest = _new_manifest(cfg, env)
         _adopt_orphans(out, manifest)
         write_manifest(out, manifest)
-        max_attempts = cfg.episodes * cfg.max_attempts_factor + 5
-        source = _replay_demos(cfg) if cfg.replay_from is not None else None
-        if source is not None:
-            max_attempts = len(source)
+        replays = _replay_demos(cfg) if cfg.replay_from is not None else None
+        max_attempts = cfg.episodes * cfg.max_attempts_factor + 5 if replays is None else len(replays)
         bar = tqdm(
             total=cfg.episodes,
             initial=min(len(manifest["episodes"]), cfg.episodes),
@@ -294,40 +318,38 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
             unit="ep",
             disable=not cfg.progress,
         )
-        while len(manifest["episodes"]) < cfg.episodes:
-            tried = len(manifest["attempts"])
-            if tried >= max_attempts and source is not None:
-                raise UserError(
-                    f"{cfg.task}: {len(manifest['episodes'])} of {tried} replayed demos of {cfg.replay_from} "
-                    f"succeeded, fewer than --episodes {cfg.episodes} (the failures are in the manifest)"
+        first = len(manifest["attempts"])
+        if cfg.workers == 1:
+            attempts = (attempt(env, cfg, k, replays) for k in range(first, max_attempts))
+        else:
+            from mgpp.data.collect_pool import pooled_attempts
+
+            attempts = pooled_attempts(cfg, first, max_attempts, replays)
+        try:
+            while len(manifest["episodes"]) < cfg.episodes:
+                result = next(attempts, None)
+                if result is None:
+                    _too_few(cfg, manifest)
+                seed, rec, error, seconds = result
+                ok = rec is not None and rec.success
+                if ok:
+                    index = len(manifest["episodes"])
+                    write_episode(episode_path(out, index), rec)
+                    manifest["episodes"].append(episode_entry(index, rec))
+                elif cfg.keep_failed and rec is not None:  # kept for inspection, outside the episode index
+                    (out / FAILED).mkdir(exist_ok=True)
+                    write_episode(out / FAILED / f"seed_{seed:06d}.h5", rec)
+                manifest["attempts"].append(
+                    {"seed": seed, "success": ok, "error": error, "seconds": round(seconds, 2)}
                 )
-            if tried >= max_attempts:
-                raise UserError(
-                    f"{cfg.task}: only {len(manifest['episodes'])} successful demos in {tried} attempts; "
-                    "the expert fails too often"
-                )
-            t0 = time.time()
-            if source is None:
-                seed = cfg.seed + tried
-                rec, error = record_episode(env, seed, cfg.frame_every)
-            else:
-                seed, variation, actions = source[tried]()
-                rec, error = record_episode(env, seed, replay=(variation, actions))
-            if rec.success:
-                index = len(manifest["episodes"])
-                write_episode(episode_path(out, index), rec)
-                manifest["episodes"].append(episode_entry(index, rec))
-            elif cfg.keep_failed:  # kept for inspection, outside the episode index
-                (out / FAILED).mkdir(exist_ok=True)
-                write_episode(out / FAILED / f"seed_{seed:06d}.h5", rec)
-            manifest["attempts"].append(
-                {"seed": seed, "success": rec.success, "error": error, "seconds": round(time.time() - t0, 2)}
-            )
-            write_manifest(out, manifest)
-            if rec.success:
-                bar.update(1)
-            ok = sum(a["success"] for a in manifest["attempts"])
-            bar.set_postfix(success=f"{ok}/{len(manifest['attempts'])}", frames=len(rec.frame_index))
+                write_manifest(out, manifest)
+                if ok:
+                    bar.update(1)
+                n_ok = sum(a["success"] for a in manifest["attempts"])
+                frames = 0 if rec is None else len(rec.frame_index)
+                bar.set_postfix(success=f"{n_ok}/{len(manifest['attempts'])}", frames=frames)
+        finally:
+            attempts.close()  # stops a pool's workers: their attempts ahead are not needed
         bar.close()
         return manifest
     finally:

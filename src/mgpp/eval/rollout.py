@@ -127,7 +127,7 @@ class _Video:
 
     def grab(self) -> None:
         t = time.perf_counter()
-        frames = self.env.renderer.render(self.env.env.sim.data._data, self.cameras)
+        frames = self.env.renderer.render(self.env.env.sim.data._data, self.cameras, segmentation=False)
         self.frames.append(np.concatenate([frames[c].rgb for c in self.cameras], axis=1))
         self.seconds += time.perf_counter() - t
 
@@ -210,7 +210,7 @@ def run_episode(
     obs = env.reset(seed, images=False)
     t_sim += time.perf_counter() - t
     t = time.perf_counter()
-    obs.cameras = env.observe(cams).cameras
+    obs.cameras = env.observe(cams, segmentation=False).cameras  # the policy reads no masks
     t_ren += time.perf_counter() - t
     instruction = env.instruction()
     video = _Video(env, video_cameras, video_every) if video_path is not None else None
@@ -244,7 +244,7 @@ def run_episode(
             break
         t = time.perf_counter()
         obs = res.obs
-        obs.cameras = env.observe(cams).cameras
+        obs.cameras = env.observe(cams, segmentation=False).cameras  # the policy reads no masks
         t_ren += time.perf_counter() - t
     else:
         failure = f"no success within {max_steps} keyframe steps"

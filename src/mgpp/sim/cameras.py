@@ -1,8 +1,9 @@
 """The six-camera rig (RLBench2 names) and a fast multi-camera renderer on MuJoCo's low-level API.
 
 Per camera the renderer does two passes: a plain colour pass (RGB) and a segmentation pass that also
-reads the depth buffer (MuJoCo's own renderer reads depth from the segmentation pass too, because
-flat colours make depth exact). Shadows, reflections, MSAA and collision geoms are off: they cost time
+reads the depth buffer (MuJoCo's own renderer reads depth from the segmentation pass too). Asked for no
+segmentation, it reads the depth buffer of the colour pass instead: the same depth to the bit, checked
+on every camera of three tasks (tests/sim/test_cameras_executor.py), in half the passes. Shadows, reflections, MSAA and collision geoms are off: they cost time
 and do not exist in the point clouds the agent consumes.
 """
 
@@ -179,7 +180,10 @@ class CameraRenderer:
         d = -(np.float32(2) * far * near) / (far - near)
         self._depth_c, self._depth_d = np.float64(-0.5 * c - 0.5), np.float64(-0.5 * d)
 
-    def render(self, data: mujoco.MjData, cameras: list[str] | None = None) -> dict[str, CameraFrame]:
+    def render(
+        self, data: mujoco.MjData, cameras: list[str] | None = None, segmentation: bool = True
+    ) -> dict[str, CameraFrame]:
+        """RGB, depth and (``segmentation``) instance masks per camera; seg is None without it."""
         self._gl.make_current()
         out = {}
         for cam in cameras or self.cameras:
@@ -195,16 +199,17 @@ class CameraRenderer:
             flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 0
             flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
             mujoco.mjr_render(self._rect, self._scene, self._con)
-            mujoco.mjr_readPixels(self._rgb, None, self._rect, self._con)
-            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
-            flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
-            mujoco.mjr_render(self._rect, self._scene, self._con)
-            mujoco.mjr_readPixels(self._segrgb, self._zbuf, self._rect, self._con)
+            mujoco.mjr_readPixels(self._rgb, None if segmentation else self._zbuf, self._rect, self._con)
+            if segmentation:
+                flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+                flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+                mujoco.mjr_render(self._rect, self._scene, self._con)
+                mujoco.mjr_readPixels(self._segrgb, self._zbuf, self._rect, self._con)
             depth = (self._depth_d / (self._zbuf.astype(np.float64) + self._depth_c)).astype(np.float32)
             out[cam] = CameraFrame(
                 rgb=np.flipud(self._rgb).copy(),  # OpenGL rows run bottom-up
                 depth=np.flipud(depth).copy(),
-                seg=np.flipud(self._segment()).copy(),
+                seg=np.flipud(self._segment()).copy() if segmentation else None,
                 intrinsics=intrinsics(self.model.cam_fovy[cam_id], self.width, self.height),
                 extrinsics=extrinsics(data, cam_id),
             )

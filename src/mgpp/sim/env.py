@@ -143,11 +143,12 @@ class BimanualEnv:
             joint_vel=np.array(qvel[robot._ref_joint_vel_indexes]),
         )
 
-    def observe(self, cameras: list[str] | None = None) -> Observation:
-        """Proprioception always; images for `cameras` (default: all configured, [] for none)."""
+    def observe(self, cameras: list[str] | None = None, segmentation: bool = True) -> Observation:
+        """Proprioception always; images for `cameras` (default: all configured, [] for none), with
+        instance masks unless ``segmentation`` is False (then each frame's seg is None)."""
         arms = {arm: self.arm_state(arm) for arm in ARMS}
         cams = self.cameras if cameras is None else cameras
-        frames = self.renderer.render(self.env.sim.data._data, cams) if cams else {}
+        frames = self.renderer.render(self.env.sim.data._data, cams, segmentation) if cams else {}
         return Observation(arms=arms, cameras=frames, step=self.t)
 
     def sim_state(self) -> np.ndarray:

@@ -14,7 +14,8 @@ CAMERAS = ("front", "overhead", "over_shoulder_left", "over_shoulder_right", "wr
 class CameraFrame:
     rgb: np.ndarray  # [H, W, 3] uint8
     depth: np.ndarray  # [H, W] float32, metres along the optical axis
-    seg: np.ndarray  # [H, W] int16 instance id, see BimanualEnv.instance_names
+    seg: np.ndarray | None  # [H, W] int16 instance id, see BimanualEnv.instance_names; None when not
+    # rendered (`BimanualEnv.observe(segmentation=False)`: evaluation, whose policy reads no masks)
     intrinsics: np.ndarray  # [3, 3] float32, pixel (u, v) has its centre at (u + 0.5, v + 0.5)
     extrinsics: np.ndarray  # [4, 4] float32 camera-to-world, OpenCV axes (x right, y down, z forward)
 
