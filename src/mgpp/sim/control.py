@@ -34,12 +34,7 @@ class _Arm:
     site: int  # the controlled end-effector site
     base_site: int  # the arm's "<prefix>right_center" site (its velocity is the frame's)
     base_moves: bool  # False when that site is welded to the world: its velocity is exactly zero
-    qpos: np.ndarray  # [7] int
-    qvel: np.ndarray  # [7] int
-    arm_act: np.ndarray  # [7] int actuator ids of the arm
     grip_act: np.ndarray  # [2] int actuator ids of the gripper
-    arm_lo: np.ndarray
-    arm_hi: np.ndarray
     grip_lo: np.ndarray
     grip_hi: np.ndarray
     action: slice  # this robot's slice of the env action: [pos 3, rotvec 3, gripper 1]
@@ -86,39 +81,48 @@ class FastControl:
         self.env = env
         self.model, self.data = env.sim.model._model, env.sim.data._data
         self.substeps = int(env.control_timestep / env.model_timestep)  # robosuite's own rounding
-        nv = self.model.nv
-        self._jacp, self._jacr = np.zeros((3, nv)), np.zeros((3, nv))
-        self._base_jacp, self._base_jacr = np.zeros((3, nv)), np.zeros((3, nv))  # stay zero: a fixed base
+        nv, n = self.model.nv, len(env.robots)
         self._mass = np.ndarray(shape=(nv, nv), dtype=np.float64, order="C")
+        self._jacp, self._jacr = np.zeros((n, 3, nv)), np.zeros((n, 3, nv))
+        self._base_jacp, self._base_jacr = np.zeros((n, 3, nv)), np.zeros((n, 3, nv))  # zero: fixed bases
         self.arms: list[_Arm] = []
-        start = 0
-        ctrlrange = self.model.actuator_ctrlrange
+        start, ctrlrange = 0, self.model.actuator_ctrlrange
+        qpos, qvel, arm_act = [], [], []
         for robot in env.robots:
             osc = robot.part_controllers["right"]
             act = robot._ref_actuators_indexes_dict
             base = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, f"{osc.naming_prefix}right_center")
-            arm_act, grip_act = np.array(act["right"]), np.array(act["right_gripper"])
-            width = robot.action_dim
+            grip_act = np.array(act["right_gripper"])
             self.arms.append(
                 _Arm(
                     robot=robot,
                     site=mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, osc.ref_name),
                     base_site=base,
                     base_moves=int(self.model.body_weldid[self.model.site_bodyid[base]]) != 0,
-                    qpos=np.array(osc.qpos_index),
-                    qvel=np.array(osc.qvel_index),
-                    arm_act=arm_act,
                     grip_act=grip_act,
-                    arm_lo=ctrlrange[arm_act, 0].copy(),
-                    arm_hi=ctrlrange[arm_act, 1].copy(),
                     grip_lo=ctrlrange[grip_act, 0].copy(),
                     grip_hi=ctrlrange[grip_act, 1].copy(),
-                    action=slice(start, start + width),
+                    action=slice(start, start + robot.action_dim),
                 )
             )
-            start += width
+            qpos.append(osc.qpos_index)
+            qvel.append(osc.qvel_index)
+            arm_act.append(act["right"])
+            start += robot.action_dim
         self.action_dim = start
-        self._osc: list = []  # this control step's arm controllers (`_set_goals`)
+        # per arm, stacked [n, ...] for the one compiled call per substep (`_osc_arms`)
+        self._sites = np.array([arm.site for arm in self.arms])
+        self._qpos, self._qvel, self._arm_act = np.array(qpos), np.array(qvel), np.array(arm_act)
+        self._lo, self._hi = ctrlrange[self._arm_act, 0].copy(), ctrlrange[self._arm_act, 1].copy()
+        # this control step's goals and gains, read from robosuite's controllers by `_set_goals`
+        self._goal_pos, self._goal_ori = np.zeros((n, 3)), np.zeros((n, 3, 3))
+        self._kp, self._kd, self._initial = (
+            np.zeros((n, 6)),
+            np.zeros((n, 6)),
+            np.zeros((n, qvel_width(qvel))),
+        )
+        self._skip = np.zeros(n, bool)  # arms whose substep robosuite's own controller computed
+        self._osc: list = []
 
     def step(self, action: np.ndarray) -> None:
         """What `env.step(action)` does to the simulation, without the observation it returns."""
@@ -139,7 +143,7 @@ class FastControl:
         through robosuite's own gripper model and controller (it holds state: a ramped current action)."""
         d = self.data
         self._osc = []
-        for arm in self.arms:
+        for i, arm in enumerate(self.arms):
             a = np.asarray(action[arm.action])
             osc, grip = arm.robot.part_controllers["right"], arm.robot.part_controllers["right_gripper"]
             osc.goal_pos = a[0:3]
@@ -147,6 +151,8 @@ class FastControl:
             grip.set_goal(arm.robot.gripper["right"].format_action(a[6:7]))
             # the gripper's command is constant until the next policy step (no interpolator)
             d.ctrl[arm.grip_act] = np.clip(grip.run_controller(), arm.grip_lo, arm.grip_hi)
+            self._goal_pos[i], self._goal_ori[i] = osc.goal_pos, osc.goal_ori
+            self._kp[i], self._kd[i], self._initial[i] = osc.kp, osc.kd, osc.initial_joint
             self._osc.append(osc)
 
     def _arm_torques(self, first: bool) -> None:
@@ -157,20 +163,46 @@ class FastControl:
         since moved to their initial opening). There robosuite's own `run_controller` runs, as it
         would; it sets the flag, and so every later substep reads the state fresh, as here."""
         m, d = self.model, self.data
-        jacp, jacr = self._jacp, self._jacr
         mujoco.mj_fullM(m, self._mass, d.qM)
-        for arm, osc in zip(self.arms, self._osc, strict=True):
-            if first and not osc.new_update:
-                d.ctrl[arm.arm_act] = np.clip(osc.run_controller(), arm.arm_lo, arm.arm_hi)
+        for i, (arm, osc) in enumerate(zip(self.arms, self._osc, strict=True)):
+            self._skip[i] = first and not osc.new_update
+            if self._skip[i]:
+                d.ctrl[self._arm_act[i]] = np.clip(osc.run_controller(), self._lo[i], self._hi[i])
                 continue
-            mujoco.mj_jacSite(m, d, jacp, jacr, arm.site)
+            mujoco.mj_jacSite(m, d, self._jacp[i], self._jacr[i], arm.site)
             if arm.base_moves:
-                mujoco.mj_jacSite(m, d, self._base_jacp, self._base_jacr, arm.base_site)
-            d.ctrl[arm.arm_act] = _osc_law(
-                jacp, jacr, self._base_jacp, self._base_jacr, d.qvel, d.qpos, d.qfrc_bias, self._mass,
-                d.site_xpos[arm.site], d.site_xmat[arm.site], arm.qpos, arm.qvel, osc.goal_pos, osc.goal_ori,
-                osc.kp, osc.kd, osc.initial_joint, arm.arm_lo, arm.arm_hi,
-            )  # fmt: skip
+                mujoco.mj_jacSite(m, d, self._base_jacp[i], self._base_jacr[i], arm.base_site)
+        _osc_arms(
+            self._jacp, self._jacr, self._base_jacp, self._base_jacr, d.qvel, d.qpos, d.qfrc_bias, self._mass,
+            d.site_xpos, d.site_xmat, self._sites, self._qpos, self._qvel, self._goal_pos, self._goal_ori,
+            self._kp, self._kd, self._initial, self._lo, self._hi, self._arm_act, self._skip, d.ctrl,
+        )  # fmt: skip
+
+
+def qvel_width(qvel: list) -> int:
+    """The arms' joint count (every arm the same: the stacked arrays are [arms, joints])."""
+    widths = {len(q) for q in qvel}
+    if len(widths) != 1:
+        raise ValueError(f"fast control: the arms have different joint counts {sorted(widths)}")
+    return widths.pop()
+
+
+@numba.njit(cache=True)
+def _osc_arms(
+    jacp, jacr, base_jacp, base_jacr, qvel, qpos, qfrc_bias, mass_full, site_xpos, site_xmat, sites,
+    qpos_index, qvel_index, goal_pos, goal_ori, kp, kd, initial_joint, lo, hi, arm_act, skip, ctrl,
+):  # fmt: skip
+    """`_osc_law` for every arm not in ``skip``, written into ``ctrl`` at the arm's actuators."""
+    for i in range(sites.shape[0]):
+        if skip[i]:
+            continue
+        torques = _osc_law(
+            jacp[i], jacr[i], base_jacp[i], base_jacr[i], qvel, qpos, qfrc_bias, mass_full,
+            site_xpos[sites[i]], site_xmat[sites[i]], qpos_index[i], qvel_index[i], goal_pos[i],
+            goal_ori[i], kp[i], kd[i], initial_joint[i], lo[i], hi[i],
+        )  # fmt: skip
+        for j in range(arm_act.shape[1]):
+            ctrl[arm_act[i, j]] = torques[j]
 
 
 @numba.njit(cache=True)
