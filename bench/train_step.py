@@ -7,12 +7,15 @@ process so the peak resident memory is that configuration's alone. Data loading 
 by bench/samples.py (workers overlap it with the step).
 
 .venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5] [--optimizer lamb]
+    [--malloc kept default]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -22,10 +25,15 @@ import time
 from pathlib import Path
 
 from _machine import machine
+from mgpp.allocator import DISABLE_ENV
 
 
 def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer: str) -> dict:
     import torch
+
+    from mgpp.allocator import keep_freed_memory
+
+    malloc = keep_freed_memory()  # as every mgpp command does (MGPP_DEFAULT_MALLOC=1: glibc's defaults)
 
     from mgpp.data.augment import SampleAugmentation
     from mgpp.data.samples import SampleDataset, build_samples, collate
@@ -67,6 +75,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
         "rss_before_gb": rss0 / 1e6,
         "threads": torch.get_num_threads(),
         "optimizer": optimizer,
+        "malloc": f"kept (mmap threshold {malloc >> 20} MiB)" if malloc else "glibc default",
     }
 
 
@@ -81,6 +90,13 @@ def main() -> None:
     ap.add_argument("--task", default="bimanual_lift_tray")
     ap.add_argument(
         "--optimizer", default="adamw", choices=["adamw", "lamb"], help="as `mgpp train` (default adamw)"
+    )
+    ap.add_argument(
+        "--malloc",
+        nargs="+",
+        default=["kept"],
+        choices=["kept", "default"],
+        help="allocator settings to time: kept (mgpp's, mgpp/allocator.py) and/or glibc's default",
     )
     ap.add_argument("--_one", nargs=5, help=argparse.SUPPRESS)  # child: data method preset steps warmup
     args = ap.parse_args()
@@ -97,18 +113,19 @@ def main() -> None:
         collect(CollectConfig(args.task, 1, data, resolution=128, progress=False))
         runs = [(m, "cpu", args.steps, 2) for m in args.methods]
         runs += [(m, "paper", args.paper_steps, 1) for m in args.paper_methods]
-        print("method        preset  params   s/step (median, min)   peak RSS")
-        for method, preset, steps, warmup in runs:
+        print("method        preset  params   s/step (median, min)   peak RSS   malloc")
+        for (method, preset, steps, warmup), malloc in itertools.product(runs, args.malloc):
             cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup),
                    "--optimizer", args.optimizer]  # fmt: skip
-            res = subprocess.run(cmd, capture_output=True, text=True)
+            env = {**os.environ, DISABLE_ENV: "1" if malloc == "default" else "0"}
+            res = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if res.returncode:
                 print(f"{method:13s} {preset:6s}  failed: {res.stderr.strip().splitlines()[-1]}")
                 continue
             r = json.loads(res.stdout.strip().splitlines()[-1])
             print(
                 f"{method:13s} {preset:6s}  {r['params_m']:5.1f}M   {r['s_per_step']:6.2f} s ({r['min_s']:.2f})"
-                f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   ({r['threads']} threads)"
+                f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   ({r['threads']} threads)   {r['malloc']}"
             )
 
 

@@ -2,7 +2,7 @@
 
 Every module under src/mgpp is parsed with `ast` (nothing is imported or run). A module of one stage
 may import modules of its own or an earlier stage, never of a later one (top-level or inside a
-function, under TYPE_CHECKING too). The top-level helpers mgpp/{cache,errors,fileio,seeding}.py sit below
+function, under TYPE_CHECKING too). The top-level helpers mgpp/{allocator,cache,errors,fileio,seeding}.py sit below
 every stage; the applications mgpp/{cli,quickstart}.py sit above them all. And nothing in src/ is a
 test or bench fixture: no fixture-like names, and every module is reached from the package's entry
 points (pyproject's scripts, the Makefile's `python -m mgpp....`) by imports inside src/mgpp, so a
@@ -22,7 +22,14 @@ PACKAGE = SRC / "mgpp"
 
 # geometry (voxel grid, bounds, action bins: math on sim's types) comes before data, whose samples use it
 STAGES = ("sim", "geometry", "data", "render", "models", "train", "eval")
-BASE = ("mgpp", "mgpp.cache", "mgpp.errors", "mgpp.fileio", "mgpp.seeding")  # below every stage
+BASE = (
+    "mgpp",
+    "mgpp.allocator",
+    "mgpp.cache",
+    "mgpp.errors",
+    "mgpp.fileio",
+    "mgpp.seeding",
+)  # below every stage
 APPS = ("mgpp.cli", "mgpp.quickstart")  # above every stage
 FIXTURE_NAME = re.compile(r"(^|_)(conftest|fixtures?|scenes|tests?|bench(mark)?s?)(_|$)")
 

@@ -781,6 +781,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mgpp.allocator import keep_freed_memory
+
+    keep_freed_memory()  # big tensors stay in the heap between passes (no page-fault storms)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

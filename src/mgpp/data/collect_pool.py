@@ -15,6 +15,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+from mgpp.allocator import keep_freed_memory
 from mgpp.data.collect import CollectConfig, attempt, make_env
 from mgpp.data.episode import read_episode
 
@@ -23,6 +24,7 @@ _WORKER: dict = {}  # a worker process's env and job
 
 
 def _worker_init(cfg: CollectConfig, replays: list[Path] | None) -> None:
+    keep_freed_memory()  # a spawned worker starts with glibc's defaults
     _WORKER.update(env=make_env(cfg), cfg=cfg, replays=replays)
 
 

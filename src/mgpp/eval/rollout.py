@@ -324,6 +324,9 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
+    from mgpp.allocator import keep_freed_memory
+
+    keep_freed_memory()  # a spawned worker starts with glibc's defaults
     torch.set_num_threads(threads)
     from mgpp.models.language import LanguageEncoder
 

@@ -512,7 +512,10 @@ class BimanualPerceiver(nn.Module):
         up = F.relu(self.up(dec_vol))  # [2B, fd, S, S, S], arms stacked in the batch (index b * 2 + arm)
         fd = up.shape[1]
         up_part = self.final_up(up).view(B, NUM_ARMS, fd, S, S, S)
-        pre = up_part + self.final_feat(features)[:, None]  # [B, 2, fd, S, S, S], d0 part broadcast
+        # [B, 2, fd, S, S, S], d0 part broadcast. Contiguous: the decoder's volume is a channels-last view,
+        # which the convolutions pass on, and every later view of hid (the grouped trans_head, the pools,
+        # the reads at voxels) would copy the whole volume again
+        pre = (up_part + self.final_feat(features)[:, None]).contiguous()
         if cfg.own_gripper:
             pre = pre + self._own_offsets(own_position).to(pre.dtype)
         hid = F.relu(pre)
