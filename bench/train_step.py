@@ -8,6 +8,9 @@ by bench/samples.py (workers overlap it with the step).
 
 .venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5] [--optimizer lamb]
     [--malloc kept default]
+
+Page faults per step are printed beside the time: the allocator's effect (mgpp/allocator.py) without the
+noise of a shared host's wall clock.
 """
 
 from __future__ import annotations
@@ -53,8 +56,9 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
     agent = MGPPAgent(cfg)
     opt = make_optimizer(agent, TrainConfig(optimizer=optimizer))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    times = []
+    times, faults = [], 0
     for step in range(warmup + steps):
+        flt = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         raw = collate([ds[step % len(ds)]])
         t = time.perf_counter()
         batch = build_inputs(raw, cfg.inputs, language)
@@ -64,6 +68,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
         opt.step()
         if step >= warmup:
             times.append(time.perf_counter() - t)
+            faults += resource.getrusage(resource.RUSAGE_SELF).ru_minflt - flt
     return {
         "method": method,
         "preset": preset,
@@ -71,6 +76,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
         "s_per_step": statistics.median(times),
         "min_s": min(times),
         "steps": len(times),
+        "faults_per_step": faults / max(len(times), 1),  # minor page faults (fresh pages zeroed by the OS)
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
         "rss_before_gb": rss0 / 1e6,
         "threads": torch.get_num_threads(),
@@ -113,7 +119,7 @@ def main() -> None:
         collect(CollectConfig(args.task, 1, data, resolution=128, progress=False))
         runs = [(m, "cpu", args.steps, 2) for m in args.methods]
         runs += [(m, "paper", args.paper_steps, 1) for m in args.paper_methods]
-        print("method        preset  params   s/step (median, min)   peak RSS   malloc")
+        print("method        preset  params   s/step (median, min)   peak RSS   faults/step   malloc")
         for (method, preset, steps, warmup), malloc in itertools.product(runs, args.malloc):
             cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup),
                    "--optimizer", args.optimizer]  # fmt: skip
@@ -125,7 +131,8 @@ def main() -> None:
             r = json.loads(res.stdout.strip().splitlines()[-1])
             print(
                 f"{method:13s} {preset:6s}  {r['params_m']:5.1f}M   {r['s_per_step']:6.2f} s ({r['min_s']:.2f})"
-                f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   ({r['threads']} threads)   {r['malloc']}"
+                f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   {r['faults_per_step']:9.0f}   ({r['threads']} threads)"
+                f"   {r['malloc']}"
             )
 
 

@@ -17,8 +17,9 @@ import os
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 _TRIM_THRESHOLD = 2**31 - 1  # bytes free at the heap's top before glibc gives them back: never, in practice
-# mmap thresholds to try, largest first: glibc refuses one above its build's limit (64 MiB on common builds)
-_MMAP_THRESHOLDS = (1 << 30, 256 << 20, 64 << 20, 32 << 20)
+# mmap thresholds to try, largest first (glibc refuses one above its build's limit): blocks up to this size
+# come from the heap; 64 MiB holds the cpu preset's volumes, and larger thresholds measured no better
+_MMAP_THRESHOLDS = (64 << 20, 32 << 20)
 DISABLE_ENV = "MGPP_DEFAULT_MALLOC"  # set to 1 to leave glibc's defaults (to measure against them)
 
 _applied: int | None = None
