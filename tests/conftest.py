@@ -1,9 +1,11 @@
 import sys
 from pathlib import Path
 
+from mgpp.allocator import keep_freed_memory
 from mgpp.sim.gl import select_gl_backend
 
 select_gl_backend()  # EGL, else OSMesa, before any test module imports mujoco
+keep_freed_memory()  # as every mgpp command does (tests/test_allocator.py checks both settings apart)
 
 # bench/_scenes.py (test scenes of Gaussians) is shared with the bench scripts; appended, so it shadows nothing.
 sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))

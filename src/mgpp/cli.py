@@ -300,7 +300,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
         in_place_head=not args.no_in_place_head, keep_arm_order=args.keep_arm_order,
-        sharp_gaussians=args.sharp_gaussians,
+        sharp_gaussians=args.sharp_gaussians, device=args.device,
     )  # fmt: skip
     default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1200, 10, 128)
     print(
@@ -747,7 +747,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=_positive_int, default=10, help="evaluation episodes (default 10)")
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
-    s.add_argument("--workers", type=_positive_int, default=2, help="evaluation processes (default 2)")
+    s.add_argument(
+        "--workers", type=_positive_int, default=2, help="collection and evaluation processes (default 2)"
+    )
+    s.add_argument(
+        "--device",
+        default="auto",
+        help="where training and the policy run: auto (default: cuda if available), cpu, cuda",
+    )
     s.add_argument(
         "--replayed",
         action="store_true",

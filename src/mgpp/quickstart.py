@@ -39,7 +39,10 @@ class QuickstartConfig:
     replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)
     episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
-    workers: int = 2  # evaluation processes
+    workers: int = 2  # collection and evaluation processes
+    device: str = (
+        "auto"  # where training and the evaluation's policy run: auto (cuda if available), cpu, cuda
+    )
     out: str = "runs/quickstart"  # everything goes under this folder
     seed: int = 0  # training seed
 
@@ -62,12 +65,19 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
 
     log(f"[1/4] collecting {cfg.demos} expert demos of {cfg.task} -> {demos}")
     t = time.perf_counter()
-    collect(CollectConfig(cfg.task, cfg.demos, demos, resolution=cfg.resolution))
+    collect(CollectConfig(cfg.task, cfg.demos, demos, resolution=cfg.resolution, workers=cfg.workers))
     data = [demos]
     if cfg.replayed:  # the states the executor reaches with the demos' discretized actions (~1 s a demo)
         log(f"      replaying them through the keyframe executor -> {out / 'reached'}")
         collect(
-            CollectConfig(cfg.task, cfg.demos, out / "reached", resolution=cfg.resolution, replay_from=demos)
+            CollectConfig(
+                cfg.task,
+                cfg.demos,
+                out / "reached",
+                resolution=cfg.resolution,
+                replay_from=demos,
+                workers=cfg.workers,
+            )  # fmt: skip
         )
         data.append(out / "reached")
     times["collect"] = time.perf_counter() - t
@@ -81,7 +91,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     if cfg.sharp_gaussians and agent_cfg.spec.gaussians:
         agent_cfg = sharp_gaussians(agent_cfg)
     tc = TrainConfig(data=[str(d) for d in data], out=str(run_dir), steps=cfg.steps, lr=cfg.lr,
-                     seed=cfg.seed, augment=cfg.augment,
+                     seed=cfg.seed, augment=cfg.augment, device=cfg.device,
                      save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
     if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
         chosen = ("method", "preset", "config", "lr", "seed", "augment")  # config: heads, Gaussians too
@@ -107,6 +117,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
             video=True,
             video_cameras=("front", "overhead"),
             workers=cfg.workers,
+            device=cfg.device,
         )  # fmt: skip
     )
     times["eval"] = time.perf_counter() - t

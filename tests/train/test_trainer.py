@@ -434,3 +434,20 @@ def test_seed_with_config_sets_the_init_seed_too(tmp_path, config_file, tiny_dat
     saved = json.loads((run / "config.json").read_text())
     assert json.loads(config_file.read_text())["seed"] == 0
     assert saved["train"]["seed"] == 3 and saved["agent"]["seed"] == 3
+
+
+def test_kept_memory_trains_the_same_loss_curve(tmp_path, config_file, tiny_dataset):
+    """`mgpp.allocator` changes where tensors live, not what they hold: glibc's defaults and the kept heap
+    log the same losses to the bit over the first steps."""
+    runs = {}
+    for default in ("1", "0"):
+        out = tmp_path / f"malloc_default_{default}"
+        env = {**os.environ, "MGPP_DEFAULT_MALLOC": default}
+        res = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, out, 5, "--workers", "0")],
+                             capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-2000:]
+        runs[default] = _metrics(out)
+    keys = ("loss", "loss_bc", "loss_recon", "loss_task")
+    assert [[m[k] for k in keys if k in m] for m in runs["1"].values()] == [
+        [m[k] for k in keys if k in m] for m in runs["0"].values()
+    ]
