@@ -319,7 +319,7 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
             disable=not cfg.progress,
         )
         first = len(manifest["attempts"])
-        if cfg.workers == 1:
+        if min(cfg.workers, cfg.episodes - len(manifest["episodes"])) <= 1:  # a pool for one episode: slower
             attempts = (attempt(env, cfg, k, replays) for k in range(first, max_attempts))
         else:
             from mgpp.data.collect_pool import pooled_attempts

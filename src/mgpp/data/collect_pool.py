@@ -8,6 +8,7 @@ dataset does not depend on the worker count (tests/data/test_collect.py).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import sys
 from collections import deque
 from collections.abc import Iterator
@@ -25,6 +26,9 @@ _WORKER: dict = {}  # a worker process's env and job
 
 def _worker_init(cfg: CollectConfig, replays: list[Path] | None) -> None:
     keep_freed_memory()  # a spawned worker starts with glibc's defaults
+    # Mesa's software renderer (llvmpipe) draws with as many threads as there are cores: N workers would
+    # each start that many. A worker's share of the cores, set before its GL context exists.
+    os.environ.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // cfg.workers)))
     _WORKER.update(env=make_env(cfg), cfg=cfg, replays=replays)
 
 
