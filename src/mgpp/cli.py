@@ -457,7 +457,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--schedule", default=None, choices=["cosine", "constant"], help="after warm-up (default cosine)"
     )
-    s.add_argument("--workers", type=int, default=None, help="DataLoader worker processes (default 2)")
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="DataLoader worker processes (default: none on a CPU of 4 cores or fewer, where they slow a step, "
+        "else 2)",
+    )
     s.add_argument(
         "--seed", type=int, default=None, help="seed of data order, augmentation and init (default 0)"
     )

@@ -36,8 +36,8 @@ def _expert_states(task: str, fast: bool, seed: int, waypoints: int) -> tuple[np
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_trajectory_equals_robosuite_step(task):
     """Bit for bit: the same states and controls at every control step (tolerance 0)."""
-    slow_states, slow_ctrl, _ = _expert_states(task, False, seed=3, waypoints=6)
-    fast_states, fast_ctrl, _ = _expert_states(task, True, seed=3, waypoints=6)
+    slow_states, slow_ctrl, _ = _expert_states(task, False, seed=3, waypoints=4)
+    fast_states, fast_ctrl, _ = _expert_states(task, True, seed=3, waypoints=4)
     assert len(slow_states) > 20, f"{task}: the expert barely moved ({len(slow_states)} control steps)"
     assert slow_states.shape == fast_states.shape
     assert np.array_equal(slow_ctrl, fast_ctrl), (

@@ -11,8 +11,10 @@ step is ~13% (docs/performance.md).
 controller, with ids and index arrays resolved once and robosuite's own compiled helpers
 (`opspace_matrices`, `nullspace_torques`, `orientation_error`). It keeps what the tasks read after a
 control step (robosuite's `_post_action`: reward and the tasks' latches) and skips the observables.
-The trajectory equals robosuite's to the bit on every task (tests/sim/test_control.py), so demos,
-replays and evaluations do not change; `BimanualEnv(fast_control=False)` keeps robosuite's path.
+The trajectory equals robosuite's to the bit (tests/sim/test_control.py: the experts of four tasks
+that between them grasp, latch, pull a cable and run robosuite's own task, and a discretized replay),
+so demos, replays and evaluations do not change; `BimanualEnv(fast_control=False)` keeps robosuite's
+path.
 """
 
 from __future__ import annotations
@@ -112,15 +114,12 @@ class FastControl:
         self.action_dim = start
         # per arm, stacked [n, ...] for the one compiled call per substep (`_osc_arms`)
         self._sites = np.array([arm.site for arm in self.arms])
-        self._qpos, self._qvel, self._arm_act = np.array(qpos), np.array(qvel), np.array(arm_act)
+        self._qpos, self._qvel, self._arm_act = np.array(qpos), np.array(qvel), np.array(arm_act)  # [n, 7]
         self._lo, self._hi = ctrlrange[self._arm_act, 0].copy(), ctrlrange[self._arm_act, 1].copy()
         # this control step's goals and gains, read from robosuite's controllers by `_set_goals`
         self._goal_pos, self._goal_ori = np.zeros((n, 3)), np.zeros((n, 3, 3))
-        self._kp, self._kd, self._initial = (
-            np.zeros((n, 6)),
-            np.zeros((n, 6)),
-            np.zeros((n, qvel_width(qvel))),
-        )
+        self._kp, self._kd = np.zeros((n, 6)), np.zeros((n, 6))
+        self._initial = np.zeros(self._qvel.shape)  # the nullspace's joint targets
         self._skip = np.zeros(n, bool)  # arms whose substep robosuite's own controller computed
         self._osc: list = []
 
@@ -177,14 +176,6 @@ class FastControl:
             d.site_xpos, d.site_xmat, self._sites, self._qpos, self._qvel, self._goal_pos, self._goal_ori,
             self._kp, self._kd, self._initial, self._lo, self._hi, self._arm_act, self._skip, d.ctrl,
         )  # fmt: skip
-
-
-def qvel_width(qvel: list) -> int:
-    """The arms' joint count (every arm the same: the stacked arrays are [arms, joints])."""
-    widths = {len(q) for q in qvel}
-    if len(widths) != 1:
-        raise ValueError(f"fast control: the arms have different joint counts {sorted(widths)}")
-    return widths.pop()
 
 
 @numba.njit(cache=True)

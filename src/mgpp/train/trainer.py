@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Collection, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -71,7 +72,8 @@ class TrainConfig:
     min_lr_ratio: float = 0.05  # cosine ends at lr * this at the last step
     weight_decay: float = 1e-6  # decoupled weight decay on weight matrices (upstream LAMB 1e-6)
     grad_clip: float = 0.0  # max global gradient norm; 0 = off (upstream: off)
-    num_workers: int = 2  # DataLoader worker processes per rank
+    num_workers: int | None = None  # DataLoader worker processes per rank; None = `loader_workers`: none
+    # on a CPU of 4 cores or fewer, where they compete with the model's threads, else 2
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
     aug_yaw: float = YAW_DEG  # augmentation's yaw range, +- degrees (PerAct2: 45)
     aug_shift: float = 1.0  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC)
@@ -117,6 +119,14 @@ def instruction_centre(language: LanguageEncoder, instructions: list[str]) -> Te
     """`policy.lang_centre`: the mean over ``instructions`` of their mean token features."""
     tokens, mask, _ = language.encode(instructions)
     return mean_tokens(tokens, mask).mean(0)
+
+
+def loader_workers(device: torch.device) -> int:
+    """DataLoader workers when none are asked for. On a CPU of 4 cores or fewer none: there the workers'
+    sample decoding competes with the model's own threads (measured on 2 cores, docs/performance.md:
+    1.52 steps/s without workers against 1.30 with two over steps 100-300 of the quickstart's recipe,
+    the same losses to the bit); else 2."""
+    return 0 if device.type == "cpu" and (os.cpu_count() or 1) <= 4 else 2
 
 
 def flag_name(field_name: str) -> str:
@@ -324,7 +334,7 @@ class Trainer:
             weights,
             tc.batch_size,
             tc.seed,
-            tc.num_workers,
+            loader_workers(dist.device) if tc.num_workers is None else tc.num_workers,
             start_step=self.start_step,
             rank=dist.rank,
             world_size=dist.world_size,
