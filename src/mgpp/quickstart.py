@@ -15,7 +15,7 @@ from typing import Any
 from mgpp.errors import UserError
 
 EXPECTED_MINUTES = 18  # default run on the 2-core development machine, without the install: 11.7 min at
-# ~2.1 training steps/s, 18-19.5 on a slow spell of the host (1.3-1.4 steps/s; README)
+# ~2.1 training steps/s, 17.7 at 1.27 steps/s (docs/performance.md, a fresh clone at 37af2a2)
 
 
 @dataclass
