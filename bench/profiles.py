@@ -1,9 +1,9 @@
 """Where the time goes: a profiler's top entries for a simulation keyframe step, an inference forward
 and a training step (docs/performance.md quotes these).
 
-    .venv/bin/python bench/profile.py sim   [--task bimanual_lift_tray] [--robosuite-step]   # cProfile
-    .venv/bin/python bench/profile.py infer [--checkpoint checkpoints/lift_tray_mgpp]          # torch.profiler
-    .venv/bin/python bench/profile.py train [--method mgpp]                                    # torch.profiler
+    .venv/bin/python bench/profiles.py sim   [--task bimanual_lift_tray] [--robosuite-step]   # cProfile
+    .venv/bin/python bench/profiles.py infer [--checkpoint checkpoints/lift_tray_mgpp]          # torch.profiler
+    .venv/bin/python bench/profiles.py train [--method mgpp]                                    # torch.profiler
 
 `sim` profiles two expert episodes (seeds 1, 2; no rendering) after a warm-up one, on `FastControl` or,
 with --robosuite-step, on robosuite's env.step. `infer` profiles the released checkpoint's
