@@ -40,9 +40,7 @@ class QuickstartConfig:
     episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
     workers: int = 2  # collection and evaluation processes
-    device: str = (
-        "auto"  # where training and the evaluation's policy run: auto (cuda if available), cpu, cuda
-    )
+    device: str = "auto"  # training's and the evaluation policy's: auto (cuda if available), cpu, cuda
     out: str = "runs/quickstart"  # everything goes under this folder
     seed: int = 0  # training seed
 
@@ -77,7 +75,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
                 resolution=cfg.resolution,
                 replay_from=demos,
                 workers=cfg.workers,
-            )  # fmt: skip
+            )
         )
         data.append(out / "reached")
     times["collect"] = time.perf_counter() - t

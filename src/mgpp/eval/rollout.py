@@ -328,8 +328,8 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
 
     keep_freed_memory()  # a spawned worker starts with glibc's defaults
     torch.set_num_threads(threads)
-    # Mesa's software renderer draws with a thread per core unless told: a worker's share, as torch's
-    os.environ.setdefault("LP_NUM_THREADS", str(threads))
+    if cfg.workers > 1:  # Mesa's software renderer draws with a thread per core: a worker's share, as torch's
+        os.environ.setdefault("LP_NUM_THREADS", str(threads))
     from mgpp.models.language import LanguageEncoder
 
     agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, {k: getattr(cfg, k) for k in DECODING})
