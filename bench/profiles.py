@@ -7,7 +7,7 @@ and a training step (docs/performance.md quotes these).
 
 `sim` profiles two expert episodes (seeds 1, 2; no rendering) after a warm-up one, on `FastControl` or,
 with --robosuite-step, on robosuite's env.step. `infer` profiles the released checkpoint's
-`select_action` (inputs, encoder, policy, decoding) on a lift_tray observation; `train` a cpu-preset
+decoder step (inputs, encoder, policy, `mgpp.models.decoding.Decoder`) on a lift_tray observation; `train` a cpu-preset
 training step (inputs, forward, backward, AdamW) on a real sample. Set MGPP_DEFAULT_MALLOC=1 to profile
 with glibc's malloc defaults instead of `mgpp.allocator`'s.
 """
@@ -61,12 +61,14 @@ def profile_infer(args: argparse.Namespace) -> None:
     import torch
 
     from mgpp.eval.rollout import load_agent, observation_batch
+    from mgpp.models.decoding import Decoder, recommended_decoding
     from mgpp.models.inputs import build_inputs
     from mgpp.models.language import LanguageEncoder
     from mgpp.sim.env import BimanualEnv
     from mgpp.sim.types import CAMERAS
 
-    agent, _, path, step = load_agent(args.checkpoint)
+    agent, full, path, step = load_agent(args.checkpoint)
+    decoder = Decoder(recommended_decoding(full))
     language = LanguageEncoder.from_config(agent.cfg.language, "cpu")
     env = BimanualEnv("bimanual_lift_tray", cameras=list(CAMERAS))
     obs = env.reset(2000)
@@ -77,10 +79,10 @@ def profile_infer(args: argparse.Namespace) -> None:
             batch = build_inputs(
                 observation_batch(obs, env.instruction(), 0, cams), agent.cfg.inputs, language
             )
-            agent.reset()
-            agent.select_action(batch)
+            decoder.reset()
+            decoder(agent, batch)
 
-    print(f"{path} (step {step}): select_action on a lift_tray observation, {args.runs} runs")
+    print(f"{path} (step {step}): a decoded action on a lift_tray observation, {args.runs} runs")
     _torch_table(select, args.runs, args.top)
     env.close()
 

@@ -2,7 +2,7 @@
 
 .venv/bin/python bench/sharp_gaussians_step.py --data data/lift_tray_train [--steps 20]
 
-Both agents (mgpp, cpu preset, the in-place head, keep_arm_order 0.1; one of them through
+Both agents (mgpp, cpu preset, the in-place head; one of them through
 `configuration_mgpp.sharp_gaussians`) step in turn in one process on the same samples, so a slow spell
 of the host slows both alike and the ratio holds. A step = build_inputs + forward + backward + the
 trainer's optimizer step, batch 1, past every warm-up (L_Pred and L_Task on). Data loading is not timed.
@@ -33,7 +33,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     base = make_config("mgpp", "cpu")
-    base = replace(base, policy=replace(base.policy, in_place_head=True, keep_arm_order=0.1))
+    base = replace(base, policy=replace(base.policy, in_place_head=True))
     configs = {"preset Gaussians": base, "sharp_gaussians": sharp_gaussians(base)}
     language = LanguageEncoder(max_tokens=base.language.max_tokens)
     runs = {}

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from mgpp import __version__
 from mgpp.errors import UserError
+from mgpp.sim.splits import EVAL_SPLITS
 
 
 def _task_weight(text: str) -> tuple[str, float]:
@@ -184,6 +185,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _start_seed(split: str | None, start_seed: int | None) -> int:
+    """`mgpp eval`'s seed of episode 0: --start-seed, else the split's first seed (dev by default)."""
+    from mgpp.sim.splits import first_seed, split_of
+
+    if start_seed is None:
+        return first_seed(split or "dev")
+    if split is not None and split_of(start_seed) != split:
+        raise UserError(f"--start-seed {start_seed} is not a {split} seed (mgpp.sim.splits)")
+    return start_seed
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from mgpp.eval.rollout import EvalConfig, evaluate
 
@@ -192,7 +204,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         tasks=list(args.task),
         out=args.out,
         episodes=args.episodes,
-        start_seed=args.start_seed,
+        start_seed=_start_seed(args.split, args.start_seed),
         max_steps=args.max_steps,
         video=args.video,
         video_cameras=tuple(args.video_cameras),
@@ -208,10 +220,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted; finished episodes are kept. Rerun the same command to go on.", file=sys.stderr)
         return 130
+    print(f"split: {info['split']} (seeds {cfg.start_seed}..{cfg.start_seed + cfg.episodes - 1})")
     for task, agg in info["per_task"].items():
-        crashed = f", {agg['crashed']} crashed (not counted)" if agg["crashed"] else ""
+        crashed = f", {agg['crashed']} crashed (counted as failures)" if agg["crashed"] else ""
+        lo, hi = agg["ci95"]
         print(
-            f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}), "
+            f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}, 95% CI {lo:.0f}-{hi:.0f}%), "
             f"mean steps {agg['mean_steps']:.1f}{crashed}"
         )
     if info["aggregated"]["crashed"]:
@@ -251,13 +265,14 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
     from mgpp.eval.open_loop import format_open_loop, open_loop
     from mgpp.eval.rollout import load_agent
+    from mgpp.models.decoding import recommended_decoding
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, path, step = load_agent(args.checkpoint)
+    agent, full, path, step = load_agent(args.checkpoint)
     language = LanguageEncoder.from_config(agent.cfg.language, "cpu")
     res = open_loop(
         agent, language, args.data, args.max_samples, render_cameras=args.render_cameras,
-        progress=not args.no_progress,
+        progress=not args.no_progress, decoding=recommended_decoding(full),
     )  # fmt: skip
     res.update(checkpoint=str(path), step=step, method=agent.cfg.method, data=[str(d) for d in args.data])
     out = Path(args.out)
@@ -372,7 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--task", required=True, type=_task_arg, help="task name (see `mgpp tasks`)")
     s.add_argument("--episodes", type=_positive_int, required=True, help="number of successful demos to keep")
     s.add_argument("--out", required=True, help="dataset folder (created; reused to resume)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the first attempt (default 0)")
+    s.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the first attempt (default 0); demonstrations use seeds 0-999, the rest are kept for "
+        "evaluation (dev 1000-99999, test 100000-999999: mgpp.sim.splits)",
+    )
     s.add_argument("--resolution", type=int, default=128, help="square image size, 8..256 (default 128)")
     s.add_argument("--cameras", nargs="+", default=None, help="cameras to store (default: all six)")
     s.add_argument("--keep-failed", action="store_true", help="also store failed attempts under failed/")
@@ -516,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="a sample whose start frame already has both arms within a voxel of its target keyframe (arms "
         "still settling onto it, grippers and orientation as there) targets the keyframe after, so no sample "
-        "teaches 'stay where you are' (the no-op policy.avoid_noop repairs at inference)",
+        "teaches 'stay where you are' (the no-op the decoder's avoid_repeated_noop repairs at inference)",
     )
     s.add_argument(
         "--keyframe-starts",
@@ -652,7 +673,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--episodes", type=_positive_int, default=25, help="episodes per task (default 25, RLBench2)"
     )
-    s.add_argument("--start-seed", type=int, default=1000, help="seed of episode 0 (default 1000)")
+    s.add_argument(
+        "--split",
+        choices=EVAL_SPLITS,
+        default=None,
+        help="scene seeds to evaluate on: dev (seeds from 1000; make every choice here) or test (seeds from "
+        "100000; only for numbers you report, never to choose). Default: dev",
+    )
+    s.add_argument(
+        "--start-seed",
+        type=int,
+        default=None,
+        help="seed of episode 0 instead of the split's first (all episodes' seeds must lie in one split)",
+    )
     s.add_argument(
         "--max-steps", type=_positive_int, default=25, help="keyframe steps per episode (default 25)"
     )
@@ -662,18 +695,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=_metres,
         default=None,
         metavar="M",
-        help="decode the two arms' targets jointly when their peaks lie closer than M metres (two grippers "
-        "cannot share one grasp; at most half the grid's diagonal); default: the checkpoint's "
-        "policy.min_arm_separation (0 = off)",
+        help="decode the two arms' targets at least M metres apart (two grippers cannot share one grasp; at "
+        "most half the grid's diagonal); default: the checkpoint's recommended decoding (0 = off). Every "
+        "decoding choice is made in mgpp.models.decoding, the same for diagnose and validation",
     )
     s.add_argument(
         "--keep-arm-order",
         type=_metres,
         default=None,
         metavar="M",
-        help="keep the arms' current left-right order: decode the two targets jointly when they would swap "
-        "sides or lie closer than M metres along y (arms side by side collide when one reaches past the "
-        "other); default: the checkpoint's policy.keep_arm_order (0 = off)",
+        help="decode the left arm's target at least M metres on the +y side of the right arm's, the sides "
+        "their bases stand on (arms that swap sides collide); default: the checkpoint's recommended "
+        "decoding (0 = off)",
     )
     s.add_argument(
         "--avoid-noop",
@@ -682,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="when the decoded action would leave both arms where they are (each target within one voxel, "
         "grippers unchanged) for the second step in a row, take each arm's best target outside that cube "
         "instead: a deterministic policy would repeat the no-op until the step budget ends; default: the "
-        "checkpoint's policy.avoid_noop (on unless its config turns it off)",
+        "checkpoint's recommended decoding (on unless it turns it off)",
     )
     s.add_argument("--video", action="store_true", help="write an mp4 per episode to OUT/videos/")
     s.add_argument("--video-cameras", nargs="+", default=["front"], help="cameras side by side in videos")
@@ -778,8 +811,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_metres,
         default=0.1,
         metavar="M",
-        help="decode the arms' targets in their current left-right order, M metres apart in y (default 0.1; "
-        "0 = off); the checkpoint carries it",
+        help="evaluate with the left arm's target at least M metres on the +y side of the right's (default "
+        "0.1; 0 = off; `mgpp eval --keep-arm-order`)",
     )
     s.add_argument(
         "--sharp-gaussians",

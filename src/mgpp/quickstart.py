@@ -30,8 +30,9 @@ class QuickstartConfig:
     in_place_head: bool = True  # policy.in_place_head: the head that keeps an arm where it is to close
     # its gripper (docs/experiments.md, runs CA and CA1: 48% and 52% where the same recipe without it,
     # runs BI and BI1, gave 36% and 0%)
-    keep_arm_order: float = 0.1  # policy.keep_arm_order, metres: the arms' targets keep their left-right
-    # order (the checkpoint carries it, so `mgpp eval` decodes with it too); 0 = off
+    keep_arm_order: float = 0.1  # metres: the run recommends decoding the left arm's target at least this
+    # far on the +y side of the right arm's (config.json's decoding.arm_order_gap, which `mgpp eval` uses
+    # unless --keep-arm-order says otherwise); 0 = off
     sharp_gaussians: bool = False  # one pixel-aligned Gaussian per in-bounds front/overhead pixel
     # (configuration_mgpp.sharp_gaussians; run CD: current renders ~26 dB in bounds, 12-14 without), at
     # ~1.3x the time per training step: off so the default demo stays within 20 minutes (README)
@@ -53,6 +54,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.eval.report import comparison, markdown_table, training_curves
     from mgpp.eval.rollout import EvalConfig, evaluate
     from mgpp.models.configuration_mgpp import make_config, sharp_gaussians
+    from mgpp.models.decoding import DecodingConfig, with_overrides
     from mgpp.train.checkpoint import list_checkpoints, read_config, resolve_checkpoint
     from mgpp.train.trainer import TrainConfig, Trainer, resume_conflicts
 
@@ -84,7 +86,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     t = time.perf_counter()
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
     agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
-    policy = replace(agent_cfg.policy, in_place_head=cfg.in_place_head, keep_arm_order=cfg.keep_arm_order)
+    policy = replace(agent_cfg.policy, in_place_head=cfg.in_place_head)
     agent_cfg = replace(agent_cfg, policy=policy)
     if cfg.sharp_gaussians and agent_cfg.spec.gaussians:
         agent_cfg = sharp_gaussians(agent_cfg)
@@ -100,7 +102,8 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
                 "rerun with its settings to continue it, or pass another --out"
             )
     if done < cfg.steps:
-        Trainer(agent_cfg, tc, resume=done > 0).fit()
+        decoding = asdict(with_overrides(DecodingConfig(), arm_order_gap=cfg.keep_arm_order))
+        Trainer(agent_cfg, tc, resume=done > 0, decoding=decoding).fit()
     times["train"] = time.perf_counter() - t
 
     log(f"[3/4] evaluating {cfg.episodes} episodes (seeds 1000..{999 + cfg.episodes}) -> {eval_dir}")
@@ -211,23 +214,24 @@ def _options(cfg: QuickstartConfig) -> str:
 
 
 def _decoding(info: dict, in_place: bool = False) -> str:
-    if info.get("avoid_noop"):
+    decoding = info.get("decoding") or {}
+    if decoding.get("avoid_repeated_noop"):
         noop = "a no-op repeated on the next step is decoded again outside the arms' voxels (`--avoid-noop`)"
     else:
         noop = "plain argmax (`--no-avoid-noop`)"
-    sep = info.get("min_arm_separation") or 0.0
-    order = info.get("keep_arm_order") or 0.0
+    sep = decoding.get("min_arm_separation") or 0.0
+    order = decoding.get("arm_order_gap") or 0.0
     return (
         noop
         + (f"; arms' targets at least {sep:g} m apart (`--min-arm-separation`)" if sep else "")
         + (
-            f"; arms kept in their left-right order, {order:g} m apart in y (`--keep-arm-order`)"
+            f"; the left arm's target at least {order:g} m on the +y side of the right's (`--keep-arm-order`)"
             if order
             else ""
         )
         + (
-            "; an arm the in-place head calls in place stays to act on its gripper (`policy.in_place_head`)"
-            if in_place
+            "; an arm the in-place head calls in place keeps its pose and flips its gripper (`policy.in_place_head`)"
+            if in_place and decoding.get("in_place", True)
             else ""
         )  # fmt: skip
     )

@@ -6,6 +6,8 @@ import json
 import shutil
 import subprocess
 import sys
+from collections import Counter
+from dataclasses import asdict
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -16,8 +18,24 @@ from mgpp.data.dataset import load_manifest
 from mgpp.errors import UserError
 from mgpp.eval.report import compare, comparison, markdown_table
 from mgpp.eval.rollout import EvalConfig, check_seeds, evaluate, load_agent, run_episode
+from mgpp.models.decoding import DecodingConfig
 
 MGPP = [sys.executable, "-m", "mgpp.cli"]
+
+
+class _Fixed:
+    """A decoder that always gives one action (the executor's failures are under test, not the policy)."""
+
+    def __init__(self, action) -> None:
+        self.action, self.repairs = action, Counter()
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, agent, batch):
+        return [self.action]
+
+
 TASK = "bimanual_lift_tray"
 
 
@@ -49,8 +67,9 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     assert "| `mgpp` |" in report and "![render grid](renders/" in report
     assert "Decoding: a no-op repeated on the next step is decoded again" in report  # avoid_noop, the default
     # the quickstart's recipe: the in-place head trained, the arms' order kept, both named in the report
-    agent = json.loads((quickstart / "train" / "config.json").read_text())["agent"]["policy"]
-    assert agent["in_place_head"] is True and agent["keep_arm_order"] == 0.1
+    saved = json.loads((quickstart / "train" / "config.json").read_text())
+    assert saved["agent"]["policy"]["in_place_head"] is True and saved["decoding"]["arm_order_gap"] == 0.1
+    assert info["decoding"] == saved["decoding"]  # the run's recommended decoding, used by mgpp eval
     assert "`--keep-arm-order`" in report and "`policy.in_place_head`" in report
     # --sharp-gaussians: one sharp splat per in-bounds front/overhead pixel (configuration_mgpp.sharp_gaussians)
     saved = json.loads((quickstart / "train" / "config.json").read_text())["agent"]
@@ -68,15 +87,18 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     assert report.count("episodes 1") >= 2 and "replayed through the executor" in report
 
 
-def test_seeds_of_training_demos_are_refused(quickstart):
-    res = subprocess.run(
-        [*MGPP, "eval", "--checkpoint", str(quickstart / "train"), "--task", TASK, "--start-seed", "0",
-         "--episodes", "2", "--out", str(quickstart / "bad_eval")],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert res.returncode == 2
-    assert "overlap" in res.stderr and "--start-seed 1" in res.stderr
+def test_demonstration_seeds_and_training_demos_are_refused(quickstart):
+    for extra, says in ((["--start-seed", "0"], "demonstration seeds are demo 0-999"),
+                        (["--split", "test", "--start-seed", "1000"], "not a test seed")):  # fmt: skip
+        res = subprocess.run(
+            [*MGPP, "eval", "--checkpoint", str(quickstart / "train"), "--task", TASK, *extra,
+             "--episodes", "2", "--out", str(quickstart / "bad_eval")],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert res.returncode == 2 and says in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
     assert not (quickstart / "bad_eval" / "eval_info.json").exists()
+    # checkpoints whose demos came from other seeds (before the splits): their seeds are still refused
     full = {"dataset": {"tasks": {TASK: {"seeds": [0, 1, 2]}}}}
     check_seeds(full, [TASK], 3, 25)  # just past the demos: fine
     check_seeds(full, ["bimanual_push_box"], 0, 25)  # another task's seeds are its own
@@ -106,19 +128,16 @@ def test_executor_failure_is_a_recorded_failure_not_a_crash_and_traced(quickstar
     env = BimanualEnv(TASK, resolution=32, cameras=list(CAMERAS))
     try:
         for expected, arms in cases.items():
-            agent.select_action = lambda batch, arms=arms: [BimanualAction(arms)]
             trace = tmp_path / f"{len(expected)}.json"
-            r = run_episode(agent, LanguageEncoder(), env, seed=1005, index=0, max_steps=3, trace_path=trace)
+            r = run_episode(agent, LanguageEncoder(), env, seed=1005, index=0, max_steps=3, trace_path=trace,
+                            decoder=_Fixed(BimanualAction(arms)))  # fmt: skip
             assert not r.success and r.steps == 1
             assert r.failure.startswith(expected), r.failure
             # the trace holds the one step: the actions as decoded, where the arms were, the executor's error
             assert r.trace == str(trace)
             (step,) = json.loads(trace.read_text())["steps"]
             assert step["step"] == 0 and not step["success"] and r.failure.endswith(step["error"])
-            assert step["noop_avoided"] is False  # select_action repaired nothing (policy.avoid_noop)
-            assert (
-                step["order_kept"] is False and step["in_place"] is False
-            )  # (keep_arm_order, in_place_head)
+            assert step["repairs"] == []  # no decoding repair changed it
             for arm, act in arms.items():
                 assert step["arms"][arm]["target"] == pytest.approx(act.pos.tolist())
                 assert step["arms"][arm]["gripper_open"] == 1.0 and len(step["arms"][arm]["from"]) == 3
@@ -137,41 +156,47 @@ def test_interrupted_evaluation_skips_finished_episodes(quickstart, tmp_path):
     assert [e["seed"] for e in more["per_episode"]] == [1000, 1001]
 
 
-def test_min_arm_separation_is_recorded_and_episodes_decoded_otherwise_are_rerun(quickstart, tmp_path):
+def test_the_decoding_is_recorded_and_episodes_decoded_otherwise_are_rerun(quickstart, tmp_path):
     out = tmp_path / "ev"
     cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=1, avoid_noop=False)
     plain = evaluate(cfg, progress=False)
-    assert plain["min_arm_separation"] == 0.0  # the checkpoint's own value
+    # the run's recommended decoding (the quickstart's keep-arm-order 0.1) with the flag's override
+    assert plain["decoding"] == {
+        **asdict(DecodingConfig()),
+        "avoid_repeated_noop": False,
+        "arm_order_gap": 0.1,
+    }
     apart = evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
-    assert apart["min_arm_separation"] == 0.1
+    assert apart["decoding"]["min_arm_separation"] == 0.1
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert [r["min_arm_separation"] for r in records] == [0.0, 0.1]  # rerun, not reused
+    assert [r["decoding"]["min_arm_separation"] for r in records] == [None, 0.1]  # rerun, not reused
     evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # same decoding: reused
-    assert not plain["avoid_noop"] and not records[1]["avoid_noop"]
     moved = evaluate(EvalConfig(**{**cfg.__dict__, "avoid_noop": None}), progress=False)
-    assert moved["avoid_noop"] and moved["min_arm_separation"] == 0.0  # on: the checkpoint's (the default)
-    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert [r["avoid_noop"] for r in records] == [False, False, True]  # a third decoding: rerun
+    assert moved["decoding"]["avoid_repeated_noop"]  # on: the run's (the default)
     unordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.0}), progress=False)
-    assert unordered["keep_arm_order"] == 0.0 and plain["keep_arm_order"] == 0.1  # the quickstart's default
+    assert unordered["decoding"]["arm_order_gap"] is None  # 0 turns it off
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert [r["keep_arm_order"] for r in records] == [0.1, 0.1, 0.1, 0.0]  # a fourth: rerun
+    assert len(records) == 4  # a third and a fourth decoding: rerun
+    with pytest.raises(UserError, match="min_arm_separation: must be between 0 and"):
+        evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 5.0}), progress=False)
 
 
-def test_episodes_logged_before_a_decoding_setting_count_as_decoded_without_it(tmp_path):
+def test_episodes_logged_before_the_decoder_are_run_again_and_the_same_decoding_is_reused(tmp_path):
     from mgpp.eval.rollout import EpisodeResult, _done_episodes
 
     ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0, 0, 0)
     log = tmp_path / "episodes.jsonl"
-    log.write_text(json.dumps({**ok.__dict__, "checkpoint": "C", "max_steps": 25}) + "\n")  # an older line
-    assert list(_done_episodes(log, "C", 25)) == [(TASK, 1000)]
-    assert list(_done_episodes(log, "C", 25, {"min_arm_separation": 0.0, "avoid_noop": False})) == [
-        (TASK, 1000)
-    ]
-    assert _done_episodes(log, "C", 25, {"min_arm_separation": 0.1}) == {}
-    assert _done_episodes(log, "C", 25, {"avoid_noop": True}) == {}
-    assert _done_episodes(log, "C", 25, {"keep_arm_order": 0.1}) == {}
+    # lines from before the Decoder: its keep-arm-order and in-place decoded otherwise, so they are redone
+    old = {**ok.__dict__, "checkpoint": "C", "max_steps": 25}
+    log.write_text(
+        json.dumps(old) + "\n" + json.dumps({**old, "min_arm_separation": 0.0, "avoid_noop": True}) + "\n"
+    )
+    assert _done_episodes(log, "C", 25) == {}
+    now = asdict(DecodingConfig())
+    log.write_text(json.dumps({**old, "decoding": now}) + "\n")
+    assert list(_done_episodes(log, "C", 25, now)) == [(TASK, 1000)]
+    assert _done_episodes(log, "C", 25, {**now, "min_arm_separation": 0.1}) == {}
 
 
 def _info(method: str, seed: int, rates: dict[str, float]) -> dict:
@@ -220,7 +245,7 @@ def test_torn_last_line_of_the_episode_log_is_dropped(tmp_path):
     from mgpp.eval.rollout import EpisodeResult, _done_episodes
 
     ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0, 0, 0)
-    record = {**ok.__dict__, "checkpoint": "C", "max_steps": 25}
+    record = {**ok.__dict__, "checkpoint": "C", "max_steps": 25, "decoding": asdict(DecodingConfig())}
     log = tmp_path / "episodes.jsonl"
     log.write_text(json.dumps(record) + "\n" + json.dumps({**record, "seed": 1001})[:40])  # killed mid-write
     done = _done_episodes(log, "C", 25)
@@ -228,7 +253,7 @@ def test_torn_last_line_of_the_episode_log_is_dropped(tmp_path):
     assert log.read_text() == json.dumps(record) + "\n"  # the next record starts on its own line
 
 
-def test_a_crashed_episode_is_counted_apart_and_retried(tmp_path):
+def test_a_crashed_episode_counts_as_a_failure_and_apart_and_is_retried(tmp_path):
     from mgpp.eval.rollout import EpisodeResult, _done_episodes, eval_info
 
     ok = EpisodeResult(TASK, 0, 1000, True, 3, None, 1.0, 0.1, 0.5, 0.2)
@@ -238,16 +263,18 @@ def test_a_crashed_episode_is_counted_apart_and_retried(tmp_path):
     info = eval_info([ok, failed, crashed], cfg, {"agent": {"method": "mgpp"}}, "C", 7, 3.0)
     agg = info["per_task"][TASK]
     assert (agg["pc_success"], agg["n_episodes"], agg["successes"], agg["failures"], agg["crashed"]) == (
-        50.0, 2, 1, 1, 1)  # fmt: skip
-    assert info["aggregated"]["crashed"] == 1 and info["aggregated"]["pc_success"] == 50.0
+        100 / 3, 3, 1, 2, 1)  # fmt: skip
+    assert info["aggregated"]["crashed"] == 1 and info["aggregated"]["pc_success"] == 100 / 3
+    assert info["split"] == "dev" and agg["ci95"] == pytest.approx([6.15, 79.23], abs=0.01)
     log = tmp_path / "episodes.jsonl"
-    log.write_text("".join(json.dumps({**r.__dict__, "checkpoint": "C", "max_steps": 25}) + "\n"
+    dec = asdict(DecodingConfig())
+    log.write_text("".join(json.dumps({**r.__dict__, "checkpoint": "C", "max_steps": 25, "decoding": dec}) + "\n"
                            for r in (ok, failed, crashed)))  # fmt: skip
     assert sorted(_done_episodes(log, "C", 25)) == [(TASK, 1000), (TASK, 1001)]  # the crash is rerun
     (tmp_path / "ev").mkdir()
     (tmp_path / "ev" / "eval_info.json").write_text(json.dumps(info))
     md, _ = compare([tmp_path / "ev"], tmp_path / "cmp")
-    assert "2 episodes (+1 crashed, not in the rates)" in md.read_text()
+    assert "3 episodes (1 crashed, counted as failures)" in md.read_text()
 
 
 def test_peract2_quickstart_writes_its_report_and_a_rerun_with_another_method_is_refused(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +17,8 @@ from mgpp.models.language import LanguageEncoder
 from mgpp.models.modeling_mgpp import MGPPAgent
 from mgpp.sim.types import ARMS, CAMERAS
 from mgpp.train.trainer import param_groups
+
+ROOT = Path(__file__).resolve().parents[2]
 
 # which info keys each method must (and must not) produce
 EXPECTED = {
@@ -74,7 +76,7 @@ def test_each_method_at_the_cpu_preset_runs_a_step_with_its_own_losses(method, d
 def test_refine_stage_learns_on_real_samples_and_decodes_inside_its_window(dataset, language):
     import dataclasses
 
-    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.decoding import decode_actions
     from mgpp.models.policy import translation_argmax
 
     cfg = make_config("peract2", "cpu")
@@ -127,6 +129,18 @@ def test_config_round_trips_through_json():
         make_config("nope")
     with pytest.raises(ValueError, match="unknown config keys"):
         AgentConfig.from_dict({**cfg.to_dict(), "extra_field": 1})
+    # decoding left the network's config: released configs that hold its settings still load (the
+    # decoder reads them: mgpp.models.decoding.recommended_decoding)
+    legacy = cfg.to_dict()
+    legacy["policy"] = {
+        **legacy["policy"],
+        "keep_arm_order": 0.1,
+        "avoid_noop": True,
+        "min_arm_separation": 0.0,
+    }
+    assert AgentConfig.from_dict(legacy) == cfg
+    for name in ("checkpoints/dual_push_mgpp", "checkpoints/multitask_mgpp", "checkpoints/lift_tray_mgpp"):
+        AgentConfig.from_dict(json.loads((ROOT / name / "config.json").read_text())["agent"])
 
 
 def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float, float]:
@@ -199,7 +213,8 @@ def test_prediction_loss_reaches_the_encoder(dataset, language, tiny_config):
     assert sum(float(gr.abs().sum()) for gr in wm if gr is not None) > 0
 
 
-def test_select_action_gives_executor_actions_from_a_live_observation(language, tiny_config):
+def test_the_decoder_gives_executor_actions_from_a_live_observation(language, tiny_config):
+    from mgpp.models.decoding import Decoder
     from mgpp.sim.env import BimanualEnv
     from mgpp.sim.executor import check_action
 
@@ -209,7 +224,7 @@ def test_select_action_gives_executor_actions_from_a_live_observation(language, 
     try:
         obs = env.reset(seed=5)
         batch = build_inputs(observation_batch(obs, env.instruction(), 0, CAMERAS), cfg.inputs, language)
-        (action,) = agent.select_action(batch)
+        (action,) = Decoder()(agent, batch)
         assert set(action.arms) == set(ARMS)
         lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
         for a in action.arms.values():
@@ -239,7 +254,7 @@ def test_zero_initialized_and_1d_tensors_skip_lambs_trust_ratio(tiny_config):
 
 
 def test_border_voxels_decode_inside_the_executor_workspace():
-    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.decoding import decode_actions
     from mgpp.models.policy import PolicyOutput
     from mgpp.sim.executor import WORKSPACE_BOUNDS, check_action
 
@@ -267,7 +282,7 @@ def test_the_agents_decoder_round_trips_discretized_expert_actions():
     from scipy.spatial.transform import Rotation
 
     from mgpp.geometry.discretize import continuous_arm, discretize_arm
-    from mgpp.models.modeling_mgpp import decode_actions
+    from mgpp.models.decoding import decode_actions
     from mgpp.models.policy import PolicyOutput
     from mgpp.sim.executor import WORKSPACE_BOUNDS
     from mgpp.sim.types import ArmAction
@@ -455,147 +470,76 @@ def test_own_gripper_reads_each_arms_end_effector_in_grid_coordinates(dataset, l
     assert agent.policy.own[2].weight.grad.abs().max() > 0
 
 
-@pytest.mark.parametrize("option", ["plain", "arm_conditioning", "refine"])
-def test_avoid_noop_decodes_a_repeated_do_nothing_action_again_outside_each_arms_cube(
+@pytest.mark.parametrize("option", ["plain", "arm_conditioning"])
+def test_the_decoder_on_a_real_policy_decodes_a_repeated_noop_again_outside_each_arms_cube(
     dataset, language, tiny_config, option
 ):
+    """The Decoder's no-op repair on a real network: with arm_conditioning the left arm's heatmap is read
+    again for the right arm's new voxel (tests/models/test_decoding.py covers every repair's logic)."""
     from dataclasses import replace
 
-    from mgpp.geometry.discretize import clip_to_bounds
     from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
-    from mgpp.models.policy import stay_cubes, translation_argmax, translation_coords, unravel_voxel
-    from mgpp.sim.executor import WORKSPACE_BOUNDS
+    from mgpp.models.decoding import Decoder, DecodingConfig
+    from mgpp.models.policy import translation_coords, unravel_voxel
 
     cfg = tiny_config("peract2")
-    extra = {"arm_conditioning": {"arm_conditioning": True}, "refine": {"refine_factor": 2}}.get(option, {})
-    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0, **extra)
+    extra = {"arm_conditioning": True} if option == "arm_conditioning" else {}
+    cfg.policy = replace(cfg.policy, input_dropout=0.0, attn_dropout=0.0, **extra)
     agent = MGPPAgent(cfg).eval()
+    if option == "arm_conditioning":  # its last layer starts at zero: give the right arm's voxel a say
+        torch.manual_seed(0)
+        for p in agent.policy.condition.parameters():
+            p.data.normal_(0.0, 0.5)
     batch = _inputs(dataset, cfg, language)
     S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
 
-    def positions(action) -> list[list[float]]:
-        return [action.arms[arm].pos.tolist() for arm in ARMS]
+    def voxels(action) -> torch.Tensor:
+        return world_to_voxel(torch.tensor(np.array([action.arms[a].pos for a in ARMS])).float(), bounds, S)
 
     with torch.no_grad():
         v = agent.encode(batch)
         out = agent.act(v, batch)
-        peak = translation_coords(out).floor().long()  # the decoded voxel (the refine stage's cell's)
+        peak = translation_coords(out).floor().long()
         # both arms already at their decoded voxel's centre with the decoded gripper state: a no-op
         batch["pose"]["pos"] = voxel_to_world(peak, bounds, S).float()
         batch["proprio"][..., 0] = out.gripper.argmax(-1).float()
-        plain = agent.select_action(batch)[0]  # avoid_noop off: the no-op, every time
-        assert positions(agent.select_action(batch)[0]) == positions(plain)
-        for j, arm in enumerate(ARMS):
-            at = world_to_voxel(torch.from_numpy(plain.arms[arm].pos), bounds, S)
-            assert (at - peak[0, j]).abs().max() <= 1  # (the workspace clip may move a border voxel by one)
-
-        agent.cfg = replace(cfg, policy=replace(cfg.policy, avoid_noop=True))
-        agent.reset()
-        assert positions(agent.select_action(batch)[0]) == positions(plain)  # the first no-op is kept
-        moved = agent.select_action(batch)[0]  # the second in a row is decoded again
-        assert agent.noop_repairs == 1  # counted, for the eval traces' noop_avoided
-        assert positions(agent.select_action(batch)[0]) == positions(plain)  # it moved: a first no-op again
-        agent.reset()
-        assert agent._avoid_noop(v, batch, out) is out  # reset: a new episode's first
-        repaired = agent._avoid_noop(v, batch, out)
-        assert agent.noop_repairs == 2
-
-        cube = stay_cubes(peak, S)
-        assert ((repaired.peak - peak).abs().amax(-1) > 1).all()  # both arms leave their cube
-        right = unravel_voxel(out.trans[:, 0].masked_fill(cube[:, 0], -1e9).flatten(1).argmax(-1), S)
-        assert torch.equal(repaired.peak[:, 0], right)  # the right arm's best voxel outside it
-        # the left arm's, from its heatmap given the right arm's new voxel (the same heatmap without
-        # arm_conditioning)
-        left_trans = agent.act(v, batch, repaired.peak).trans[:, 1]
-        left = unravel_voxel(left_trans.masked_fill(cube[:, 1], -1e9).flatten(1).argmax(-1), S)
-        assert torch.equal(repaired.peak[:, 1], left)
-        assert torch.equal(translation_argmax(repaired.trans), repaired.peak)  # heatmaps agree with it
-        voxel = min((hi - lo) / S for lo, hi in zip(bounds[:3], bounds[3:], strict=True))
-        for j, arm in enumerate(ARMS):
-            assert np.abs(moved.arms[arm].pos - plain.arms[arm].pos).max() > 1.5 * voxel
-            # at the new voxel's centre, also with the refine stage (whose window sat on the old peak)
-            centre = clip_to_bounds(voxel_to_world(repaired.peak[0, j], bounds, S).numpy(), WORKSPACE_BOUNDS)
-            assert moved.arms[arm].pos == pytest.approx(centre, abs=1e-5)
-
-        # the same targets with the grippers flipped do something: decoded as before, however often
-        batch["proprio"][..., 0] = 1.0 - batch["proprio"][..., 0]
-        agent.reset()
-        for _ in range(3):
-            kept = agent.act(v, batch)
-            assert agent._avoid_noop(v, batch, kept) is kept
-        assert agent.noop_repairs == 2
+        plain = Decoder(DecodingConfig(avoid_repeated_noop=False))
+        for _ in range(2):  # off: the no-op, every time (the workspace clip may move a border voxel by one)
+            assert (voxels(plain(agent, batch)[0]) - peak[0]).abs().max() <= 1
+        decoder = Decoder()
+        first = decoder(agent, batch)[0]
+        assert (voxels(first) - peak[0]).abs().max() <= 1  # the first no-op is kept
+        moved = voxels(decoder(agent, batch)[0])  # the second in a row is decoded again
+        assert decoder.repairs["avoid_repeated_noop"] == 1
+        assert ((moved - peak[0]).abs().amax(-1) > 1).all()  # both arms leave their cube
+        stay = lambda j: (unravel_voxel(torch.arange(S**3), S) - peak[0, j]).abs().amax(-1) <= 1  # noqa: E731
+        right = out.trans[0, 0].flatten().masked_fill(stay(0), -1e9).argmax()
+        assert moved[0].tolist() == unravel_voxel(right, S).tolist()  # the right arm's best outside it
+        # the left arm's, from its heatmap given the right arm's new voxel
+        index = torch.stack([unravel_voxel(right, S), peak[0, 1]])[None]
+        left = agent.act(v, batch, index).trans[0, 1].flatten().masked_fill(stay(1), -1e9).argmax()
+        assert moved[1].tolist() == unravel_voxel(left, S).tolist()
+        if option == "arm_conditioning":  # the re-read heatmap is not the first one
+            assert not torch.equal(agent.act(v, batch, index).trans[0, 1], out.trans[0, 1])
+        assert (voxels(decoder(agent, batch)[0]) - peak[0]).abs().max() <= 1  # moved: a first no-op again
 
 
-@pytest.mark.parametrize("option", ["plain", "arm_conditioning"])
-def test_keep_arm_order_decodes_a_pair_that_would_swap_the_arms_sides_again(
-    dataset, language, tiny_config, option
-):
+def test_in_place_head_keeps_the_arm_it_calls_in_place_at_its_actual_pose(dataset, language, tiny_config):
     from dataclasses import replace
 
-    from mgpp.geometry.voxel import world_to_voxel
+    from mgpp.models.decoding import Decoder
 
     cfg = tiny_config("peract2")
-    extra = {"arm_conditioning": True} if option == "arm_conditioning" else {}
-    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0, **extra)
+    cfg.policy = replace(cfg.policy, input_dropout=0.0, attn_dropout=0.0, in_place_head=True)
     agent = MGPPAgent(cfg).eval()
     batch = _inputs(dataset, cfg, language)
-    S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
-    gap_m = 0.1
-    voxel_y = (bounds[4] - bounds[1]) / S
-
-    def y_index(action, arm: str) -> int:
-        return int(world_to_voxel(torch.from_numpy(action.arms[arm].pos).float(), bounds, S)[1])
-
-    with torch.no_grad():
-        plain = agent.select_action(batch)[0]
-        plain_gap = y_index(plain, ARMS[1]) - y_index(plain, ARMS[0])
-        assert plain_gap != 0  # the fixture's pair lies in two y slices: both orders can be asked
-        # put the arms now in the order the plain pair does not keep by the gap (the left arm on the
-        # other side of the right one, or the plain pair too close)
-        order = -1 if plain_gap >= 0 else 1
-        batch["pose"]["pos"][0, 1, 1] = batch["pose"]["pos"][0, 0, 1] + 0.2 * order
-        agent.cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=gap_m))
-        kept = agent.select_action(batch)[0]
-    assert agent.order_repairs == 1
-    gap = (y_index(kept, ARMS[1]) - y_index(kept, ARMS[0])) * order
-    # in their current order, the gap apart (the workspace clip may move a border voxel by one)
-    assert gap >= math.ceil(gap_m / voxel_y) - 1
-    if option == "arm_conditioning":  # the left arm's heatmap read the right arm's peak, which stays
-        assert kept.arms[ARMS[0]].pos.tolist() == plain.arms[ARMS[0]].pos.tolist()
-    # the arms now in the plain pair's own order, far enough apart: it is left as it is
-    batch["pose"]["pos"][0, 1, 1] = batch["pose"]["pos"][0, 0, 1] - 0.2 * order
-    agent.cfg = replace(cfg, policy=replace(cfg.policy, keep_arm_order=voxel_y * 0.5))
-    with torch.no_grad():
-        again = agent.select_action(batch)[0]
-    assert agent.order_repairs == 1
-    assert [again.arms[a].pos.tolist() for a in ARMS] == [plain.arms[a].pos.tolist() for a in ARMS]
-
-
-def test_in_place_head_sends_the_arm_it_calls_in_place_to_its_current_voxel(dataset, language, tiny_config):
-    from dataclasses import replace
-
-    from mgpp.geometry.discretize import clip_to_bounds
-    from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
-    from mgpp.sim.executor import WORKSPACE_BOUNDS
-
-    cfg = tiny_config("peract2")
-    cfg.policy = replace(cfg.policy, avoid_noop=False, input_dropout=0.0, attn_dropout=0.0)
-    plain_agent = MGPPAgent(cfg).eval()
-    cfg = replace(cfg, policy=replace(cfg.policy, in_place_head=True))
-    agent = MGPPAgent(cfg).eval()
-    agent.load_state_dict({**agent.state_dict(), **plain_agent.state_dict()})  # the same policy + the head
-    batch = _inputs(dataset, cfg, language)
-    S, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
     with torch.no_grad():
         for arm, (moves, stays) in enumerate([(-9.0, 9.0), (9.0, -9.0)]):  # the right arm "in place"
             head = agent.policy.in_place[arm][-1]
             head.weight.zero_()
             head.bias.copy_(torch.tensor([moves, stays]))
-        plain = plain_agent.select_action(batch)[0]
-        acted = agent.select_action(batch)[0]
-    assert agent.in_place_repairs == 1
-    here = world_to_voxel(batch["pose"]["pos"][0, 0], bounds, S)
-    centre = clip_to_bounds(voxel_to_world(here, bounds, S).numpy(), WORKSPACE_BOUNDS)
-    assert acted.arms[ARMS[0]].pos == pytest.approx(centre, abs=1e-5)  # the right arm stays where it is
-    assert acted.arms[ARMS[1]].pos.tolist() == plain.arms[ARMS[1]].pos.tolist()  # the left arm as decoded
-    assert np.abs(plain.arms[ARMS[0]].pos - centre).max() > 0.02  # (the plain decode went elsewhere)
+        acted = Decoder()(agent, batch)[0]
+    right = acted.arms[ARMS[0]]
+    assert right.pos == pytest.approx(batch["pose"]["pos"][0, 0].numpy(), abs=1e-6)  # not a voxel centre
+    assert right.quat == pytest.approx(batch["pose"]["quat"][0, 0].numpy(), abs=1e-6)
+    assert right.gripper_open == 1.0 - float(batch["proprio"][0, 0, 0] > 0.5)  # its gripper flipped

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import pytest
 import torch
@@ -18,11 +17,9 @@ from mgpp.models.policy import (
     gaussian_voxel_target,
     language_film,
     local_cubes,
-    ordered_peaks,
     policy_losses,
     pose_features,
     refine_centre,
-    separated_peaks,
     translation_argmax,
     translation_coords,
     voxel_coords,
@@ -631,148 +628,6 @@ def test_refine_off_leaves_the_output_and_the_weights_as_before() -> None:
     out = model(*_inputs())
     assert out.fine is None
     torch.testing.assert_close(translation_coords(out), translation_argmax(out.trans).float() + 0.5)
-
-
-def test_separated_peaks_moves_the_less_costly_arm_off_a_shared_voxel() -> None:
-    s, m = 10, (0.02, 0.03, 0.01)  # non-cubic voxels: separation is measured in metres
-    trans = torch.zeros(1, 2, s, s, s)
-    trans[0, 0, 5, 5, 5] = 8.0  # right arm: sure of (5, 5, 5) ...
-    trans[0, 0, 5, 1, 5] = 6.0  # ... its second choice 12 cm away in y
-    trans[0, 1, 5, 5, 5] = 9.0  # left arm: surer still of the same voxel
-    trans[0, 1, 5, 8, 5] = 3.0  # its second choice is weak
-    assert translation_argmax(trans)[0].tolist() == [[5, 5, 5], [5, 5, 5]]
-    # moving the right arm costs 2 nats, moving the left 6: the right arm moves
-    got = separated_peaks(trans, m, 0.1)
-    assert got[0].tolist() == [[5, 1, 5], [5, 5, 5]]
-    # only the left arm may move (arm_conditioning read the right arm's peak): it moves, at 6 nats, to
-    # its best voxel 10 cm away ((5, 8, 5) is 9 cm away)
-    left_far = trans.clone()
-    left_far[0, 1, 5, 9, 5] = 3.0
-    assert separated_peaks(left_far, m, 0.1, movable=(1,))[0].tolist() == [[5, 5, 5], [5, 9, 5]]
-    # peaks already far enough apart, or no separation asked: each arm's own argmax
-    far = trans.clone()
-    far[0, 1, 5, 9, 5] = 20.0  # 12 cm from the right arm's peak
-    assert separated_peaks(far, m, 0.1).tolist() == translation_argmax(far).tolist()
-    assert separated_peaks(trans, m, 0.0).tolist() == translation_argmax(trans).tolist()
-    # a row of a batch is repaired on its own: the other keeps its argmax
-    both = torch.cat([far, trans])
-    assert separated_peaks(both, m, 0.1).tolist() == [
-        far_peaks := translation_argmax(far)[0].tolist(),
-        got[0].tolist(),
-    ]
-    assert far_peaks == [[5, 5, 5], [5, 9, 5]]
-    # every repaired pair lies at least the separation apart (random heatmaps)
-    rand = torch.randn(4, 2, s, s, s) * 3
-    pair = separated_peaks(rand, m, 0.05)
-    gap = ((pair[:, 0] - pair[:, 1]).float() * torch.tensor(m)).norm(dim=-1)
-    assert (gap >= 0.05).all()
-
-
-def test_ordered_peaks_keeps_the_arms_current_left_right_order() -> None:
-    s = 10
-    trans = torch.zeros(1, 2, s, s, s)
-    trans[0, 0, 4, 7, 2] = 9.0  # arm 0 (right) sure of y 7 ...
-    trans[0, 0, 3, 2, 1] = 7.0  # ... its best voxel below y 5 is 2 nats worse
-    trans[0, 1, 5, 3, 6] = 8.0  # arm 1 (left) sure of y 3: the two would swap sides
-    trans[0, 1, 6, 8, 4] = 3.0  # its best voxel above y 7 is 5 nats worse
-    right_of = torch.tensor([1])  # arm 1 now at larger y
-    assert translation_argmax(trans)[0].tolist() == [[4, 7, 2], [5, 3, 6]]
-    # the cheapest ordered pair one voxel apart in y: the right arm moves to y 2 (2 nats)
-    got = ordered_peaks(trans, translation_argmax(trans), right_of, 1)
-    assert got[0].tolist() == [[3, 2, 1], [5, 3, 6]]
-    # two voxels apart, y 2 and 3 no longer do: both arms move (7 nats; the right arm alone below y 2: 9)
-    assert ordered_peaks(trans, translation_argmax(trans), right_of, 2)[0].tolist() == [[3, 2, 1], [6, 8, 4]]
-    # only the left arm may move (arm_conditioning): it goes above the right arm's y 7
-    assert ordered_peaks(trans, translation_argmax(trans), right_of, 1, movable=(1,))[0].tolist() == [
-        [4, 7, 2],
-        [6, 8, 4],
-    ]
-    # the arms the other way round now: the plain pair keeps that order and stays
-    assert (
-        ordered_peaks(trans, translation_argmax(trans), -right_of, 2).tolist()
-        == translation_argmax(trans).tolist()
-    )
-    # every repaired pair keeps the order by the gap (random heatmaps, both orders)
-    rand = torch.randn(6, 2, s, s, s) * 3
-    order = torch.tensor([1, -1, 1, -1, 1, -1])
-    pair = ordered_peaks(rand, translation_argmax(rand), order, 3)
-    assert ((pair[:, 1, 1] - pair[:, 0, 1]) * order >= 3).all()
-    kept = ((translation_argmax(rand)[:, 1, 1] - translation_argmax(rand)[:, 0, 1]) * order >= 3).tolist()
-    for b, ok in enumerate(kept):  # rows already in order are left as they were
-        if ok:
-            assert pair[b].tolist() == translation_argmax(rand)[b].tolist()
-    # only the left arm movable and the right arm's peak on the grid's +y edge: no ordered pair, no repair
-    edge = torch.zeros(1, 2, s, s, s)
-    edge[0, 0, 1, s - 1, 1] = 5.0
-    edge[0, 1, 2, 4, 2] = 5.0
-    peak = translation_argmax(edge)
-    assert ordered_peaks(edge, peak, right_of, 1, movable=(1,)).tolist() == peak.tolist()
-    with pytest.raises(ValueError, match="keep_arm_order"):
-        _tiny(10, keep_arm_order=float("nan"))
-
-
-def test_min_arm_separation_decodes_the_arms_apart_at_inference_only() -> None:
-    s = 10
-    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0).eval()
-    model.voxel_metres = (0.02, 0.02, 0.02)
-    inputs = _inputs(b=1, s=s)
-    with torch.no_grad():
-        model.trans_head.weight.zero_()
-        model.trans_head.bias.zero_()  # flat heatmaps: both arms' argmax is voxel (0, 0, 0)
-        out = model(*inputs)
-        assert out.peak.tolist() == [[[0, 0, 0], [0, 0, 0]]]
-        model.cfg = replace(model.cfg, min_arm_separation=0.05)
-        out = model(*inputs)
-    assert out.peak is not None
-    gap = ((out.peak[0, 0] - out.peak[0, 1]).float() * 0.02).norm()
-    assert gap >= 0.05
-    torch.testing.assert_close(translation_coords(out), out.peak.float() + 0.5)  # the action uses it
-    # training reads the expert's voxels: no decoded peak
-    tgt = torch.tensor([[[1, 2, 3], [4, 5, 6]]])
-    assert model(*inputs, tgt).peak is None
-    with pytest.raises(ValueError, match="min_arm_separation"):
-        _tiny(min_arm_separation=float("nan"))
-
-
-def test_min_arm_separation_beyond_half_the_grid_is_refused() -> None:
-    # at 1 m voxels a 10^3 grid's half diagonal is 4.5 * sqrt(3) ~ 7.79 m: every peak has a voxel that far
-    _tiny(10, min_arm_separation=7.7)
-    with pytest.raises(ValueError, match=r"min_arm_separation: must be between 0 and 7\.794 metres"):
-        _tiny(10, min_arm_separation=7.9)
-    # at that limit a repair still separates a peak in the grid's centre
-    trans = torch.zeros(1, 2, 10, 10, 10)
-    trans[0, :, 5, 5, 5] = 5.0
-    pair = separated_peaks(trans, (1.0, 1.0, 1.0), 7.79)
-    assert ((pair[0, 0] - pair[0, 1]).float().norm() >= 7.79).item()
-
-
-def test_min_arm_separation_with_arm_conditioning_keeps_the_right_arms_peak() -> None:
-    s = 10
-    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0, arm_conditioning=True, min_arm_separation=0.05)
-    model.eval().voxel_metres = (0.02, 0.02, 0.02)
-    with torch.no_grad():
-        model.trans_head.weight.zero_()
-        model.trans_head.bias.zero_()  # the right arm's heatmap, read for the conditioning, is flat: (0, 0, 0)
-    heat = torch.zeros(1, 2, s, s, s)
-    heat[0, 1, 0, 0, 0] = 9.0  # the left arm is sure of the same voxel: moving the right arm would cost less
-    model.trans_head.register_forward_hook(lambda module, args, out: heat)
-    with torch.no_grad():
-        out = model(*_inputs(b=1, s=s))
-    assert out.peak[0, 0].tolist() == [0, 0, 0]  # the peak the left arm was conditioned on stays
-    assert ((out.peak[0, 0] - out.peak[0, 1]).float() * 0.02).norm() >= 0.05
-
-
-def test_stay_cubes_hold_the_voxels_within_one_of_each_arms_own() -> None:
-    from mgpp.models.policy import stay_cubes
-
-    current = torch.tensor([[[0, 4, 9], [5, 5, 5]]])  # [B=1, 2, 3]: a corner-and-border voxel, an inner one
-    cube = stay_cubes(current, 10)
-    assert cube.shape == (1, 2, 10, 10, 10)
-    assert cube[0, 0].sum() == 2 * 3 * 2 and cube[0, 1].sum() == 27  # clipped at the grid's faces
-    idx = torch.stack(torch.meshgrid(*[torch.arange(10)] * 3, indexing="ij"), -1)  # [10, 10, 10, 3]
-    for arm in range(2):
-        expect = (idx - current[0, arm]).abs().amax(-1) <= 1
-        assert torch.equal(cube[0, arm], expect)
 
 
 def _assert_words_move_the_heatmap_without_cross_attention(policy, feats, lang, mask, proprio) -> None:

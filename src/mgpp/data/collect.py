@@ -46,6 +46,7 @@ from mgpp.data.episode import (
 from mgpp.data.keyframes import discover_keyframes, stored_frame_indices
 from mgpp.errors import UserError
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
+from mgpp.sim.splits import SPLITS, check_demo_seeds
 from mgpp.sim.types import ARMS, CAMERAS
 
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
@@ -279,6 +280,12 @@ def _too_few(cfg: CollectConfig, manifest: dict) -> None:
             f"{cfg.task}: {kept} of {tried} replayed demos of {cfg.replay_from} "
             f"succeeded, fewer than --episodes {cfg.episodes} (the failures are in the manifest)"
         )
+    if cfg.seed + tried >= SPLITS["demo"].stop:
+        raise UserError(
+            f"{cfg.task}: only {kept} successful demos in {tried} attempts, and seed {cfg.seed + tried} would be "
+            f"an evaluation seed (demonstrations use {SPLITS['demo'].start}-{SPLITS['demo'].stop - 1}); "
+            "collect from a lower --seed"
+        )
     raise UserError(
         f"{cfg.task}: only {kept} successful demos in {tried} attempts; the expert fails too often"
     )
@@ -292,6 +299,8 @@ def collect(cfg: CollectConfig) -> dict:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"collect: --out {out} is a file, not a dataset folder")
+    if cfg.replay_from is None:
+        check_demo_seeds(cfg.seed)  # before the simulator starts: a bad --seed fails at once
     with writer_lock(out):
         return _collect_locked(cfg, out)
 
@@ -310,7 +319,10 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
         _adopt_orphans(out, manifest)
         write_manifest(out, manifest)
         replays = _replay_demos(cfg) if cfg.replay_from is not None else None
-        max_attempts = cfg.episodes * cfg.max_attempts_factor + 5 if replays is None else len(replays)
+        if replays is None:  # the expert's attempts stay within the demonstration seeds (sim.splits)
+            max_attempts = min(cfg.episodes * cfg.max_attempts_factor + 5, check_demo_seeds(cfg.seed))
+        else:
+            max_attempts = len(replays)
         bar = tqdm(
             total=cfg.episodes,
             initial=min(len(manifest["episodes"]), cfg.episodes),

@@ -31,7 +31,7 @@ def replay_actions(
 
     ``discretize``: through the policy's representation (voxel index at ``voxel_size`` in ``bounds``,
     Euler bins, 0/1 flags), decoded at bin centres and clipped into the workspace exactly as
-    `mgpp.models.modeling_mgpp.decode_actions` decodes a prediction."""
+    `mgpp.models.decoding.decode_actions` decodes a prediction."""
     from mgpp.sim.executor import WORKSPACE_BOUNDS
 
     out = []

@@ -131,7 +131,7 @@ def actuating_steps(rec: EpisodeRecord, runs: list[tuple[int, int]]) -> set[int]
 def settled_on(rec: EpisodeRecord, step: int, target: int, grid: tuple[Bounds, int]) -> bool:
     """Both arms at control step ``step`` already hold keyframe ``target``'s move on ``grid`` (bounds, voxels
     per side): each arm's voxel within one of the target's on every axis, grippers as they will be, and
-    orientations within one rotation bin. Decoded, such a target is the no-op `policy.avoid_noop` repairs."""
+    orientations within one rotation bin. Decoded, such a target is the no-op the decoder's avoid_repeated_noop repairs."""
     dense, (bounds, size) = rec.dense, grid
     cells = np.floor(world_to_grid(dense["eef_pos"][[step, target]], bounds, size))  # [2 steps, 2 arms, 3]
     if np.abs(cells[0] - cells[1]).max() > 1:

@@ -4,7 +4,7 @@ representation.
 Each episode is reset from its own seed and sent its expert keyframe actions (the targets training
 uses) one keyframe step at a time, as a policy would send them, until the task succeeds or the
 keyframes run out. With ``discretize`` every action first goes through the policy's representation
-(`mgpp.data.replayed.replay_actions`), exactly as `mgpp.models.modeling_mgpp.decode_actions` decodes a
+(`mgpp.data.replayed.replay_actions`), exactly as `mgpp.models.decoding.decode_actions` decodes a
 prediction. A task whose
 discretized replay fails cannot be solved by a policy that predicts the right bins.
 """

@@ -117,7 +117,14 @@ def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
 
 def _crashed_note(info: dict[str, Any]) -> str:
     crashed = info["aggregated"].get("crashed", 0)  # files from before crashes were counted apart have none
-    return f" (+{crashed} crashed, not in the rates)" if crashed else ""
+    if not crashed:
+        return ""
+    # since the seed splits (files with "split"), a crash counts as a failure; before, it was left out
+    return (
+        f" ({crashed} crashed, counted as failures)"
+        if "split" in info
+        else f" (+{crashed} crashed, not in the rates)"
+    )
 
 
 def training_curves(metrics_file: str | Path, path: str | Path) -> Path | None:

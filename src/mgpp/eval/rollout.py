@@ -14,7 +14,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +23,9 @@ import torch
 
 from mgpp.errors import UserError
 from mgpp.fileio import atomic_write_json
+from mgpp.geometry.voxel import voxel_extent
+from mgpp.models.decoding import Decoder, DecodingConfig, recommended_decoding, with_overrides
+from mgpp.sim.splits import eval_split
 from mgpp.sim.types import ARMS, Observation
 
 log = logging.getLogger(__name__)
@@ -30,9 +33,11 @@ log = logging.getLogger(__name__)
 MAX_STEPS = 25  # keyframe steps per episode (RLBench2)
 EPISODES = 25  # episodes per task (RLBench2)
 START_SEED = 1000  # first evaluation seed; collection starts at 0, so defaults never overlap
-# inference-only policy settings an evaluation decodes with (`PolicyConfig`), with their off values: each
-# episode record carries them, and a rerun reuses only the episodes decoded the same way
-DECODING = {"min_arm_separation": 0.0, "keep_arm_order": 0.0, "avoid_noop": False}
+# `mgpp eval`'s decoding flags -> the `DecodingConfig` field each overrides
+DECODING_FLAGS = {"min_arm_separation": "min_arm_separation", "keep_arm_order": "arm_order_gap",
+                  "avoid_noop": "avoid_repeated_noop"}  # fmt: skip
+LEGACY_RECORD_KEYS = ("min_arm_separation", "keep_arm_order", "avoid_noop")  # episode records before
+# the Decoder held these at the top level
 
 
 @dataclass
@@ -50,12 +55,13 @@ class EvalConfig:
     # per arm (target, gripper, collisions), where the arm was before it and the executor's outcome
     workers: int = 1  # parallel episode processes
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
-    min_arm_separation: float | None = None  # metres between the arms' decoded targets
-    # (policy.min_arm_separation, inference only); None = the checkpoint's own value
-    keep_arm_order: float | None = None  # metres along y the targets keep the arms' left-right order by
-    # (policy.keep_arm_order, inference only); None = the checkpoint's own value
-    avoid_noop: bool | None = None  # decode again an action that would leave both arms as they are
-    # (policy.avoid_noop, inference only); None = the checkpoint's own value
+    # Decoding overrides (`mgpp.models.decoding.DecodingConfig`); None = the checkpoint's recommended value
+    min_arm_separation: float | None = None  # metres between the arms' targets, at least; 0 = off
+    keep_arm_order: float | None = None  # metres the left arm's target lies on the +y side of the right
+    # arm's, at least (decoding.arm_order_gap); 0 = off
+    avoid_noop: bool | None = None  # decode again a second no-op in a row (decoding.avoid_repeated_noop)
+    decoding: dict[str, Any] | None = None  # the resolved DecodingConfig every worker decodes with (set by
+    # `evaluate`)
 
 
 @dataclass
@@ -76,14 +82,8 @@ class EpisodeResult:
     crashed: bool = False
 
 
-def load_agent(
-    checkpoint: str | Path,
-    device: str = "cpu",
-    decoding: dict[str, float | bool | None] | None = None,
-) -> tuple[Any, dict, Path, int]:
-    """(agent in eval mode, the run's full config dict, checkpoint folder, its training step);
-    each ``decoding`` entry (a `DECODING` key) replaces the checkpoint's inference-only policy setting
-    (None keeps it)."""
+def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
+    """(agent in eval mode, the run's full config dict, checkpoint folder, its training step)."""
     from mgpp.models.configuration_mgpp import AgentConfig
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
@@ -94,12 +94,15 @@ def load_agent(
         cfg = AgentConfig.from_dict(full["agent"])
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{path / 'config.json'}: {e}") from None
-    chosen = {k: type(DECODING[k])(v) for k, v in (decoding or {}).items() if v is not None}
-    if chosen:
-        cfg = replace(cfg, policy=replace(cfg.policy, **chosen))
     agent = MGPPAgent(cfg)
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
+
+
+def resolve_decoding(full_config: dict, cfg: EvalConfig) -> DecodingConfig:
+    """The checkpoint's recommended decoding with ``cfg``'s flag overrides (`DECODING_FLAGS`)."""
+    overrides = {field: getattr(cfg, flag) for flag, field in DECODING_FLAGS.items()}
+    return with_overrides(recommended_decoding(full_config), **overrides)
 
 
 def check_seeds(full_config: dict, tasks: Sequence[str], start_seed: int, episodes: int) -> None:
@@ -198,6 +201,7 @@ def run_episode(
     video_cameras: Sequence[str] = ("front",),
     video_every: int = 2,
     trace_path: Path | None = None,  # write the per-step trace (`EvalConfig.trace`) here
+    decoder: Decoder | None = None,  # None: a Decoder at the default DecodingConfig
 ) -> EpisodeResult:
     """One closed-loop episode; never raises for what the policy does (errors become failure reasons)."""
     from mgpp.models.inputs import build_inputs
@@ -216,7 +220,8 @@ def run_episode(
     video = _Video(env, video_cameras, video_every) if video_path is not None else None
     if video is not None:
         video.grab()
-    agent.reset()  # a new episode: nothing of the last one's decoding carries over
+    decoder = decoder or Decoder()
+    decoder.reset()  # a new episode: nothing of the last one's decoding carries over
     success, failure, steps = False, None, 0
     trace: list[dict[str, Any]] = []
     for k in range(max_steps):
@@ -225,9 +230,9 @@ def run_episode(
             batch = build_inputs(
                 observation_batch(obs, instruction, k, cams), cfg.inputs, language, agent_device(agent)
             )
-            before = _repair_counts(agent)
-            (action,) = agent.select_action(batch)
-            repaired = {k: n > before[k] for k, n in _repair_counts(agent).items()}
+            before = dict(decoder.repairs)
+            (action,) = decoder(agent, batch)
+            repaired = {k: n > before.get(k, 0) for k, n in decoder.repairs.items()}
         t_inf += time.perf_counter() - t
         t, grabbed = time.perf_counter(), video.seconds if video else 0.0
         res = env.step(action, on_control_step=video.on_control_step if video else None, images=False)
@@ -235,7 +240,7 @@ def run_episode(
         t_sim += time.perf_counter() - t - in_step_video
         steps = k + 1
         if trace_path is not None:
-            trace.append(_trace_step(k, obs, action, res, **repaired))
+            trace.append(_trace_step(k, obs, action, res, repaired))
         if res.error is not None:
             failure = f"executor: {res.error}"
             break
@@ -272,27 +277,16 @@ def run_episode(
     )
 
 
-def _repair_counts(agent: Any) -> dict[str, int]:
-    """How many rows each decoding repair of `select_action` has changed so far (trace flags)."""
-    return {
-        "noop_avoided": agent.noop_repairs,  # policy.avoid_noop
-        "order_kept": agent.order_repairs,  # policy.keep_arm_order
-        "in_place": agent.in_place_repairs,  # policy.in_place_head
-    }
-
-
 def _trace_step(
     k: int,
     obs: Observation,
     action: Any,
     res: Any,
-    noop_avoided: bool = False,
-    order_kept: bool = False,
-    in_place: bool = False,
+    repaired: dict[str, bool] | None = None,
 ) -> dict[str, Any]:
     """One keyframe step of an episode trace: per arm where it was, what was decoded, what was reached;
-    the flags say which decoding repair changed the plain argmax: ``noop_avoided`` (policy.avoid_noop),
-    ``order_kept`` (policy.keep_arm_order), ``in_place`` (an arm sent in place by policy.in_place_head)."""
+    ``repairs`` lists the decoding repairs (`mgpp.models.decoding.REPAIRS`, and "unsatisfiable") that
+    changed this step's choice."""
     arms = {}
     for a in ARMS:
         act, err = action.arms[a], res.pos_error.get(a)
@@ -309,9 +303,7 @@ def _trace_step(
         "arms": arms,
         "error": res.error,
         "success": bool(res.success),
-        "noop_avoided": bool(noop_avoided),
-        "order_kept": bool(order_kept),
-        "in_place": bool(in_place),
+        "repairs": sorted(k for k, v in (repaired or {}).items() if v),
     }
 
 
@@ -332,9 +324,10 @@ def _worker_init(cfg: EvalConfig, resolution: int, threads: int) -> None:
         os.environ.setdefault("LP_NUM_THREADS", str(threads))
     from mgpp.models.language import LanguageEncoder
 
-    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device, {k: getattr(cfg, k) for k in DECODING})
+    agent, _, _, _ = load_agent(cfg.checkpoint, cfg.device)
     language = LanguageEncoder.from_config(agent.cfg.language, cfg.device)
-    _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution)
+    decoder = Decoder(DecodingConfig(**cfg.decoding))
+    _WORKER.update(agent=agent, language=language, envs={}, cfg=cfg, resolution=resolution, decoder=decoder)
 
 
 def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
@@ -352,7 +345,7 @@ def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
     try:
         return run_episode(
             _WORKER["agent"], _WORKER["language"], envs[task], seed, index, cfg.max_steps, video,
-            cfg.video_cameras, cfg.video_every, trace,
+            cfg.video_cameras, cfg.video_every, trace, _WORKER["decoder"],
         )  # fmt: skip
     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded, the evaluation goes on
         log.exception("episode %s/%d (seed %d) crashed", task, index, seed)
@@ -372,9 +365,9 @@ def _drop_torn_tail(path: Path) -> None:
 def _done_episodes(
     path: Path, checkpoint: str, max_steps: int, decoding: dict | None = None
 ) -> dict[tuple[str, int], EpisodeResult]:
-    """Episodes of episodes.jsonl run with this checkpoint, step budget and ``decoding`` (`DECODING`:
-    the inference-only settings; a record from before a setting existed decoded with its default)."""
-    decoding = {**DECODING, **(decoding or {})}
+    """Episodes of episodes.jsonl run with this checkpoint, step budget and ``decoding`` (a DecodingConfig
+    as a dict; records from before the Decoder carry none, and are run again)."""
+    decoding = asdict(DecodingConfig()) if decoding is None else decoding
     done = {}
     if not path.exists():
         return done
@@ -386,11 +379,9 @@ def _done_episodes(
             d = json.loads(line)
         except json.JSONDecodeError:  # a line cut by a kill: that episode is simply redone
             continue
-        same = (
-            d.pop("checkpoint", None),
-            d.pop("max_steps", None),
-            {k: d.pop(k, v) for k, v in DECODING.items()},
-        )
+        for k in LEGACY_RECORD_KEYS:
+            d.pop(k, None)
+        same = (d.pop("checkpoint", None), d.pop("max_steps", None), d.pop("decoding", None))
         if same == (checkpoint, max_steps, decoding):
             r = EpisodeResult(**d)
             if not r.crashed:  # a crashed episode is run again
@@ -412,12 +403,19 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
-    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu", {k: getattr(cfg, k) for k in DECODING})
-    decoding = {k: getattr(agent.cfg.policy, k) for k in DECODING}  # the values every worker decodes with
+    agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
+    decoding = resolve_decoding(full, cfg)
+    S = agent.cfg.inputs.voxel_size
+    try:
+        decoding.check(voxel_extent(agent.cfg.inputs.bounds, S), S)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    decoding = asdict(decoding)  # what every worker decodes with
+    eval_split(cfg.start_seed, cfg.episodes)  # refuses demonstration seeds and mixed ranges
     check_seeds(full, cfg.tasks, cfg.start_seed, cfg.episodes)
     resolution = int((full.get("dataset") or {}).get("resolution") or 128)
     # workers load exactly this folder, on the resolved device
-    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device, **decoding})
+    cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device, "decoding": decoding})
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
@@ -451,7 +449,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                         **asdict(r),
                         "checkpoint": str(ckpt),
                         "max_steps": cfg.max_steps,
-                        **decoding,
+                        "decoding": decoding,
                     }
                 )
                 + "\n"
@@ -486,23 +484,44 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     return info
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate, in percent (sound at 0 and n successes, unlike the
+    normal approximation); (0, 100) for n = 0."""
+    if n == 0:
+        return 0.0, 100.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+
+
+def _rates(rs: list[EpisodeResult]) -> dict[str, Any]:
+    n, ok = len(rs), sum(r.success for r in rs)
+    return {
+        "pc_success": 100.0 * ok / max(n, 1),
+        "ci95": list(wilson_interval(ok, n)),
+        "n_episodes": n,
+        "successes": ok,
+        "failures": n - ok,
+        "crashed": sum(r.crashed for r in rs),
+    }
+
+
 def eval_info(
     results: list[EpisodeResult], cfg: EvalConfig, full: dict, checkpoint: str, step: int, seconds: float
 ) -> dict[str, Any]:
-    """LeRobot-style summary. Crashed episodes (an exception inside mgpp, not a policy failure) are counted
-    in `crashed` and left out of `pc_success`, `n_episodes`, `successes` and `failures`."""
+    """LeRobot-style summary. A crashed episode (an exception inside mgpp, not a policy failure) counts as
+    a failure in `pc_success`, and apart in `crashed`; leaving it out could only raise the rate."""
     results = sorted(results, key=lambda r: (cfg.tasks.index(r.task), r.index))
     ran = [r for r in results if not r.crashed]
     per_task = {}
     for task in cfg.tasks:
-        rs = [r for r in ran if r.task == task]
+        rs = [r for r in results if r.task == task]
         per_task[task] = {
-            "pc_success": 100.0 * sum(r.success for r in rs) / max(len(rs), 1),
-            "n_episodes": len(rs),
-            "successes": sum(r.success for r in rs),
-            "failures": sum(not r.success for r in rs),
-            "crashed": sum(r.crashed and r.task == task for r in results),
-            "mean_steps": float(np.mean([r.steps for r in rs])) if rs else 0.0,
+            **_rates(rs),
+            "mean_steps": float(np.mean([r.steps for r in ok]))
+            if (ok := [r for r in rs if not r.crashed])
+            else 0.0,
             "eval_s": float(sum(r.seconds for r in rs)),
             "seeds": [r.seed for r in rs],
         }
@@ -513,16 +532,13 @@ def eval_info(
         "method": full["agent"]["method"],
         "preset": full["agent"].get("preset"),
         "train_seed": full.get("train", {}).get("seed"),
+        "split": eval_split(cfg.start_seed, cfg.episodes),
         "max_steps": cfg.max_steps,
-        "min_arm_separation": cfg.min_arm_separation or 0.0,
-        "keep_arm_order": cfg.keep_arm_order or 0.0,
-        "avoid_noop": bool(cfg.avoid_noop),
+        "decoding": cfg.decoding,
         "start_seed": cfg.start_seed,
         "per_task": per_task,
         "aggregated": {
-            "pc_success": 100.0 * sum(r.success for r in ran) / max(n, 1),
-            "n_episodes": n,
-            "crashed": len(results) - n,
+            **_rates(results),
             "eval_s": seconds,
             "mean_inference_s": float(np.mean([r.inference_s for r in ran])) if n else 0.0,
             "mean_simulation_s": float(np.mean([r.simulation_s for r in ran])) if n else 0.0,

@@ -141,9 +141,28 @@ class AgentConfig:
         return _from_dict(cls, d)
 
 
+MOVED = object()  # a retired key whose value now lives elsewhere: accepted whatever it is
+# Keys older config.json files hold that the config no longer has: -> the value meaning "off" (accepted
+# only with that value; any other is refused, the option is gone) or MOVED.
+RETIRED_KEYS: dict[str, dict[str, Any]] = {
+    # decoding left the network's config: mgpp.models.decoding.recommended_decoding reads these
+    "PolicyConfig": {"min_arm_separation": MOVED, "keep_arm_order": MOVED, "avoid_noop": MOVED},
+}
+
+
 def _from_dict(cls: type, d: dict[str, Any]) -> Any:
-    """Nested dataclass from a JSON dict; tuples come back as tuples; unknown keys are an error."""
+    """Nested dataclass from a JSON dict; tuples come back as tuples; unknown keys are an error, retired
+    ones (`RETIRED_KEYS`) are accepted when off and refused, in one line, when on."""
     known = {f.name: f for f in fields(cls)}
+    retired = RETIRED_KEYS.get(cls.__name__, {})
+    for key in set(d) & set(retired) - set(known):
+        off = retired[key]
+        if off is not MOVED and d[key] != off:
+            raise UserError(
+                f"{cls.__name__}: {key}={d[key]!r} is an option this version no longer has (only {off!r}, "
+                "off, is accepted); docs/experiments.md keeps its record"
+            )
+        d = {k: v for k, v in d.items() if k != key}
     unknown = set(d) - set(known)
     if unknown:
         raise UserError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")

@@ -1,7 +1,8 @@
 """The agent: shared 3D encoder -> (PerceiverIO bimanual policy, Gaussian regressor -> world model -> renders).
 
-LeRobot-style interface: `forward(batch, step) -> (loss, info)`, `select_action(batch) -> actions`,
-`reset()`. `batch` is what `mgpp.models.inputs.build_inputs` returns. What is on depends on the method
+LeRobot-style interface: `forward(batch, step) -> (loss, info)`; `act(v, batch)` scores actions, and a
+`mgpp.models.decoding.Decoder` (`decoder(agent, batch) -> actions`, `decoder.reset()`) turns the scores
+into executor actions. `batch` is what `mgpp.models.inputs.build_inputs` returns. What is on depends on the method
 flag (`AgentConfig.method`, see `METHOD_SPECS`):
 
     voxels -> encoder f -> v ----------------------------------> policy -> L_BC
@@ -15,7 +16,6 @@ representation (upstream's only reached a 1x1 conv). World-model actions are the
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
@@ -24,9 +24,8 @@ from torch import Tensor, nn
 
 from mgpp.errors import UserError
 from mgpp.geometry.cameras import invert_rigid
-from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.pointcloud import pixels_in_bounds
-from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_grid, world_to_voxel
+from mgpp.geometry.voxel import world_to_grid
 from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
@@ -34,18 +33,12 @@ from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
 from mgpp.models.policy import (
     BimanualPerceiver,
     PolicyOutput,
-    ordered_peaks,
     policy_losses,
     pose_features,
-    stay_cubes,
-    translation_argmax,
-    translation_coords,
-    unravel_voxel,
 )
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
-from mgpp.sim.executor import WORKSPACE_BOUNDS
-from mgpp.sim.types import ARMS, ArmAction, BimanualAction
+from mgpp.sim.types import ARMS
 
 EVAL_SEED_OFFSET = 1_000_003  # generator stream for draws outside training steps (renders, eval)
 
@@ -85,17 +78,12 @@ class MGPPAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.rank = 0  # data-parallel rank (set by the trainer): one draw stream per rank
-        self.order_repairs = 0  # rows `select_action` decoded again under policy.keep_arm_order (eval traces)
-        self.noop_repairs = 0  # rows `select_action` decoded again under policy.avoid_noop (eval traces)
-        self.in_place_repairs = 0  # rows `select_action` sent in place under policy.in_place_head
-        self._noop_before: Tensor | None = None  # [B] bool: each row's last executed action was a no-op
         spec = cfg.spec
         torch.manual_seed(cfg.seed)  # the init is part of the config: same seed, same network
         feat = cfg.encoder.out_channels
         self.encoder = VoxelEncoder3D(cfg.encoder)
         S = cfg.inputs.voxel_size
-        voxel_metres = voxel_extent(cfg.inputs.bounds, S)
-        self.policy = BimanualPerceiver(cfg.policy, feat, S, cfg.lang_dim, voxel_metres)
+        self.policy = BimanualPerceiver(cfg.policy, feat, S, cfg.lang_dim)
         self.regressor = (
             GaussianRegressor(cfg.gaussians, feat, cfg.num_classes if spec.instance_logits else 0)
             if spec.gaussians
@@ -114,12 +102,6 @@ class MGPPAgent(nn.Module):
                 torch.full((len(cfg.render.cameras), 3, side, side), float(cfg.render.background))
             )
 
-    def reset(self) -> None:
-        """Start of an episode. The policy is Markovian; only policy.avoid_noop's decoding remembers
-        whether the previous action was a no-op."""
-        self._noop_before = None
-
-    # ---------------------------------------------------------------- helpers
     def _generator(self, step: int | None) -> torch.Generator:
         """Draws (anchors, supervision views) are a pure function of (seed, step, rank): resume is exact
         and data-parallel ranks do not all pick the same camera."""
@@ -327,148 +309,3 @@ class MGPPAgent(nn.Module):
             if self.world_model is not None and "action" in batch:
                 out["leader"], out["next"] = self.predict_next(g, batch)
         return out
-
-    @torch.no_grad()
-    def select_action(self, batch: dict) -> list[BimanualAction]:
-        """Decode the policy's argmax bins into executor actions, one per batch row (arms in ARMS order)."""
-        v = self.encode(batch)
-        out = self.act(v, batch)
-        if self.cfg.policy.keep_arm_order > 0:
-            out = self._keep_arm_order(v, batch, out)
-        if self.cfg.policy.in_place_head:
-            out = self._in_place(v, batch, out)
-        if self.cfg.policy.avoid_noop:
-            out = self._avoid_noop(v, batch, out)
-        return decode_actions(out, self.cfg)
-
-    def _keep_arm_order(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
-        """`PolicyConfig.keep_arm_order`: rows whose targets would swap the arms' current left-right order
-        (or bring them closer than the gap along y) are decoded again with `ordered_peaks`, rotation,
-        gripper and collision read at the new voxels. A tie in y counts as arm 1 (left) on the +y side,
-        where its base is. With arm_conditioning only the left arm moves (its heatmap read the right's)."""
-        pos = batch["pose"]["pos"]  # [B, 2, 3] world, arms in ARMS order
-        order = torch.where(pos[:, 1, 1] >= pos[:, 0, 1], 1, -1).to(out.trans.device)
-        gap = max(1, math.ceil(self.cfg.policy.keep_arm_order / self.policy.voxel_metres[1] - 1e-6))
-        peak = translation_argmax(out.trans) if out.peak is None else out.peak
-        movable = (1,) if self.cfg.policy.arm_conditioning else (0, 1)
-        out, repaired = self._read_at(
-            v, batch, out, ordered_peaks(out.trans, peak, order, gap, movable), peak
-        )
-        self.order_repairs += repaired
-        return out
-
-    def _in_place(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
-        """`PolicyConfig.in_place_head`: an arm the head calls "in place" goes to the voxel it is in now,
-        rotation, gripper and collision read there (the close at the handles, which the translation head
-        skips for the lift after it)."""
-        here = world_to_voxel(
-            batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
-        )
-        peak = translation_argmax(out.trans) if out.peak is None else out.peak
-        stays = out.in_place.argmax(-1) == 1  # [B, 2]
-        out, repaired = self._read_at(
-            v, batch, out, torch.where(stays[..., None], here.to(peak.device), peak), peak
-        )
-        self.in_place_repairs += repaired
-        return out
-
-    def _read_at(
-        self, v: Tensor, batch: dict, out: PolicyOutput, index: Tensor, peak: Tensor
-    ) -> tuple[PolicyOutput, int]:
-        """``out`` with the rows whose new voxels ``index`` [B, 2, 3] differ from their decoded ``peak``
-        read again there (rotation, gripper and collision at the new voxels, `_redecoded`), and how many
-        rows that was."""
-        rows = (index != peak).any(-1).any(-1)  # [B]
-        if not bool(rows.any()):
-            return out, 0
-        moved = self.act(v, batch, index)
-        return _redecoded(out, moved, moved.trans, rows, index, peak), int(rows.sum())
-
-    def _avoid_noop(self, v: Tensor, batch: dict, out: PolicyOutput) -> PolicyOutput:
-        """`PolicyConfig.avoid_noop`: a row whose decoded action leaves both arms where they are (target
-        within one voxel, gripper unchanged) for the second step in a row is decoded again with each
-        arm's `stay_cubes` masked out. One no-op is kept: the arms then hold still while the scene
-        settles (a held button cap may still latch); a second one from the settled scene is a stall.
-        The right arm's voxel is picked first: with arm_conditioning the left arm's heatmap depends on it.
-        With the refine stage a repaired row goes to its new voxel's centre (the window sat on the old
-        one)."""
-        S, bounds = self.cfg.inputs.voxel_size, self.cfg.inputs.bounds
-        current = world_to_voxel(batch["pose"]["pos"].to(v.dtype), bounds, S)  # [B, 2, 3], border-clamped
-        peak = translation_argmax(out.trans) if out.peak is None else out.peak
-        target = translation_coords(out).floor().long()  # [B, 2, 3] voxel of the decoded target (refined)
-        grip_now = batch["proprio"][..., 0] > 0.5  # [B, 2] commanded open
-        grip_next = out.gripper.argmax(-1) == 1  # [B, 2] decoded open
-        stays = ((target - current).abs().amax(-1) <= 1) & (grip_next == grip_now)
-        noop = stays.all(-1)  # [B]
-        before = self._noop_before
-        repeat = (
-            noop & before if before is not None and before.shape == noop.shape else torch.zeros_like(noop)
-        )
-        self._noop_before = noop & ~repeat  # a repaired action moves the arms: the next no-op is a first
-        if not bool(repeat.any()):
-            return out
-        noop = repeat
-        self.noop_repairs += int(noop.sum())
-        stay = stay_cubes(current, S)
-        low = torch.finfo(out.trans.dtype).min
-
-        def best(trans: Tensor, arm: int) -> Tensor:  # [B, 3]: arm's best voxel outside its stay cube
-            masked = trans[:, arm].masked_fill(stay[:, arm], low)
-            return unravel_voxel(masked.flatten(1).argmax(-1), S)
-
-        index = peak.clone()
-        index[:, 0] = best(out.trans, 0)
-        # with arm_conditioning the left arm's heatmap is recomputed for the new right-arm voxel
-        left = self.act(v, batch, index).trans if self.cfg.policy.arm_conditioning else out.trans
-        index[:, 1] = best(left, 1)
-        moved = self.act(v, batch, index)  # rotation, gripper and collision read at the new voxels
-        return _redecoded(out, moved, moved.trans.masked_fill(stay, low), noop, index, peak)
-
-
-def _redecoded(
-    out: PolicyOutput,
-    moved: PolicyOutput,  # the policy read at the new voxels
-    trans: Tensor,  # [B, 2, S, S, S] the heatmaps the repaired rows keep
-    rows: Tensor,  # [B] bool: the repaired rows
-    index: Tensor,  # [B, 2, 3] int64 their new voxels
-    peak: Tensor,  # [B, 2, 3] int64 every row's decoded voxels before the repair
-) -> PolicyOutput:
-    """``out`` with the repaired ``rows`` taken from ``moved``; they go to their voxel's centre even with the
-    refine stage (its window sat on the old peak)."""
-    r = rows[:, None]
-    return PolicyOutput(
-        trans=torch.where(r[..., None, None, None], trans, out.trans),
-        rot=torch.where(r[..., None, None], moved.rot, out.rot),
-        gripper=torch.where(r[..., None], moved.gripper, out.gripper),
-        collision=torch.where(r[..., None], moved.collision, out.collision),
-        fine=out.fine,
-        fine_origin=out.fine_origin,
-        fine_factor=out.fine_factor,
-        peak=torch.where(r[..., None], index, peak),
-        coarse=rows if out.coarse is None else rows | out.coarse,
-        in_place=out.in_place,
-    )
-
-
-def decode_actions(out: PolicyOutput, cfg: AgentConfig) -> list[BimanualAction]:
-    """Argmax of every head -> continuous per-arm actions at the bin centres (the refine stage's cell centre
-    when it is on), positions clipped into the executor's workspace (the grid's border voxels lie up to 2
-    cm outside it)."""
-    coords = translation_coords(out).cpu().numpy()  # [B, 2, 3] grid coordinates
-    rot = out.rot.argmax(-1).cpu().numpy()  # [B, 2, 3]
-    grip = out.gripper.argmax(-1).cpu().numpy()  # [B, 2]
-    coll = out.collision.argmax(-1).cpu().numpy()
-    size, bounds = cfg.inputs.voxel_size, cfg.inputs.bounds
-    actions = []
-    for b in range(coords.shape[0]):
-        arms = {
-            arm: ArmAction(
-                pos=clip_to_bounds(grid_to_world(coords[b, j], bounds, size), WORKSPACE_BOUNDS),
-                quat=euler_bins_to_quat(rot[b, j]),
-                gripper_open=float(grip[b, j]),
-                ignore_collisions=float(coll[b, j]),
-            )
-            for j, arm in enumerate(ARMS)
-        }
-        actions.append(BimanualAction(arms))
-    return actions

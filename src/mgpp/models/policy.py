@@ -87,28 +87,6 @@ class PolicyConfig:
     # of held-out samples but on it on 38%, and a one-voxel error halves dual_push_buttons (replay). 0 = off
     refine_window: int = 5  # with refine_factor: odd side of the cube in coarse voxels (5 = +-2 voxels)
     refine_hidden: int = 32  # with refine_factor: channels of its two 3x3x3 convolutions
-    min_arm_separation: float = 0.0  # metres, inference only (no weights; `mgpp eval --min-arm-separation`
-    # sets it for a trained checkpoint): when the two arms' peaks are closer than this, the pair is decoded
-    # jointly instead (`separated_peaks`): two grippers cannot share one grasp. lift_tray's first-move
-    # failures send both arms to one handle (docs/experiments.md, run V). With arm_conditioning only the left
-    # arm moves: it was conditioned on the right arm's peak, which must stay. At most half the grid's
-    # diagonal, so every peak has a voxel far enough away. 0 = each arm's own argmax
-    keep_arm_order: float = 0.0  # metres, inference only (no weights; `mgpp eval --keep-arm-order` sets it
-    # for a trained checkpoint): the two targets keep the arms' current left-right order along y, at least
-    # this far apart there; a pair that swaps or closes it is decoded jointly instead (`ordered_peaks`).
-    # Two arms mounted side by side collide when one reaches past the other: every "unreachable" failure of
-    # the quickstart-budget runs BI, BJ and BK ends with an arm's target on the other arm's half of the table;
-    # 0.1 took them from 28%, 12% to 36%, 24% (docs/experiments.md). 0 = off
-    avoid_noop: bool = True  # inference only (no weights; `mgpp eval --avoid-noop / --no-avoid-noop` sets
-    # it for a trained checkpoint): when the decoded action would change nothing for the second step in a
-    # row, every arm's target within one voxel of where it is and its gripper as it is, each arm takes its
-    # best voxel outside that 3^3 cube instead (`stay_cubes`), rotation and gripper read there. Start
-    # frames stored while the arms settle onto a keyframe already lie within a voxel of it (16% of
-    # dual_push_buttons' samples), so the policy learns "go where you are"; from the settled scene a
-    # deterministic policy repeats that no-op until the step budget ends (run AK's stalls above the
-    # buttons, push_box's before the push). The first no-op is kept (a held press may still latch). On by
-    # default since run AL: the released push_box checkpoint went from 13/25 and 16/25 to 22/25 and 24/25,
-    # and no episode was lost on any task measured. Off = the plain argmax (how runs before AL were scored)
     lang_film: bool = False  # the mean of the instruction's token features sets a per-channel scale and
     # shift of the voxel features (FiLM) before the patch tokens and the full-resolution heads read them, a
     # direct path from the words to every voxel beside the one cross-attention that mixes ~10 language
@@ -176,10 +154,8 @@ class PolicyOutput:
     fine: Tensor | None = None  # [B, 2, F, F, F] refine-stage logits over the window's sub-voxel cells
     fine_origin: Tensor | None = None  # [B, 2, 3] int64 grid coordinates of the window's first corner
     fine_factor: int = 1  # cells per voxel and axis of `fine` (F = refine_window * fine_factor)
-    peak: Tensor | None = None  # [B, 2, 3] int64 coarse voxels decoded at inference (argmax, or
-    # `separated_peaks` with min_arm_separation); None in training
-    coarse: Tensor | None = None  # [B] bool: rows that go to the centre of `peak`'s voxel even with the
-    # refine stage (its window sat on another peak: avoid_noop's repairs); None = no such row
+    peak: Tensor | None = None  # [B, 2, 3] int64 each arm's argmax voxel at inference (where the heads
+    # read); None in training
     in_place: Tensor | None = None  # [B, 2, 2] (moves, changes its gripper in place) logits per arm
     # (`PolicyConfig.in_place_head`); None without the head
 
@@ -258,8 +234,6 @@ class BimanualPerceiver(nn.Module):
         feature_channels: int,
         voxel_size: int,
         lang_dim: int,
-        voxel_metres: tuple[float, float, float] = (1.0, 1.0, 1.0),  # a voxel's extent per axis (x, y, z):
-        # the scale of min_arm_separation
     ) -> None:
         super().__init__()
         p = cfg.patch_size
@@ -267,7 +241,6 @@ class BimanualPerceiver(nn.Module):
             raise UserError(f"voxel_size: must be a positive multiple of patch_size={p}, got {voxel_size}")
         if cfg.num_latents < 2 or cfg.num_latents % NUM_ARMS != 0:
             raise UserError(f"num_latents: must be even (one half per arm), got {cfg.num_latents}")
-        self.voxel_metres = tuple(float(m) for m in voxel_metres)
         self.cfg, self.feature_channels, self.voxel_size, self.lang_dim = (
             cfg,
             feature_channels,
@@ -370,18 +343,6 @@ class BimanualPerceiver(nn.Module):
             self.register_buffer("voxel_coords", voxel_coords(voxel_size), persistent=False)
         # every voxel has a grid corner at least half the (voxel-centre) diagonal away, so up to that
         # distance each arm kept at its peak leaves the other somewhere to go
-        reach = 0.5 * (voxel_size - 1) * sum(m * m for m in self.voxel_metres) ** 0.5
-        if not 0 <= cfg.min_arm_separation <= reach:  # also refuses NaN
-            raise UserError(
-                f"min_arm_separation: must be between 0 and {reach:.3f} metres (half the grid's diagonal), "
-                f"got {cfg.min_arm_separation}"
-            )
-        half_y = 0.5 * (voxel_size - 1) * self.voxel_metres[1]
-        if not 0 <= cfg.keep_arm_order <= half_y:  # also refuses NaN
-            raise UserError(
-                f"keep_arm_order: must be between 0 and {half_y:.3f} metres (half the grid's width in y), "
-                f"got {cfg.keep_arm_order}"
-            )
         if cfg.refine_factor:
             if cfg.refine_factor < 1 or cfg.refine_window < 1 or cfg.refine_window % 2 == 0:
                 raise UserError(
@@ -549,10 +510,7 @@ class BimanualPerceiver(nn.Module):
         if cfg.arm_exclusion:
             trans = exclude_other_arm(trans, self.exclusion)
         peak = None
-        if trans_index is None and cfg.min_arm_separation > 0:
-            movable = (1,) if cfg.arm_conditioning else (0, 1)
-            peak = separated_peaks(trans.detach(), self.voxel_metres, cfg.min_arm_separation, movable)
-        elif trans_index is None or cfg.refine_factor:
+        if trans_index is None or cfg.refine_factor:
             peak = translation_argmax(trans.detach())
         fine = origin = None
         if cfg.refine_factor:
@@ -682,97 +640,12 @@ def refine_centre(peak: Tensor, target: Tensor, window: int) -> Tensor:
 
 def translation_coords(out: PolicyOutput) -> Tensor:  # -> [B, 2, 3] float grid coordinates
     """Each arm's decoded target in continuous grid coordinates (voxel i spans [i, i + 1)): the centre of
-    the refine stage's best cell when it is on (except for `coarse` rows), else of the coarse peak's voxel."""
+    the refine stage's best cell when it is on, else of the peak's voxel."""
     if out.fine is not None:
         cell = translation_argmax(out.fine).float()
-        fine = out.fine_origin.float() + (cell + 0.5) / out.fine_factor
-        if out.coarse is None:
-            return fine
+        return out.fine_origin.float() + (cell + 0.5) / out.fine_factor
     peak = translation_argmax(out.trans) if out.peak is None else out.peak
-    if out.fine is None:
-        return peak.float() + 0.5
-    return torch.where(out.coarse[:, None, None], peak.float() + 0.5, fine)
-
-
-def separated_peaks(
-    trans: Tensor,
-    voxel_metres: tuple[float, float, float],
-    min_dist: float,
-    movable: tuple[int, ...] = (0, 1),  # arms a repair may move (arm_conditioning: the left arm only)
-) -> Tensor:  # trans: [B, 2, S, S, S] -> [B, 2, 3] int64
-    """Each arm's argmax voxel, unless the two lie closer than ``min_dist`` metres: then the best repair by
-    joint log-probability (each arm's log-softmax over the grid), one arm kept at its peak and the other,
-    one of ``movable``, moved to its best voxel at least ``min_dist`` from it. Ties keep arm 0."""
-    peak = translation_argmax(trans)
-    S = trans.shape[-1]
-    scale = trans.new_tensor(voxel_metres)
-
-    def dist(a: Tensor, b: Tensor) -> Tensor:  # metres between voxel indices
-        return ((a - b).to(trans.dtype) * scale).norm(dim=-1)
-
-    close = dist(peak[:, 0], peak[:, 1]) < min_dist  # [B]
-    if not bool(close.any()):
-        return peak
-    logp = trans.flatten(2).log_softmax(-1)  # [B, 2, S^3]
-    grid = unravel_voxel(torch.arange(S**3, device=trans.device), S)  # [S^3, 3], flat order
-    at_peak = logp.gather(2, ravel_voxel(peak, S)[..., None])[..., 0]  # [B, 2]
-    pairs, scores = [], []
-    for kept in (0, 1):  # arm 0 kept first: argmax's first-max rule keeps it on ties
-        moved = 1 - kept
-        if moved not in movable:
-            continue
-        far = dist(grid[None], peak[:, kept, None]) >= min_dist  # [B, S^3]
-        best, where = logp[:, moved].masked_fill(~far, float("-inf")).max(-1)  # [B]
-        pair = peak.clone()
-        pair[:, moved] = grid[where]
-        pairs.append(pair)
-        scores.append(at_peak[:, kept] + best)
-    choice = torch.stack(scores, 1).argmax(1)  # [B]
-    repaired = torch.stack(pairs, 1)[torch.arange(peak.shape[0], device=peak.device), choice]  # [B, 2, 3]
-    return torch.where(close[:, None, None], repaired, peak)
-
-
-def ordered_peaks(
-    trans: Tensor,  # [B, 2, S, S, S] translation logits, arms in ARMS order
-    peak: Tensor,  # [B, 2, 3] int64 the decoded voxels
-    order: Tensor,  # [B] +1 where arm 1 now lies at larger y than arm 0, -1 where at smaller
-    min_gap: int,  # voxels along y between the two targets, >= 1
-    movable: tuple[int, ...] = (0, 1),  # arms a repair may move (arm_conditioning: the left arm only)
-) -> Tensor:  # [B, 2, 3] int64
-    """``peak``, except in rows where arm 1's y index minus arm 0's, times ``order``, is under ``min_gap``:
-    there the pair of best joint log-probability (each arm's log-softmax over the grid) among those that
-    keep the order, each arm at its best voxel of the y slice it takes. A row with no such pair (only one arm
-    movable, the other's peak at the grid's edge) keeps ``peak``."""
-    S = trans.shape[-1]
-    bad = (peak[:, 1, 1] - peak[:, 0, 1]) * order < min_gap  # [B]
-    if not bool(bad.any()):
-        return peak
-    logp = trans.flatten(2).log_softmax(-1).view_as(trans)  # [B, 2, x, y, z]
-    slice_best, where = logp.transpose(2, 3).flatten(3).max(-1)  # [B, 2, y]: best over (x, z) of each slice
-    y = torch.arange(S, device=trans.device)
-    ok = (y[None, :] - y[:, None])[None] * order[:, None, None] >= min_gap  # [B, y0, y1]
-    if 0 not in movable:
-        ok &= y[None, :, None] == peak[:, 0, 1, None, None]
-    if 1 not in movable:
-        ok &= y[None, None, :] == peak[:, 1, 1, None, None]
-    score = (slice_best[:, 0, :, None] + slice_best[:, 1, None, :]).masked_fill(~ok, float("-inf"))
-    best, flat = score.flatten(1).max(-1)  # [B]
-    bad &= torch.isfinite(best)
-    ys = torch.stack([flat // S, flat % S], 1)  # [B, 2]
-    xz = where.gather(2, ys[..., None])[..., 0]  # [B, 2] flat (x, z) within the slice
-    repaired = torch.stack([xz // S, ys, xz % S], -1)  # [B, 2, 3]
-    for arm in (0, 1):
-        if arm not in movable:
-            repaired[:, arm] = peak[:, arm]
-    return torch.where(bad[:, None, None], repaired, peak)
-
-
-def stay_cubes(current: Tensor, size: int) -> Tensor:  # current: [B, 2, 3] int64 -> [B, 2, S, S, S] bool
-    """Per arm, the voxels within one voxel (on every axis) of its ``current`` voxel: targets that leave
-    the arm where it is."""
-    axes = torch.arange(size, device=current.device)
-    near = [((axes - current[..., i, None]).abs() <= 1) for i in range(3)]  # 3 x [B, 2, S]
-    return near[0][..., :, None, None] & near[1][..., None, :, None] & near[2][..., None, None, :]
+    return peak.float() + 0.5
 
 
 def ravel_voxel(idx: Tensor, size: int) -> Tensor:  # idx: [..., 3] (x, y, z) -> [...] flat x*S*S + y*S + z

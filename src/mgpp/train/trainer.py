@@ -213,8 +213,10 @@ class Trainer:
         resume: bool = False,
         allow_new_data: bool = False,  # --resume on other --data folders than the run's (no exact resume)
         given: Collection[str] = (),  # settings the user chose (see resume_conflicts): checked on --resume
+        decoding: dict[str, Any] | None = None,  # the decoding this run recommends (a DecodingConfig as a
+        # dict, config.json's "decoding": what `mgpp eval` decodes with by default); None = the defaults
     ) -> None:
-        self.cfg, self.tc = agent_cfg, train_cfg
+        self.cfg, self.tc, self.decoding = agent_cfg, train_cfg, decoding
         self.run = Path(train_cfg.out)
         self.start_step = 0
         self.world_size = 1  # processes of the current launch (set in fit)
@@ -279,6 +281,7 @@ class Trainer:
             "train": asdict(self.tc),
             "world_size": self.world_size,
             "dataset": self.dataset_info,  # what evaluation needs: image size, and seeds it must not reuse
+            **({"decoding": self.decoding} if self.decoding is not None else {}),
         }
 
     # ------------------------------------------------------------------ set-up

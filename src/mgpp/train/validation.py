@@ -4,8 +4,8 @@ how well the Gaussian branch renders the present and predicts the next keyframe.
 Cheap (seconds to minutes, no simulation), so it steers training before closed-loop rollouts do: the
 trainer's validation (`val_every`) computes them here, and `mgpp diagnose` (`mgpp.eval.open_loop`)
 prints them. Every sample of the given folders (or an evenly spaced subset) is read without
-augmentation, decoded as `select_action` decodes a first step (argmax bins -> bin centres;
-`policy.avoid_noop` only acts on a no-op repeated over two closed-loop steps), and compared
+augmentation, decoded by the same `mgpp.models.decoding.Decoder` evaluation uses, as a first step
+(its no-op repair only acts on a no-op repeated over two closed-loop steps), and compared
 with the expert's continuous next-keyframe action. Render quality is PSNR per camera of:
 - current: the current Gaussians against the current image;
 - leader / follower: the world model's next-keyframe prediction (under the expert's next actions, as in
@@ -122,15 +122,17 @@ def open_loop(
     batch_size: int = 4,
     render_cameras: Sequence[str] = RENDER_CAMERAS,  # () = no render metrics
     progress: bool = False,
+    decoding: Any = None,  # a DecodingConfig; None = its defaults
 ) -> dict[str, Any]:
     """Open-loop metrics of ``agent`` on the samples of dataset folders ``data`` (see the module doc)."""
     from mgpp.data.samples import SampleDataset, build_samples, collate
     from mgpp.geometry.voxel import world_to_voxel
+    from mgpp.models.decoding import Decoder
     from mgpp.models.inputs import build_inputs
-    from mgpp.models.modeling_mgpp import decode_actions
     from mgpp.models.policy import translation_argmax
 
     cfg = agent.cfg
+    decoder = Decoder(decoding)
     cams = cfg.cameras_needed
     render_cameras = [c for c in render_cameras if c in cams] if agent.regressor is not None else []
     index = build_samples([str(d) for d in data], cams)
@@ -164,7 +166,7 @@ def open_loop(
             inputs = build_inputs(batch, cfg.inputs, language, device)
             v = agent.encode(inputs)
             out = agent.act(v, inputs)
-            decoded = decode_actions(out, cfg)
+            decoded = decoder.decode(agent, v, inputs, out, remember=False)
             coarse = None if out.fine is None else translation_argmax(out.trans).cpu().numpy()  # [B, 2, 3]
             pred_pos = np.stack([[d.arms[a].pos for a in ARMS] for d in decoded])  # [B, 2, 3]
             pred_idx = world_to_voxel(pred_pos, cfg.inputs.bounds, cfg.inputs.voxel_size)
