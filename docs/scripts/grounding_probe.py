@@ -24,7 +24,8 @@ from mgpp.data.samples import SampleDataset, build_samples, collate
 from mgpp.eval.rollout import load_agent
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
-from mgpp.models.policy import column_colours, mean_tokens, ravel_voxel, unravel_voxel
+from mgpp.models.language_match import column_colours, mean_tokens
+from mgpp.models.policy_output import ravel_voxel, unravel_voxel
 from mgpp.sim.tasks.dual_push_buttons import PAIRS
 
 INSTRUCTIONS = [f"push the {a} and the {b} buttons" for a, b in PAIRS]
@@ -44,7 +45,7 @@ def cache(agent, language, data: str, top: int = 2048) -> dict:
     )
     out = {k: [] for k in ("base", "d0", "raw", "d0col", "rawcol", "which", "target", "cand")}
     with torch.no_grad():
-        if cfg.policy.lang_contrast:
+        if cfg.policy.language_match != "none":
             agent.policy.contrast_word_keys.weight.zero_()  # its word path off: the logits without words
         for i in range(len(ds)):
             sample = ds[i]

@@ -560,8 +560,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="CHECKPOINT",
         help="start from this checkpoint's weights (RUN, RUN/checkpoints/STEP or a release): fine-tuning, or "
-        "adding a module (e.g. the refine stage via --config) to a trained network; weights the checkpoint "
-        "lacks start from their init, the optimizer and schedule from step 0",
+        "adding a module (e.g. arm conditioning via --config) to a trained network; weights the checkpoint "
+        "lacks start from their init, the optimizer and schedule from step 0; the instruction match keeps "
+        "the centre it was trained with",
     )
     s.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
     s.add_argument(

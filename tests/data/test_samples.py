@@ -22,7 +22,7 @@ from mgpp.data.samples import (
     task_uniform_weights,
 )
 from mgpp.geometry.discretize import DiscreteArmAction, continuous_arm, euler_bins_to_degrees
-from mgpp.geometry.voxel import SCENE_BOUNDS, grid_to_world
+from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.sim.types import ARMS
 from mgpp.train.sampler import StepSampler, step_loader
 
@@ -97,10 +97,6 @@ def test_targets_round_trip_within_half_a_bin(index):
             )
             back = continuous_arm(d, size=size)
             assert np.all(np.abs(back.pos - a["pos"][j]) <= half + 1e-6)
-            # the continuous grid coordinates lie in the target's voxel and map back to the action
-            coord = t["trans_coord"][j]
-            assert np.array_equal(np.floor(coord), t["trans_index"][j])
-            np.testing.assert_allclose(grid_to_world(coord, SCENE_BOUNDS, size), a["pos"][j], atol=1e-4)
             euler = Rotation.from_quat(a["quat"][j]).as_euler("xyz", degrees=True)
             diff = (euler - euler_bins_to_degrees(t["rot_bins"][j]) + 180) % 360 - 180
             assert np.all(np.abs(diff) <= 2.5 + 1e-4), (k, j, diff)

@@ -14,7 +14,7 @@ import torch
 from mgpp.eval.open_loop import format_open_loop, open_loop
 from mgpp.eval.rollout import load_agent
 from mgpp.models.language import LanguageEncoder
-from mgpp.models.policy import PolicyOutput
+from mgpp.models.policy_output import PolicyOutput
 from mgpp.train.validation import ASSIGNMENTS, assignment
 
 MGPP = [sys.executable, "-m", "mgpp.cli"]
@@ -38,27 +38,6 @@ def _oracle(agent, shift: int = 0, arms: tuple[int, int] = (0, 1)):
         grip = torch.nn.functional.one_hot(t["gripper_open"], 2).float()
         coll = torch.nn.functional.one_hot(t["ignore_collisions"], 2).float()
         return PolicyOutput(trans, rot, grip, coll)
-
-    agent.act = act
-    return agent
-
-
-def _refined_oracle(agent):
-    """The oracle with its coarse peaks one voxel off in x and a refine stage that puts them back."""
-    plain = _oracle(agent, shift=1).act
-
-    def act(v, batch):
-        out = plain(v, batch)
-        t = batch["target"]
-        peak = t["trans_index"].clone()
-        peak[..., 0] = (peak[..., 0] + 1).clamp(max=agent.cfg.inputs.voxel_size - 1)
-        origin = peak - 2
-        cell = ((t["trans_coord"] - origin) * 2).floor().long()  # 5-voxel window, 2 cells per voxel
-        fine = torch.zeros(*peak.shape[:2], 10, 10, 10)
-        for b in range(peak.shape[0]):
-            for a in range(2):
-                fine[b, a, cell[b, a, 0], cell[b, a, 1], cell[b, a, 2]] = 1.0
-        return PolicyOutput(out.trans, out.rot, out.gripper, out.collision, fine, origin, 2)
 
     agent.act = act
     return agent
@@ -102,12 +81,6 @@ def test_oracle_policy_is_exact_and_a_one_voxel_shift_is_not(quickstart, trained
         a = open_loop(_oracle(agent, arms=arms), language, data, render_cameras=())["assignment"]
         assert a[kind] == n and sum(a[k] for k in ASSIGNMENTS) == n, (arms, a)
     assert "swapped 0" in format_open_loop(perfect)
-    assert "exact_voxel_coarse" not in m and "refine stage" not in format_open_loop(perfect)
-    refined = open_loop(_refined_oracle(agent), language, data, render_cameras=())
-    r = refined["all"]
-    assert r["exact_voxel"] == 1.0 and r["exact_voxel_coarse"] < 0.2
-    assert r["trans_err_cm_median"] < m["trans_err_cm_median"]  # a cell centre is closer than a voxel's
-    assert "refine stage: exact voxel 100% (its coarse peaks: " in format_open_loop(refined)
 
 
 def test_assignment_one_right_neither_and_too_close() -> None:

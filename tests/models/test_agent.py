@@ -10,7 +10,7 @@ import torch
 
 from mgpp.data.samples import SampleDataset, build_samples, collate
 from mgpp.eval.rollout import observation_batch
-from mgpp.geometry.voxel import SCENE_BOUNDS, world_to_grid
+from mgpp.geometry.voxel import SCENE_BOUNDS
 from mgpp.models.configuration_mgpp import METHODS, AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
@@ -73,39 +73,6 @@ def test_each_method_at_the_cpu_preset_runs_a_step_with_its_own_losses(method, d
     assert (out.get("leader") is not None) == (cfg.spec.world_model == "hierarchical")
 
 
-def test_refine_stage_learns_on_real_samples_and_decodes_inside_its_window(dataset, language):
-    import dataclasses
-
-    from mgpp.models.decoding import decode_actions
-    from mgpp.models.policy import translation_argmax
-
-    cfg = make_config("peract2", "cpu")
-    cfg.policy = dataclasses.replace(cfg.policy, local_features=True, refine_factor=2)
-    agent = MGPPAgent(cfg)
-    batch = _inputs(dataset, cfg, language, rows=(0, 3))
-    opt = torch.optim.Adam(agent.policy.refine.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(6):  # only the refine stage learns: its loss alone must fall
-        loss, info = agent(batch, step=0)
-        opt.zero_grad()
-        loss.backward()
-        assert all(p.grad is not None and p.grad.abs().max() > 0 for p in agent.policy.refine.parameters())
-        opt.step()
-        losses.append(info["loss_refine"])
-    assert torch.isfinite(loss) and 0 <= info["refine_acc"] <= 1
-    assert losses[-1] < 0.8 * losses[0], losses
-    agent.eval()
-    out = agent.scene(batch)["policy"]
-    peak = translation_argmax(out.trans)
-    torch.testing.assert_close(out.fine_origin, peak - 2)  # at inference the window is on the peak
-    refined = decode_actions(out, cfg)
-    coarse = decode_actions(dataclasses.replace(out, fine=None), cfg)
-    voxel = (np.array(cfg.inputs.bounds[3:]) - np.array(cfg.inputs.bounds[:3])) / cfg.inputs.voxel_size
-    for r, c in zip(refined, coarse, strict=True):  # the refined target lies in the window around the peak
-        for arm in ARMS:
-            assert np.all(np.abs(r.arms[arm].pos - c.arms[arm].pos) <= 2.5 * voxel + 1e-9)
-
-
 @pytest.mark.slow
 def test_paper_preset_builds_and_runs_one_step_on_cpu(dataset, language):
     cfg = make_config("mgpp", "paper")
@@ -141,13 +108,23 @@ def test_config_round_trips_through_json():
     assert AgentConfig.from_dict(legacy) == cfg
     for name in ("checkpoints/dual_push_mgpp", "checkpoints/multitask_mgpp", "checkpoints/lift_tray_mgpp"):
         AgentConfig.from_dict(json.loads((ROOT / name / "config.json").read_text())["agent"])
+    # lang_contrast / lang_contrast_column are now named choices; the released ones read as "column"
+    released = json.loads((ROOT / "checkpoints/dual_push_mgpp/config.json").read_text())["agent"]
+    policy = AgentConfig.from_dict(released).policy
+    assert (policy.language_match, policy.language_match_dims, policy.column_depth) == ("column", 16, 8)
+    # a retired option that is off loads; one that is on is refused in one line
+    off = {**cfg.to_dict()["policy"], "lang_film": False, "refine_factor": 0, "local_patch": 1}
+    assert AgentConfig.from_dict({**cfg.to_dict(), "policy": off}) == cfg
+    for key, on in (("lang_film", True), ("refine_factor", 2), ("own_gripper", True)):
+        with pytest.raises(ValueError, match=f"{key}={on!r} is an option this version no longer has"):
+            AgentConfig.from_dict({**cfg.to_dict(), "policy": {**cfg.to_dict()["policy"], key: on}})
 
 
 def _evaluate(agent: MGPPAgent, batch: dict) -> tuple[float, float, float]:
     """(translation accuracy over all samples and arms, photometric loss and instance cross-entropy over
     all six cameras)."""
     from mgpp.models.losses import instance_loss, photometric_loss
-    from mgpp.models.policy import translation_argmax
+    from mgpp.models.policy_output import translation_argmax
 
     agent.eval()
     with torch.no_grad():
@@ -255,7 +232,7 @@ def test_zero_initialized_and_1d_tensors_skip_lambs_trust_ratio(tiny_config):
 
 def test_border_voxels_decode_inside_the_executor_workspace():
     from mgpp.models.decoding import decode_actions
-    from mgpp.models.policy import PolicyOutput
+    from mgpp.models.policy_output import PolicyOutput
     from mgpp.sim.executor import WORKSPACE_BOUNDS, check_action
 
     cfg = make_config("peract2", "cpu")
@@ -283,7 +260,7 @@ def test_the_agents_decoder_round_trips_discretized_expert_actions():
 
     from mgpp.geometry.discretize import continuous_arm, discretize_arm
     from mgpp.models.decoding import decode_actions
-    from mgpp.models.policy import PolicyOutput
+    from mgpp.models.policy_output import PolicyOutput
     from mgpp.sim.executor import WORKSPACE_BOUNDS
     from mgpp.sim.types import ArmAction
 
@@ -313,19 +290,6 @@ def test_the_agents_decoder_round_trips_discretized_expert_actions():
             angle = (Rotation.from_quat(got.quat).inv() * Rotation.from_quat(a.quat)).magnitude()
             assert np.degrees(angle) <= 3 * 2.5 + 1e-6  # at most half a 5-degree bin on each Euler axis
             assert (got.gripper_open, got.ignore_collisions) == (a.gripper_open, a.ignore_collisions)
-    # with a refine stage the position is its best cell's centre: half a cell (a quarter voxel) from the truth
-    F = 5 * 2
-    fine, origin = torch.zeros(B, 2, F, F, F), torch.zeros(B, 2, 3, dtype=torch.int64)
-    for b in range(B):
-        for j, a in enumerate(truth[b]):
-            coord = world_to_grid(a.pos, bounds, S)
-            origin[b, j] = torch.as_tensor(np.floor(coord) - 2)
-            cell = np.floor((coord - origin[b, j].numpy()) * 2).astype(int)
-            fine[b, j, cell[0], cell[1], cell[2]] = 1
-    refined = decode_actions(PolicyOutput(trans, rot, grip, coll, fine, origin, 2), cfg)
-    for b, action in enumerate(refined):
-        for j, arm in enumerate(ARMS):
-            assert np.all(np.abs(action.arms[arm].pos - truth[b][j].pos) <= half_voxel / 2 + 1e-9)
 
 
 def test_anchor_colours_start_at_the_pixels_and_the_learned_background_fills_the_rest(
@@ -435,41 +399,6 @@ def test_beyond_bounds_ignore_and_empty_do_not_read_the_images_beyond_the_scene_
         AgentConfig.from_dict({**plain.to_dict(), "render": render})
 
 
-def test_own_gripper_reads_each_arms_end_effector_in_grid_coordinates(dataset, language, tiny_config):
-    from dataclasses import replace
-
-    cfg = tiny_config("peract2")
-    cfg.policy = replace(cfg.policy, own_gripper=True, input_dropout=0.0, attn_dropout=0.0)
-    agent = MGPPAgent(cfg).eval()
-    batch = _inputs(dataset, cfg, language)
-    seen = []
-    original = agent.policy.forward
-
-    def spy(*args, **kwargs):  # records own_position, the 7th positional argument the agent passes
-        seen.append(args[6])
-        return original(*args, **kwargs)
-
-    agent.policy.forward = spy
-    with torch.no_grad():
-        v = agent.encode(batch)
-        agent.act(v, batch)
-    want = world_to_grid(batch["pose"]["pos"].double().numpy(), cfg.inputs.bounds, cfg.inputs.voxel_size)
-    np.testing.assert_allclose(seen[-1].numpy(), want, atol=1e-4)
-    agent.policy.forward = original
-    torch.manual_seed(0)
-    for layer in agent.policy.own[::2]:  # as after some training
-        torch.nn.init.normal_(layer.weight)
-    moved = {**batch, "pose": {**batch["pose"], "pos": batch["pose"]["pos"].clone()}}
-    moved["pose"]["pos"][:, 1] += torch.tensor([0.0, 0.1, 0.05])  # the left gripper moves
-    with torch.no_grad():
-        a, b = agent.act(v, batch).trans, agent.act(v, moved).trans
-    assert torch.equal(a[:, 0], b[:, 0]) and (a[:, 1] - b[:, 1]).abs().max() > 1e-4
-    agent.train()  # the training path reads it too (teacher-forced local features)
-    loss, _ = agent(batch, step=0)
-    loss.backward()
-    assert agent.policy.own[2].weight.grad.abs().max() > 0
-
-
 @pytest.mark.parametrize("option", ["plain", "arm_conditioning"])
 def test_the_decoder_on_a_real_policy_decodes_a_repeated_noop_again_outside_each_arms_cube(
     dataset, language, tiny_config, option
@@ -480,7 +409,7 @@ def test_the_decoder_on_a_real_policy_decodes_a_repeated_noop_again_outside_each
 
     from mgpp.geometry.voxel import voxel_to_world, world_to_voxel
     from mgpp.models.decoding import Decoder, DecodingConfig
-    from mgpp.models.policy import translation_coords, unravel_voxel
+    from mgpp.models.policy_output import translation_coords, unravel_voxel
 
     cfg = tiny_config("peract2")
     extra = {"arm_conditioning": True} if option == "arm_conditioning" else {}

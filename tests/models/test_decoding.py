@@ -13,7 +13,7 @@ import torch
 from mgpp.geometry.voxel import voxel_extent, world_to_voxel
 from mgpp.models.configuration_mgpp import make_config
 from mgpp.models.decoding import LEFT, REPAIRS, RIGHT, Decoder, DecodingConfig, recommended_decoding
-from mgpp.models.policy import PolicyOutput, unravel_voxel
+from mgpp.models.policy_output import PolicyOutput, unravel_voxel
 from mgpp.sim.types import ARMS
 
 S, R = 10, 72

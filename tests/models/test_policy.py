@@ -8,22 +8,8 @@ import pytest
 import torch
 
 from mgpp.errors import UserError
-from mgpp.models.policy import (
-    BimanualPerceiver,
-    PolicyConfig,
-    PolicyOutput,
-    cell_offsets,
-    exclude_other_arm,
-    gaussian_voxel_target,
-    language_film,
-    local_cubes,
-    policy_losses,
-    pose_features,
-    refine_centre,
-    translation_argmax,
-    translation_coords,
-    voxel_coords,
-)
+from mgpp.models.policy import BimanualPerceiver, PolicyConfig, local_cubes, voxel_coords
+from mgpp.models.policy_output import PolicyOutput, gaussian_voxel_target, policy_losses, translation_argmax
 
 TINY = PolicyConfig(
     im_channels=8,
@@ -74,32 +60,6 @@ def _target(b: int, s: int, r: int, seed: int = 1) -> dict[str, torch.Tensor]:
         "gripper_open": torch.randint(0, 2, (b, 2), generator=g),
         "ignore_collisions": torch.randint(0, 2, (b, 2), generator=g),
     }
-
-
-def test_pose_features_are_scaled_position_and_rotation_columns() -> None:
-    from scipy.spatial.transform import Rotation
-
-    rot = Rotation.random(6, random_state=0)
-    quat = torch.tensor(rot.as_quat(), dtype=torch.float32)  # xyzw
-    bounds = (-0.5, -1.0, 0.0, 0.5, 1.0, 2.0)
-    pos = torch.tensor([[-0.5, -1.0, 0.0], [0.5, 1.0, 2.0], [0.0, 0.0, 1.0]] * 2)
-    f = pose_features(pos, -quat, bounds)  # -q is the same rotation
-    m = torch.tensor(rot.as_matrix(), dtype=torch.float32)
-    assert torch.allclose(f[:, :3], torch.tensor([[-1.0, -1, -1], [1, 1, 1], [0, 0, 0]] * 2))
-    assert torch.allclose(f[:, 3:6], m[:, :, 0], atol=1e-6) and torch.allclose(
-        f[:, 6:9], m[:, :, 1], atol=1e-6
-    )
-
-
-def test_pose_proprio_widens_proprio_and_reaches_the_rotation_head() -> None:
-    model = _tiny(pose_proprio=True).eval()
-    feats, lang, mask, proprio = _inputs()
-    with pytest.raises(ValueError, match="proprio"):
-        model(feats, lang, mask, proprio)  # 4 features per arm: the pose is missing
-    wide = torch.cat([proprio, torch.zeros(2, 2, 9)], -1)
-    moved = wide.clone()
-    moved[..., 4:] = 0.5
-    assert not torch.allclose(model(feats, lang, mask, wide).rot, model(feats, lang, mask, moved).rot)
 
 
 def test_shapes_tiny() -> None:
@@ -161,49 +121,6 @@ def test_lang_mask_masks() -> None:
     for name in ("trans", "rot", "gripper", "collision"):
         torch.testing.assert_close(getattr(same, name), getattr(ref, name), atol=1e-6, rtol=0)
         assert not torch.allclose(getattr(other, name), getattr(ref, name), atol=1e-5), name
-
-
-def test_language_film_scales_and_shifts_each_channel_from_the_real_tokens_only() -> None:
-    feats, lang, mask, _ = _inputs()
-    film = torch.nn.Linear(LD, 2 * C)
-    with torch.no_grad():
-        out = language_film(feats, lang, mask, film)
-        m = mask[..., None].float()
-        scale, shift = film((lang * m).sum(1) / m.sum(1)).chunk(2, -1)
-        want = feats * (1 + scale[:, :, None, None, None]) + shift[:, :, None, None, None]
-        torch.testing.assert_close(out, want)
-        padded = lang.clone()
-        padded[:, -1] = 100.0  # a padded position changes nothing
-        torch.testing.assert_close(language_film(feats, padded, mask, film), out)
-
-
-def test_lang_film_starts_as_the_plain_policy_and_gives_the_voxels_a_language_path() -> None:
-    feats, lang, mask, proprio = _inputs()
-    plain, filmed = _tiny().eval(), _tiny(lang_film=True).eval()
-    filmed.load_state_dict(plain.state_dict(), strict=False)  # film is the only extra weight, zero at init
-    with torch.no_grad():
-        ref, same = plain(feats, lang, mask, proprio), filmed(feats, lang, mask, proprio)
-    torch.testing.assert_close(same.trans, ref.trans)
-    # with the language tokens cut out of the cross-attention, only FiLM carries the words to the heads
-    for model in (plain, filmed):
-        with torch.no_grad():
-            model.lang.weight.zero_()
-            model.lang.bias.zero_()
-            model.lang_pos.zero_()
-    with torch.no_grad():
-        filmed.film.weight.normal_()
-    other = lang.clone()
-    other[:, 0] += 1.0
-    with torch.no_grad():
-        assert torch.allclose(
-            plain(feats, other, mask, proprio).trans, plain(feats, lang, mask, proprio).trans
-        )
-        moved = filmed(feats, other, mask, proprio).trans
-        assert not torch.allclose(moved, filmed(feats, lang, mask, proprio).trans, atol=1e-4)
-    filmed.train()
-    loss, _ = policy_losses(filmed(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
-    loss.backward()
-    assert filmed.film.weight.grad.abs().sum() > 0
 
 
 def test_translation_argmax_layout() -> None:
@@ -289,40 +206,11 @@ def test_gaussian_translation_target_and_its_loss() -> None:
     assert cost[0] < cost[1]
 
 
-def test_arm_exclusion_lowers_each_arm_where_the_other_arm_goes() -> None:
-    s = 6
-    g = torch.Generator().manual_seed(0)
-    trans = torch.randn(2, 2, s, s, s, generator=g)
-    trans[:, 1, 1, 2, 3] = 30.0  # arm 1 sure of one voxel
-    trans.requires_grad_(True)
-    weight = torch.tensor([4.0, 2.0], requires_grad=True)
-    out = exclude_other_arm(trans, weight)
-    drop = (trans - out).detach()  # [B, 2, S, S, S] >= 0
-    assert (drop >= 0).all()
-    assert drop[:, 0, 1, 2, 3].tolist() == pytest.approx([4.0, 4.0])  # arm 0 loses the weight there
-    assert float(drop[:, 0].flatten(1).max(-1).values.min()) == pytest.approx(4.0)
-    assert drop[:, 0].sum() - drop[:, 0, 1, 2, 3].sum() < 1e-6  # ...and (almost) nothing elsewhere
-    assert float(drop[:, 1].flatten(1).max(-1).values.max()) == pytest.approx(2.0)  # arm 1: its own weight
-    # the penalty is detached: arm 0's output does not move arm 1's logits, but it does move the weight
-    out[:, 0].sum().backward()
-    assert trans.grad[:, 1].abs().max() == 0 and trans.grad[:, 0].abs().min() > 0
-    assert weight.grad[0] != 0 and weight.grad[1] == 0
-    # in the policy: off by default (no parameter), on it changes the heatmaps
-    feats, lang, mask, proprio = _inputs(b=1)
-    assert not hasattr(_tiny(), "exclusion")
-    on, off = _tiny(arm_exclusion=True).eval(), _tiny().eval()
-    with torch.no_grad():
-        a, b = on(feats, lang, mask, proprio), off(feats, lang, mask, proprio)
-    assert not torch.allclose(a.trans, b.trans)
-
-
 def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() -> None:
     coords = voxel_coords(4)
     assert coords.shape == (3, 4, 4, 4) and coords[:, 3, 1, 2].tolist() == [0.75, 0.25, 0.5]
     feats, lang, mask, proprio = _inputs(b=2)
     assert not hasattr(_tiny(), "condition")
-    with pytest.raises(ValueError, match="arm_exclusion"):
-        _tiny(arm_conditioning=True, arm_exclusion=True)
     fresh = _tiny(arm_conditioning=True, local_features=True).eval()
     assert "voxel_coords" not in fresh.state_dict()
     with torch.no_grad():  # the zero-initialized last layer: training starts from the unconditioned heads
@@ -351,38 +239,6 @@ def test_arm_conditioning_moves_the_left_arm_with_the_right_arms_voxel_only() ->
     assert all(p.grad is None or p.grad.abs().max() == 0 for p in model.condition.parameters())
     model(feats, lang, mask, proprio, here).trans[:, 1].sum().backward()
     assert all(p.grad.abs().max() > 0 for p in model.condition.parameters())
-
-
-def test_own_gripper_moves_each_arm_with_its_own_end_effector_only() -> None:
-    feats, lang, mask, proprio = _inputs(b=2)
-    assert not hasattr(_tiny(), "own")
-    here = torch.tensor([[[3.2, 4.5, 6.0], [12.7, 15.1, 6.4]]] * 2)
-    fresh = _tiny(own_gripper=True, local_features=True).eval()
-    assert "voxel_coords" not in fresh.state_dict()
-    with torch.no_grad():  # the zero-initialized last layer: training starts from the plain heads
-        plain = _tiny(local_features=True).eval()(feats, lang, mask, proprio)
-        torch.testing.assert_close(fresh(feats, lang, mask, proprio, own_position=here).trans, plain.trans)
-    with pytest.raises(ValueError, match="own_position"):
-        fresh(feats, lang, mask, proprio)
-    model = _tiny(own_gripper=True, local_features=True).eval()
-    torch.manual_seed(1)
-    for layer in model.own[::2]:  # as after some training
-        torch.nn.init.normal_(layer.weight)
-    moved = here.clone()
-    moved[:, 0] += torch.tensor([5.0, -2.5, 1.0])  # the right arm's gripper moves, the left arm's does not
-    shifted = here + torch.tensor([1.0, 1.0, 1.0])  # both grippers one voxel further along every axis
-    with torch.no_grad():
-        a = model(feats, lang, mask, proprio, own_position=here)
-        b = model(feats, lang, mask, proprio, own_position=moved)
-        # the term reads offsets only: it moves with the gripper, the same rule wherever the arm is
-        c, d = model._own_offsets(here), model._own_offsets(shifted)  # [B, 2, fd, S, S, S]
-    assert (a.trans[:, 0] - b.trans[:, 0]).abs().max() > 1e-4  # the right arm reads where it is
-    assert torch.equal(a.trans[:, 1], b.trans[:, 1])  # the left arm's heatmap ignores the right gripper
-    assert not torch.equal(a.gripper[:, 0], b.gripper[:, 0])  # the pools and MLP see it too
-    torch.testing.assert_close(d[..., 1:, 1:, 1:], c[..., :-1, :-1, :-1])
-    model.train()  # both arms' losses train their own group of the term
-    model(feats, lang, mask, proprio, own_position=here).trans.sum().backward()
-    assert all(p.grad.abs().max() > 0 for p in model.own.parameters())
 
 
 def test_fit_single_target() -> None:
@@ -508,28 +364,6 @@ def test_local_cubes_read_the_neighbourhood_and_zeros_beyond_the_grid() -> None:
     torch.testing.assert_close(local_cubes(vol, idx, 1)[1, 1, :, 0, 0, 0], vol[1, :, 1, 2, 3])
 
 
-def test_local_patch_feeds_each_arms_mlp_the_cube_around_its_voxel() -> None:
-    feats, lang, mask, proprio = _inputs(b=1)
-    idx = torch.tensor([[[10, 10, 10], [0, 5, 19]]])
-    for k in (1, 3):
-        model = _tiny(local_features=True, local_patch=k).eval()
-        seen = {}
-
-        def keep(arm: int, seen: dict = seen):
-            return lambda module, args, out: seen.__setitem__(arm, args[0])
-
-        for a in range(2):
-            model.mlp[a][0].register_forward_hook(keep(a))
-        with torch.no_grad():
-            model(feats, lang, mask, proprio, idx)
-        cubes = local_cubes(feats, idx, k).flatten(2)  # [1, 2, C k^3]
-        for a in range(2):  # the MLP input ends with this arm's cube of d0
-            assert seen[a].shape[-1] == model.mlp[a][1].in_features
-            torch.testing.assert_close(seen[a][0, -cubes.shape[-1] :], cubes[0, a])
-    with pytest.raises(ValueError, match="local_patch"):
-        _tiny(local_features=True, local_patch=4)
-
-
 def test_gripper_head_reads_proprio() -> None:
     """The current gripper state reaches the gripper logits directly (not only through attention)."""
     model = _tiny().eval()
@@ -555,81 +389,6 @@ def test_local_cubes_of_a_per_arm_volume_read_each_arms_own_channels() -> None:
     torch.testing.assert_close(corner[1, 1, :, :2, :2, :2], vol[1, 1, :, 4:, 4:, 4:])
 
 
-def test_refine_cells_sample_the_cube_at_their_offsets() -> None:
-    """A feature linear in position, upsampled as the refine stage does, equals the cells' offsets."""
-    import torch.nn.functional as F
-
-    k, f = 5, 2
-    pos = torch.arange(k, dtype=torch.float32) - k // 2  # voxel centres relative to the centre voxel
-    x = pos.view(1, 1, k, 1, 1).expand(1, 1, k, k, k)
-    up = F.interpolate(x, scale_factor=f, mode="trilinear", align_corners=False)[0, 0]
-    want = cell_offsets(k, f)[0] * (k // 2)  # in voxels
-    inner = slice(1, k * f - 1)  # the outermost half-cells clamp to the border voxel's value
-    torch.testing.assert_close(up[inner], want[inner])
-
-
-def test_refine_centre_is_the_peak_moved_just_enough_to_hold_the_target() -> None:
-    target = torch.tensor([[[10, 10, 10], [5, 5, 5]]])
-    peak = torch.tensor([[[12, 8, 11], [5, 8, 5]]])  # arm 0 two voxels off (inside +-2), arm 1 three
-    got = refine_centre(peak, target, 5)
-    torch.testing.assert_close(got, torch.tensor([[[12, 8, 11], [5, 7, 5]]]))
-    torch.testing.assert_close(refine_centre(peak, target, 3), torch.tensor([[[11, 9, 11], [5, 6, 5]]]))
-    for w in (1, 3, 5):  # the target always lies in the window
-        assert ((refine_centre(peak, target, w) - target).abs() <= w // 2).all()
-
-
-def test_cell_offsets_are_cell_centres_around_the_centre_voxel() -> None:
-    off = cell_offsets(3, 2)  # 6 cells per axis over voxels -1, 0, +1 of the centre
-    assert off.shape == (3, 6, 6, 6)
-    # cell centres at -1.25, -0.75, ..., 1.25 voxels from the centre voxel's centre, over window // 2 = 1
-    torch.testing.assert_close(off[0, :, 0, 0], torch.tensor([-1.25, -0.75, -0.25, 0.25, 0.75, 1.25]))
-    torch.testing.assert_close(off[2, 0, 0], off[0, :, 0, 0])
-
-
-def test_refine_stage_decodes_the_cell_it_picks_and_is_trained_towards_the_expert_cell() -> None:
-    s = 10
-    model = _tiny(s, input_dropout=0.0, attn_dropout=0.0, refine_factor=2, refine_window=3)
-    inputs = _inputs(b=1, s=s)
-    tgt = _target(1, s, TINY.rotation_bins)
-    tgt["trans_index"] = torch.tensor([[[4, 5, 6], [2, 7, 3]]])
-    tgt["trans_coord"] = tgt["trans_index"].float() + torch.tensor([[[0.1, 0.6, 0.9], [0.7, 0.2, 0.4]]])
-    out = model(*inputs, tgt["trans_index"])
-    assert out.fine.shape == (1, 2, 6, 6, 6) and out.fine_factor == 2
-    # decoding: the window starts one voxel before its centre; the best cell's centre is the target
-    fine = torch.zeros_like(out.fine)
-    fine[0, 0, 3, 1, 5] = 1.0
-    fine[0, 1, 0, 0, 0] = 1.0
-    origin = torch.tensor([[[3, 5, 4], [1, 1, 1]]])
-    coords = translation_coords(PolicyOutput(out.trans, out.rot, out.gripper, out.collision, fine, origin, 2))
-    torch.testing.assert_close(coords, torch.tensor([[[4.75, 5.75, 6.75], [1.25, 1.25, 1.25]]]))
-    # training: the loss reaches the refine convs and fitting it puts both arms' refined voxel on the target
-    with pytest.raises(ValueError, match="trans_coord"):
-        policy_losses(out, {k: v for k, v in tgt.items() if k != "trans_coord"})
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(60):
-        loss, info = policy_losses(model(*inputs, tgt["trans_index"]), tgt)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert "loss_refine" in info and info["refine_acc"] == 1.0
-    model.eval()
-    with torch.no_grad():
-        out = model(*inputs)
-    got = translation_coords(out)
-    assert (got.floor().long() == tgt["trans_index"]).all()
-    assert (got - tgt["trans_coord"]).abs().max() <= 0.25 + 1e-6  # within half a cell
-    with pytest.raises(ValueError, match="refine"):
-        _tiny(refine_factor=2, refine_window=4)
-
-
-def test_refine_off_leaves_the_output_and_the_weights_as_before() -> None:
-    model = _tiny()
-    assert not any(k.startswith("refine") for k in model.state_dict())
-    out = model(*_inputs())
-    assert out.fine is None
-    torch.testing.assert_close(translation_coords(out), translation_argmax(out.trans).float() + 0.5)
-
-
 def _assert_words_move_the_heatmap_without_cross_attention(policy, feats, lang, mask, proprio) -> None:
     """Cut the Perceiver's language input (projection and positions); changing a token must still move
     the translation logits, through the policy's direct word-to-voxel path alone."""
@@ -644,47 +403,16 @@ def _assert_words_move_the_heatmap_without_cross_attention(policy, feats, lang, 
 
 
 @pytest.mark.parametrize("arm_conditioning", [False, True])
-def test_lang_voxels_starts_as_the_plain_policy_and_matches_words_to_voxels(arm_conditioning) -> None:
-    from mgpp.models.policy import language_voxel_logits
-
-    feats, lang, mask, proprio = _inputs()
-    plain = _tiny(arm_conditioning=arm_conditioning).eval()
-    matched = _tiny(arm_conditioning=arm_conditioning, lang_voxels=4).eval()
-    matched.load_state_dict(plain.state_dict(), strict=False)  # the two extra layers; Q zero at init
-    with torch.no_grad():
-        torch.testing.assert_close(
-            matched(feats, lang, mask, proprio).trans, plain(feats, lang, mask, proprio).trans
-        )
-        matched.word_keys.weight.normal_()
-        words = language_voxel_logits(feats, lang, mask, matched.voxel_keys, matched.word_keys)
-        # against its definition, one voxel of sample 0, arm 1: max over the real tokens of <P f, Q t> / sqrt(K)
-        v = matched.voxel_keys(feats)[0, 4:8, 1, 2, 3]
-        w = matched.word_keys(lang[0]).view(lang.shape[1], 2, 4)[:, 1]
-        best = max(float(w[t] @ v) for t in range(lang.shape[1]) if mask[0, t]) / 2.0
-        assert math.isclose(float(words[0, 1, 1, 2, 3]), best, rel_tol=1e-4, abs_tol=1e-5)
-        # padded tokens never count, whatever they hold
-        padded = lang.clone()
-        padded[~mask] = 100.0
-        assert torch.allclose(
-            language_voxel_logits(feats, padded, mask, matched.voxel_keys, matched.word_keys), words
-        )
-        # the words now move the heatmap even with the cross-attention's language path cut
-        _assert_words_move_the_heatmap_without_cross_attention(matched, feats, lang, mask, proprio)
-    matched = _tiny(arm_conditioning=arm_conditioning, lang_voxels=4).train()
-    loss, _ = policy_losses(matched(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
-    loss.backward()
-    assert matched.word_keys.weight.grad.abs().sum() > 0  # Q learns from zero
-
-
-@pytest.mark.parametrize("arm_conditioning", [False, True])
-def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_share(
+def test_language_match_starts_as_the_plain_policy_and_cancels_what_instructions_share(
     arm_conditioning,
 ) -> None:
-    from mgpp.models.policy import language_contrast_logits, mean_tokens
+    from mgpp.models.language_match import language_contrast_logits, mean_tokens
 
     feats, lang, mask, proprio = _inputs()
     plain = _tiny(arm_conditioning=arm_conditioning).eval()
-    contrast = _tiny(arm_conditioning=arm_conditioning, lang_contrast=4).eval()
+    contrast = _tiny(
+        arm_conditioning=arm_conditioning, language_match="features", language_match_dims=4
+    ).eval()
     contrast.load_state_dict(plain.state_dict(), strict=False)  # the extra layers and centre; Q zero at init
     keys = (contrast.contrast_voxel_keys, contrast.contrast_word_keys)
     with torch.no_grad():
@@ -712,48 +440,17 @@ def test_lang_contrast_starts_as_the_plain_policy_and_cancels_what_instructions_
     assert (
         "lang_centre" in contrast.state_dict()
     )  # saved with the weights: evaluation centres as training did
-    contrast = _tiny(arm_conditioning=arm_conditioning, lang_contrast=4).train()
+    contrast = _tiny(
+        arm_conditioning=arm_conditioning, language_match="features", language_match_dims=4
+    ).train()
     contrast.lang_centre.copy_(torch.randn(LD))
     loss, _ = policy_losses(contrast(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
     loss.backward()
     assert contrast.contrast_word_keys.weight.grad.abs().sum() > 0  # Q learns from zero
 
 
-def test_lang_readout_gives_the_gripper_and_rotation_heads_the_instruction_and_zero_at_the_centre() -> None:
-    from mgpp.models.policy import mean_tokens
-
-    feats, lang, mask, proprio = _inputs()
-    with pytest.raises(UserError, match="lang_readout"):
-        _tiny(lang_readout=-1)
-    for k in (0, 4):
-        policy = _tiny(lang_readout=k).eval()
-        assert ("lang_centre" in policy.state_dict()) == bool(k)  # saved: evaluation centres as training did
-        with torch.no_grad():
-            policy.lang.weight.zero_()  # cut the Perceiver's language input: only the read-out path is left
-            policy.lang.bias.zero_()
-            policy.lang_pos.zero_()
-            other = lang.clone()
-            other[:, 0] += 1.0
-            a, b = policy(feats, lang, mask, proprio), policy(feats, other, mask, proprio)
-            moved = not torch.allclose(a.gripper, b.gripper, atol=1e-5) and not torch.allclose(
-                a.rot, b.rot, atol=1e-5
-            )
-            assert moved == bool(k)
-            torch.testing.assert_close(a.trans, b.trans)  # the translation heads do not read it
-    with torch.no_grad():  # an instruction at the centre reads as zero: the plain policy's input, no prior
-        policy.lang_centre.copy_(mean_tokens(lang, mask)[0])
-        padded = lang.clone()
-        padded[~mask] = 100.0  # padding never counts
-        centred = mean_tokens(padded, mask)[:1] - policy.lang_centre
-        assert policy.readout_words(centred).abs().max() < 1e-6
-    policy.train()
-    loss, _ = policy_losses(policy(feats, lang, mask, proprio), _target(2, S, TINY.rotation_bins))
-    loss.backward()
-    assert policy.readout_words[0].weight.grad.abs().sum() > 0
-
-
 def test_column_colours_average_the_occupied_colours_in_the_column_below_each_voxel() -> None:
-    from mgpp.models.policy import column_colours
+    from mgpp.models.language_match import column_colours
 
     grid = torch.zeros(1, 10, 6, 6, 12)
     grid[0, 3:6, 2, 3, 4], grid[0, 9, 2, 3, 4] = torch.tensor([1.0, 0.0, 0.0]), 1.0  # red at z 4
@@ -768,8 +465,8 @@ def test_column_colours_average_the_occupied_colours_in_the_column_below_each_vo
         assert col[0, :, x, y, z].abs().max() == 0
 
 
-def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel() -> None:
-    from mgpp.models.policy import column_colours, language_contrast_logits
+def test_language_match_column_matches_the_words_to_the_colours_under_each_voxel() -> None:
+    from mgpp.models.language_match import column_colours, language_contrast_logits
 
     feats, lang, mask, proprio = _inputs()
     g = torch.Generator().manual_seed(3)
@@ -777,7 +474,7 @@ def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel(
     voxels[:, 3:6] = torch.rand(2, 3, S, S, S, generator=g)
     voxels[:, 9] = (torch.rand(2, S, S, S, generator=g) < 0.2).float()
     plain = _tiny().eval()
-    column = _tiny(lang_contrast=4, lang_contrast_column=2).eval()
+    column = _tiny(language_match="column", language_match_dims=4, column_depth=2).eval()
     column.load_state_dict(plain.state_dict(), strict=False)
     assert column.contrast_voxel_keys.in_channels == 4  # mean RGB + occupied fraction, not the features
     with torch.no_grad():
@@ -793,12 +490,12 @@ def test_lang_contrast_column_matches_the_words_to_the_colours_under_each_voxel(
         recoloured = voxels.clone()
         recoloured[:, 3:6] = 1.0 - recoloured[:, 3:6]  # the same features, other colours: other logits
         assert not torch.allclose(column(feats, lang, mask, proprio, voxels=recoloured).trans, out, atol=1e-4)
-    with pytest.raises(ValueError, match="lang_contrast_column needs voxels"):
+    with pytest.raises(ValueError, match="language_match 'column' needs voxels"):
         column(feats, lang, mask, proprio)
-    with pytest.raises(ValueError, match="lang_contrast_column needs voxels"):
+    with pytest.raises(ValueError, match="language_match 'column' needs voxels"):
         column(feats, lang, mask, proprio, voxels=voxels[:, :9])  # the grid's 10 channels, not fewer
-    with pytest.raises(UserError, match="lang_contrast_column"):
-        _tiny(lang_contrast_column=2)  # without lang_contrast
+    with pytest.raises(UserError, match="policy.language_match: 'words'"):
+        _tiny(language_match="words")  # a named choice, not a number
     column.train()
     loss, _ = policy_losses(
         column(feats, lang, mask, proprio, voxels=voxels), _target(2, S, TINY.rotation_bins)

@@ -139,19 +139,22 @@ def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, con
                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert again.returncode == 1
     assert "already holds checkpoints; pass --resume" in again.stderr
-    # a new run from its weights with a refine stage added: that stage starts from its init, the rest loads
+    # a new run from its weights with arm conditioning added: that module starts from its init, the rest loads
     grown = json.loads(config_file.read_text())
-    grown["policy"]["refine_factor"] = 2
+    grown["policy"]["arm_conditioning"] = True
     grown_file = tmp_path / "grown.json"
     grown_file.write_text(json.dumps(grown))
     init = subprocess.run([*MGPP, *_train_args(grown_file, tiny_dataset, tmp_path / "grown", 1, "--workers", "0",
                                                 "--init-from", str(run))],
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert init.returncode == 0, init.stderr[-2000:]
-    assert f"initialized from {run}; 5 tensors started from their init: policy.refine.0.weight" in init.stdout
+    assert (
+        f"initialized from {run}; 4 tensors started from their init: policy.condition.0.weight" in init.stdout
+    )
     saved = json.loads((tmp_path / "grown" / "config.json").read_text())
     assert (
-        saved["train"]["init_from"] == str(run.resolve()) and saved["agent"]["policy"]["refine_factor"] == 2
+        saved["train"]["init_from"] == str(run.resolve())
+        and saved["agent"]["policy"]["arm_conditioning"] is True
     )
     # resuming it continues from its own checkpoint and does not load the initial weights again
     more = subprocess.run([*MGPP, *_train_args(grown_file, tiny_dataset, tmp_path / "grown", 2, "--workers", "0",
@@ -394,9 +397,12 @@ def test_retarget_settled_and_keyframe_starts_reach_the_sample_index(tmp_path, t
 
 
 @pytest.mark.parametrize(
-    "paths",  # lang_contrast_column 2: the match reads the input grid's colours (act passes it)
-    [{"lang_contrast": 4}, {"lang_contrast": 4, "lang_contrast_column": 2}, {"lang_readout": 4}],
-    ids=["contrast", "contrast_column", "readout"],
+    "paths",  # column: the match reads the input grid's colours (act passes it)
+    [
+        {"language_match": "features", "language_match_dims": 4},
+        {"language_match": "column", "language_match_dims": 4, "column_depth": 2},
+    ],
+    ids=["features", "column"],
 )
 def test_instruction_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
     tmp_path, tiny_config, tiny_dataset, paths
@@ -404,8 +410,8 @@ def test_instruction_centre_is_the_mean_of_the_datas_instructions_and_is_saved(
     from dataclasses import replace
 
     from mgpp.models.language import LanguageEncoder
+    from mgpp.models.language_match import mean_tokens
     from mgpp.models.modeling_mgpp import MGPPAgent
-    from mgpp.models.policy import mean_tokens
     from mgpp.train.trainer import training_instructions
 
     texts = training_instructions([str(tiny_dataset), str(tiny_dataset)])  # distinct, every variation

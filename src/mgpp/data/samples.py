@@ -396,9 +396,6 @@ class SampleDataset(Dataset):
         except ValueError as e:
             raise EpisodeError(file, f"keyframe {step}: {e}") from e
         index = np.stack([x.trans_index for x in disc])  # [2, 3] int64
-        # the same targets as continuous grid coordinates (for the refine stage), kept inside their voxel
-        coord = world_to_grid(action["pos"], self.bounds, self.voxel_size)
-        coord = np.clip(coord, index, index + 1 - 1e-4).astype(np.float32)
         # the arm flips its gripper where it is: target within one voxel of its voxel now (policy.in_place_head)
         here = world_to_voxel(sample["pose"]["pos"], self.bounds, self.voxel_size)
         flips = np.array([x.gripper_open for x in disc]) != (sample["proprio"][:, 0] > 0.5)
@@ -406,7 +403,6 @@ class SampleDataset(Dataset):
         return {
             "trans_index": index,
             "in_place": in_place.astype(np.int64),  # [2] 1: the gripper changes in place
-            "trans_coord": coord,  # [2, 3] float32, floor() = trans_index
             "rot_bins": np.stack([x.rot_bins for x in disc]),  # [2, 3] int64
             "gripper_open": np.array([x.gripper_open for x in disc], np.int64),  # [2]
             "ignore_collisions": np.array([x.ignore_collisions for x in disc], np.int64),  # [2]

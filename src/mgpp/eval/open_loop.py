@@ -24,11 +24,6 @@ def format_open_loop(result: dict[str, Any]) -> str:
             f"{m['within_2_cm']:>6.0%}  {m['rot_err_deg_median']:>11.1f}  {m['gripper_acc']:>8.0%}  "
             f"{m['collision_acc']:>8.0%}"
         )
-    if "exact_voxel_coarse" in result["all"]:
-        m = result["all"]
-        lines.append(
-            f"refine stage: exact voxel {m['exact_voxel']:.0%} (its coarse peaks: {m['exact_voxel_coarse']:.0%})"
-        )
     lines.append("per keyframe (both arms): " + ", ".join(
         f"k{k} {100 * (m[ARMS[0]]['within_1_voxel'] + m[ARMS[1]]['within_1_voxel']) / 2:.0f}% <=1vox "
         f"grip {100 * (m[ARMS[0]]['gripper_acc'] + m[ARMS[1]]['gripper_acc']) / 2:.0f}%"

@@ -145,14 +145,45 @@ MOVED = object()  # a retired key whose value now lives elsewhere: accepted what
 # Keys older config.json files hold that the config no longer has: -> the value meaning "off" (accepted
 # only with that value; any other is refused, the option is gone) or MOVED.
 RETIRED_KEYS: dict[str, dict[str, Any]] = {
-    # decoding left the network's config: mgpp.models.decoding.recommended_decoding reads these
-    "PolicyConfig": {"min_arm_separation": MOVED, "keep_arm_order": MOVED, "avoid_noop": MOVED},
+    "PolicyConfig": {
+        # decoding left the network's config: mgpp.models.decoding.recommended_decoding reads these
+        "min_arm_separation": MOVED,
+        "keep_arm_order": MOVED,
+        "avoid_noop": MOVED,
+        # options that lost and no release used (docs/experiments.md: the runs named)
+        "arm_exclusion": False,  # run P
+        "refine_factor": 0,
+        "refine_window": MOVED,
+        "refine_hidden": MOVED,  # run Z
+        "lang_film": False,  # runs AK, AL
+        "lang_voxels": 0,  # runs AN, AO
+        "lang_readout": 0,  # run AZ
+        "own_gripper": False,  # runs BA, BB
+        "pose_proprio": False,  # run F
+        "local_patch": 1,  # run N
+    },
 }
+
+
+def _migrate(cls_name: str, d: dict[str, Any]) -> dict[str, Any]:
+    """Older spellings of options that stay: lang_contrast (dims, 0 = off) and lang_contrast_column (column
+    depth, 0 = off) are now language_match, language_match_dims and column_depth."""
+    if cls_name != "PolicyConfig" or "lang_contrast" not in d:
+        return d
+    d = dict(d)
+    dims, column = d.pop("lang_contrast"), d.pop("lang_contrast_column", 0)
+    d["language_match"] = "none" if not dims else ("column" if column else "features")
+    if dims:
+        d["language_match_dims"] = dims
+    if column:
+        d["column_depth"] = column
+    return d
 
 
 def _from_dict(cls: type, d: dict[str, Any]) -> Any:
     """Nested dataclass from a JSON dict; tuples come back as tuples; unknown keys are an error, retired
     ones (`RETIRED_KEYS`) are accepted when off and refused, in one line, when on."""
+    d = _migrate(cls.__name__, d)
     known = {f.name: f for f in fields(cls)}
     retired = RETIRED_KEYS.get(cls.__name__, {})
     for key in set(d) & set(retired) - set(known):
@@ -208,7 +239,6 @@ def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> Age
         final_dim=32,
         final_kernel=1,
         mlp_dim=128,
-        local_features=True,
     )
     cfg.gaussians = GaussianConfig(hidden=128, blocks=3, num_points=4096)
     cfg.deformation = DeformationConfig(leader_hidden=64, follower_hidden=128, single_hidden=128, blocks=3)

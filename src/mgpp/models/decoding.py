@@ -34,7 +34,7 @@ from torch import Tensor
 
 from mgpp.geometry.discretize import clip_to_bounds, euler_bins_to_quat
 from mgpp.geometry.voxel import grid_to_world, voxel_extent, world_to_voxel
-from mgpp.models.policy import PolicyOutput, translation_argmax, translation_coords, unravel_voxel
+from mgpp.models.policy_output import PolicyOutput, translation_argmax, translation_coords, unravel_voxel
 from mgpp.sim.executor import WORKSPACE_BOUNDS
 from mgpp.sim.types import ARMS, ArmAction, BimanualAction
 
@@ -253,12 +253,8 @@ class Decoder:
         self, acfg: Any, read: PolicyOutput, index: Tensor, peak: Tensor, out: PolicyOutput, fixed: Tensor,
         batch: dict, grip_now: Tensor,
     ) -> list[BimanualAction]:  # fmt: skip
-        """Bins -> executor actions; the refine stage's cell where the row kept the network's own peak."""
-        at_peak = (index == peak).all(-1).all(-1)  # [B]
-        coords = index.float() + 0.5
-        if out.fine is not None:
-            coords = torch.where(at_peak[:, None, None], translation_coords(out), coords)
-        actions = decode_actions(replace(read, peak=None, fine=None), acfg, coords)
+        """Bins -> executor actions at the chosen voxels' centres; an arm held in place at its actual pose."""
+        actions = decode_actions(read, acfg, index.float() + 0.5)
         pos, quat = batch["pose"]["pos"].cpu().numpy(), batch["pose"]["quat"].cpu().numpy()
         for b, action in enumerate(actions):
             for j, arm in enumerate(ARMS):
@@ -283,8 +279,8 @@ def _rows(rows: Tensor, new: PolicyOutput, old: PolicyOutput) -> PolicyOutput:
 
 def decode_actions(out: PolicyOutput, cfg: Any, coords: Tensor | None = None) -> list[BimanualAction]:
     """Argmax of every head -> continuous per-arm actions at the bin centres (``coords`` [B, 2, 3] grid
-    coordinates when given, else the decoded peak's voxel centre or the refine stage's cell), positions
-    clipped into the executor's workspace (the grid's border voxels lie up to 2 cm outside it)."""
+    coordinates when given, else the decoded peak's voxel centre), positions clipped into the executor's
+    workspace (the grid's border voxels lie up to 2 cm outside it)."""
     coords = (translation_coords(out) if coords is None else coords).cpu().numpy()  # [B, 2, 3]
     rot = out.rot.argmax(-1).cpu().numpy()  # [B, 2, 3]
     grip = out.gripper.argmax(-1).cpu().numpy()  # [B, 2]

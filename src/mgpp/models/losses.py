@@ -1,6 +1,6 @@
 """Rendering losses of the Gaussian branch: photometric MSE and instance-map cross-entropy, both maskable.
 
-L_BC lives with the policy (`mgpp.models.policy.policy_losses`); how the terms are weighted and warmed up
+L_BC lives with the policy's scores (`mgpp.models.policy_output.policy_losses`); how the terms are weighted and warmed up
 is the agent's business (`mgpp.models.modeling_mgpp`).
 """
 

@@ -30,12 +30,8 @@ from mgpp.models.configuration_mgpp import AgentConfig
 from mgpp.models.encoder import VoxelEncoder3D
 from mgpp.models.gaussians import GaussianRegressor, Gaussians, render_gaussians, select_anchor_index
 from mgpp.models.losses import instance_loss, label_accuracy, photometric_loss
-from mgpp.models.policy import (
-    BimanualPerceiver,
-    PolicyOutput,
-    policy_losses,
-    pose_features,
-)
+from mgpp.models.policy import BimanualPerceiver
+from mgpp.models.policy_output import PolicyOutput, policy_losses
 from mgpp.models.world_model import HierarchicalWorldModel, SingleWorldModel, arm_actions_by_role
 from mgpp.seeding import step_seed
 from mgpp.sim.types import ARMS
@@ -198,20 +194,15 @@ class MGPPAgent(nn.Module):
         target = batch.get("target") if self.training else None
         if trans_index is None and target is not None:
             trans_index = target["trans_index"]
-        proprio = batch["proprio"]
-        if self.cfg.policy.pose_proprio:
-            pose = batch["pose"]
-            proprio = torch.cat(
-                [proprio, pose_features(pose["pos"], pose["quat"], self.cfg.inputs.bounds)], -1
-            )
-        voxels = batch["voxels"] if self.cfg.policy.lang_contrast_column else None
+        voxels = batch["voxels"] if self.cfg.policy.language_match == "column" else None
         own = None
-        if self.cfg.policy.own_gripper or self.cfg.policy.in_place_head:  # each arm's end effector now, in
-            # continuous grid coordinates
+        if self.cfg.policy.in_place_head:  # each arm's end effector now, in continuous grid coordinates
             own = world_to_grid(
                 batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
             )
-        return self.policy(v, batch["lang_tokens"], batch["lang_mask"], proprio, trans_index, voxels, own)
+        return self.policy(
+            v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"], trans_index, voxels, own
+        )
 
     def gaussians(self, v: Tensor, batch: dict, generator: torch.Generator | None = None) -> Gaussians:
         """Gaussians of the encoded scene ``v``; anchors drawn with ``generator`` (default: the stream for

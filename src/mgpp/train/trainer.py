@@ -37,8 +37,8 @@ from mgpp.fileio import atomic_write, atomic_write_json
 from mgpp.models.configuration_mgpp import AgentConfig, make_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
+from mgpp.models.language_match import mean_tokens
 from mgpp.models.modeling_mgpp import MGPPAgent
-from mgpp.models.policy import mean_tokens
 from mgpp.train.checkpoint import (
     keep_last,
     list_checkpoints,
@@ -97,7 +97,8 @@ class TrainConfig:
     val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never
     val_samples: int = 48  # evenly spaced held-out samples per validation
     init_from: str = ""  # start from this checkpoint's weights (RUN, RUN/checkpoints/STEP or a release);
-    # weights the config adds (e.g. a refine stage) start from their init; optimizer and schedule start anew
+    # weights the config adds (e.g. arm conditioning) start from their init; optimizer and schedule start
+    # anew; the instruction match keeps the loaded lang_centre
 
 
 # Settings a resumed run may change: how long, where, and what is logged; none changes the training itself.
@@ -349,8 +350,9 @@ class Trainer:
                 f"text encoder {self.language.path} gives {self.language.dim}-d tokens but lang_dim is "
                 f"{cfg.lang_dim}; set lang_dim to match"
             )
-        # the centre of the instruction paths; a resumed run has it in its weights
-        if (cfg.policy.lang_contrast or cfg.policy.lang_readout) and self._resume_from is None:
+        # the centre of the instruction match; a resumed run has it in its weights, and a run started from
+        # another's weights (--init-from) keeps the centre those weights were trained with
+        if cfg.policy.language_match != "none" and self._resume_from is None and not tc.init_from:
             centre = instruction_centre(self.language, training_instructions(tc.data))
             self.agent.policy.lang_centre.copy_(centre.to(self.agent.policy.lang_centre))
 
@@ -458,7 +460,6 @@ class Trainer:
             "train_minutes": (self._train_s0 + elapsed - self._val_s) / 60.0,
             **{k: m[k] for k in ("trans_err_cm_median", "exact_voxel", "within_1_voxel", "within_2_cm")},
             **{k: m[k] for k in ("rot_err_deg_median", "rot_within_10_deg", "gripper_acc", "collision_acc")},
-            **({"exact_voxel_coarse": m["exact_voxel_coarse"]} if "exact_voxel_coarse" in m else {}),
         }
         a = res["assignment"]
         if a["samples"]:  # fractions of the samples whose two targets are apart (see validation.assignment)

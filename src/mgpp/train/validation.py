@@ -104,12 +104,6 @@ def _summary(rows: list[dict]) -> dict[str, float]:
         "rot_within_10_deg": float((rot <= 10.0).mean()),
         "gripper_acc": float(np.mean([r["gripper_ok"] for r in rows])),
         "collision_acc": float(np.mean([r["collision_ok"] for r in rows])),
-        # with a refine stage: the coarse peak's own voxel, before the stage moved it
-        **(
-            {"exact_voxel_coarse": float(np.mean([r["exact_coarse"] for r in rows]))}
-            if rows and "exact_coarse" in rows[0]
-            else {}
-        ),
     }
 
 
@@ -129,7 +123,6 @@ def open_loop(
     from mgpp.geometry.voxel import world_to_voxel
     from mgpp.models.decoding import Decoder
     from mgpp.models.inputs import build_inputs
-    from mgpp.models.policy import translation_argmax
 
     cfg = agent.cfg
     decoder = Decoder(decoding)
@@ -167,7 +160,6 @@ def open_loop(
             v = agent.encode(inputs)
             out = agent.act(v, inputs)
             decoded = decoder.decode(agent, v, inputs, out, remember=False)
-            coarse = None if out.fine is None else translation_argmax(out.trans).cpu().numpy()  # [B, 2, 3]
             pred_pos = np.stack([[d.arms[a].pos for a in ARMS] for d in decoded])  # [B, 2, 3]
             pred_idx = world_to_voxel(pred_pos, cfg.inputs.bounds, cfg.inputs.voxel_size)
             act, tgt = batch["action"], batch["target"]
@@ -180,10 +172,8 @@ def open_loop(
                 for a, arm in enumerate(ARMS):
                     d = decoded[j].arms[arm]
                     true_idx = tgt["trans_index"][j, a].numpy()
-                    extra = {} if coarse is None else {"exact_coarse": bool((coarse[j, a] == true_idx).all())}
                     rows.append(
                         {
-                            **extra,
                             "arm": arm,
                             "keyframe": ordinal,
                             "trans_err_cm": 100.0 * float(np.linalg.norm(d.pos - act["pos"][j, a].numpy())),
