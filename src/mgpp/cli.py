@@ -314,7 +314,6 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
     cfg = QuickstartConfig(
         task=args.task, demos=args.demos, steps=args.steps, episodes=args.episodes, out=args.out,
         workers=args.workers, method=args.method, resolution=args.resolution, replayed=args.replayed,
-        in_place_head=not args.no_in_place_head, keep_arm_order=args.keep_arm_order,
         sharp_gaussians=args.sharp_gaussians, device=args.device,
     )  # fmt: skip
     default = (cfg.demos, cfg.steps, cfg.episodes, cfg.resolution) == (50, 1200, 10, 128)
@@ -493,14 +492,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--aug-yaw",
         type=float,
         default=None,
-        help="augmentation yaw range, +- degrees (default 45, PerAct2's)",
+        help="augmentation yaw range, +- degrees (default 5, the released recipes'; PerAct2: 45)",
     )
     s.add_argument(
         "--aug-shift",
         type=float,
         default=None,
         help="augmentation translation range as a multiple of PerAct2's (+-12.5%% of the bounds in x, y; "
-        "2.5%% in z); default 1",
+        "2.5%% in z); default 0.25, the released recipes' (PerAct2: 1)",
     )
     s.add_argument(
         "--gripper-change-weight",
@@ -800,20 +799,6 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also replay the demos through the keyframe executor (`mgpp collect --replay-from`, ~1 s a demo) "
         "and train on both: the states a closed-loop policy is in",
-    )
-    s.add_argument(
-        "--no-in-place-head",
-        action="store_true",
-        help="train without policy.in_place_head, the head that keeps an arm where it is to close or open "
-        "its gripper (on by default: docs/experiments.md, runs CA and CA1)",
-    )
-    s.add_argument(
-        "--keep-arm-order",
-        type=_metres,
-        default=0.1,
-        metavar="M",
-        help="evaluate with the left arm's target at least M metres on the +y side of the right's (default "
-        "0.1; 0 = off; `mgpp eval --keep-arm-order`)",
     )
     s.add_argument(
         "--sharp-gaussians",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,16 +27,11 @@ class QuickstartConfig:
     steps: int = 1200  # training steps at the cpu preset (runs CB, CB1: 60% and 48%; 1500 steps, CA and CA1:
     # 48% and 52%, in a quarter more minutes)
     lr: float = 2e-3  # AdamW peak learning rate (mgpp train's default: 1e-3; 2e-3 fits more in few steps)
-    in_place_head: bool = True  # policy.in_place_head: the head that keeps an arm where it is to close
-    # its gripper (docs/experiments.md, runs CA and CA1: 48% and 52% where the same recipe without it,
-    # runs BI and BI1, gave 36% and 0%)
-    keep_arm_order: float = 0.1  # metres: the run recommends decoding the left arm's target at least this
-    # far on the +y side of the right arm's (config.json's decoding.arm_order_gap, which `mgpp eval` uses
-    # unless --keep-arm-order says otherwise); 0 = off
     sharp_gaussians: bool = False  # one pixel-aligned Gaussian per in-bounds front/overhead pixel
     # (configuration_mgpp.sharp_gaussians; run CD: current renders ~26 dB in bounds, 12-14 without), at
     # ~1.3x the time per training step: off so the default demo stays within 20 minutes (README)
-    augment: bool = False  # SE(3) augmentation; off, as in every run docs/experiments.md measured
+    augment: bool = False  # SE(3) augmentation; off at this budget: the released recipes' mild range
+    # gave 0/25 at 1500 steps (docs/experiments.md, run BJ), and mgpp train's default is for longer runs
     replayed: bool = False  # also train on the demos replayed through the executor (collect --replay-from)
     episodes: int = 10  # evaluation episodes (seeds 1000..)
     max_steps: int = 25  # keyframe steps per evaluation episode (RLBench2)
@@ -54,7 +49,6 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.eval.report import comparison, markdown_table, training_curves
     from mgpp.eval.rollout import EvalConfig, evaluate
     from mgpp.models.configuration_mgpp import make_config, sharp_gaussians
-    from mgpp.models.decoding import DecodingConfig, with_overrides
     from mgpp.train.checkpoint import list_checkpoints, read_config, resolve_checkpoint
     from mgpp.train.trainer import TrainConfig, Trainer, resume_conflicts
 
@@ -86,8 +80,6 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     t = time.perf_counter()
     done = max((s for s, _ in list_checkpoints(run_dir)), default=0)
     agent_cfg = make_config(cfg.method, "cpu", seed=cfg.seed)
-    policy = replace(agent_cfg.policy, in_place_head=cfg.in_place_head)
-    agent_cfg = replace(agent_cfg, policy=policy)
     if cfg.sharp_gaussians and agent_cfg.spec.gaussians:
         agent_cfg = sharp_gaussians(agent_cfg)
     tc = TrainConfig(data=[str(d) for d in data], out=str(run_dir), steps=cfg.steps, lr=cfg.lr,
@@ -102,8 +94,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
                 "rerun with its settings to continue it, or pass another --out"
             )
     if done < cfg.steps:
-        decoding = asdict(with_overrides(DecodingConfig(), arm_order_gap=cfg.keep_arm_order))
-        Trainer(agent_cfg, tc, resume=done > 0, decoding=decoding).fit()
+        Trainer(agent_cfg, tc, resume=done > 0).fit()
     times["train"] = time.perf_counter() - t
 
     log(f"[3/4] evaluating {cfg.episodes} episodes (seeds 1000..{999 + cfg.episodes}) -> {eval_dir}")
@@ -186,7 +177,7 @@ Last logged step: {_fmt(last)}
 
 ## Evaluation ({agg["n_episodes"]} episodes, at most {cfg.max_steps} keyframe steps, seeds from {info["start_seed"]})
 
-Decoding: {_decoding(info, cfg.in_place_head)}.
+Decoding: {_decoding(info, info["config"]["agent"]["policy"].get("in_place_head", False))}.
 
 {table}
 | episode | seed | success | steps | failure | seconds | video |
@@ -207,7 +198,7 @@ Full results: `eval/eval_info.json`.
 def _options(cfg: QuickstartConfig) -> str:
     from mgpp.models.configuration_mgpp import METHOD_SPECS
 
-    parts = ["the in-place head"] if cfg.in_place_head else []
+    parts = []
     if cfg.sharp_gaussians and METHOD_SPECS[cfg.method].gaussians:  # as `run` applies them
         parts.append("sharp pixel-aligned Gaussians")
     return f" with {' and '.join(parts)}" if parts else ""

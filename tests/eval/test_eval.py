@@ -68,9 +68,10 @@ def test_quickstart_leaves_eval_info_video_render_grid_and_report(quickstart):
     assert "Decoding: a no-op repeated on the next step is decoded again" in report  # avoid_noop, the default
     # the quickstart's recipe: the in-place head trained, the arms' order kept, both named in the report
     saved = json.loads((quickstart / "train" / "config.json").read_text())
-    assert saved["agent"]["policy"]["in_place_head"] is True and saved["decoding"]["arm_order_gap"] == 0.1
-    assert info["decoding"] == saved["decoding"]  # the run's recommended decoding, used by mgpp eval
-    assert "`--keep-arm-order`" in report and "`policy.in_place_head`" in report
+    # the general recipe: the cpu preset (its in-place head on) and the default decoding
+    assert saved["agent"]["policy"]["in_place_head"] is True and "decoding" not in saved
+    assert info["decoding"] == asdict(DecodingConfig())
+    assert "`--keep-arm-order`" not in report and "`policy.in_place_head`" in report
     # --sharp-gaussians: one sharp splat per in-bounds front/overhead pixel (configuration_mgpp.sharp_gaussians)
     saved = json.loads((quickstart / "train" / "config.json").read_text())["agent"]
     assert saved["render"]["eps2d"] == 0.03 and saved["render"]["beyond_bounds"] == "ignore"
@@ -160,12 +161,8 @@ def test_the_decoding_is_recorded_and_episodes_decoded_otherwise_are_rerun(quick
     out = tmp_path / "ev"
     cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=1, avoid_noop=False)
     plain = evaluate(cfg, progress=False)
-    # the run's recommended decoding (the quickstart's keep-arm-order 0.1) with the flag's override
-    assert plain["decoding"] == {
-        **asdict(DecodingConfig()),
-        "avoid_repeated_noop": False,
-        "arm_order_gap": 0.1,
-    }
+    # the run's recommended decoding (the defaults) with the flag's override
+    assert plain["decoding"] == {**asdict(DecodingConfig()), "avoid_repeated_noop": False}
     apart = evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 0.1}), progress=False)
     assert apart["decoding"]["min_arm_separation"] == 0.1
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
@@ -174,10 +171,12 @@ def test_the_decoding_is_recorded_and_episodes_decoded_otherwise_are_rerun(quick
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 2  # same decoding: reused
     moved = evaluate(EvalConfig(**{**cfg.__dict__, "avoid_noop": None}), progress=False)
     assert moved["decoding"]["avoid_repeated_noop"]  # on: the run's (the default)
-    unordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.0}), progress=False)
-    assert unordered["decoding"]["arm_order_gap"] is None  # 0 turns it off
+    ordered = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.05}), progress=False)
+    assert ordered["decoding"]["arm_order_gap"] == 0.05
+    off = evaluate(EvalConfig(**{**cfg.__dict__, "keep_arm_order": 0.0}), progress=False)
+    assert off["decoding"] == plain["decoding"]  # 0 turns it off
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert len(records) == 4  # a third and a fourth decoding: rerun
+    assert len(records) == 4  # a third and a fourth decoding: rerun; the fifth is the first's, reused
     with pytest.raises(UserError, match="min_arm_separation: must be between 0 and"):
         evaluate(EvalConfig(**{**cfg.__dict__, "min_arm_separation": 5.0}), progress=False)
 

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from mgpp.data.augment import TRANS_FRAC, YAW_DEG, SampleAugmentation
+from mgpp.data.augment import TRANS_FRAC, SampleAugmentation
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import EpisodeError
 from mgpp.data.recolour import ColourSwap, Compose
@@ -75,8 +75,10 @@ class TrainConfig:
     num_workers: int | None = None  # DataLoader worker processes per rank; None = `loader_workers`: none
     # on a CPU of 4 cores or fewer, where they compete with the model's threads, else 2
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
-    aug_yaw: float = YAW_DEG  # augmentation's yaw range, +- degrees (PerAct2: 45)
-    aug_shift: float = 1.0  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC)
+    aug_yaw: float = 5.0  # augmentation's yaw range, +- degrees (PerAct2: augment.YAW_DEG = 45; the mild
+    # range of the released lift_tray_mgpp_aug and dual_push_mgpp recipes, runs AD and AS)
+    aug_shift: float = 0.25  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC;
+    # PerAct2: 1)
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
     task_weights: dict[str, float] = field(default_factory=dict)  # task -> relative share of the draws
     # (tasks not named: 1); empty = every task drawn equally often
@@ -214,10 +216,8 @@ class Trainer:
         resume: bool = False,
         allow_new_data: bool = False,  # --resume on other --data folders than the run's (no exact resume)
         given: Collection[str] = (),  # settings the user chose (see resume_conflicts): checked on --resume
-        decoding: dict[str, Any] | None = None,  # the decoding this run recommends (a DecodingConfig as a
-        # dict, config.json's "decoding": what `mgpp eval` decodes with by default); None = the defaults
     ) -> None:
-        self.cfg, self.tc, self.decoding = agent_cfg, train_cfg, decoding
+        self.cfg, self.tc = agent_cfg, train_cfg
         self.run = Path(train_cfg.out)
         self.start_step = 0
         self.world_size = 1  # processes of the current launch (set in fit)
@@ -282,7 +282,6 @@ class Trainer:
             "train": asdict(self.tc),
             "world_size": self.world_size,
             "dataset": self.dataset_info,  # what evaluation needs: image size, and seeds it must not reuse
-            **({"decoding": self.decoding} if self.decoding is not None else {}),
         }
 
     # ------------------------------------------------------------------ set-up
