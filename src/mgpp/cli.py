@@ -301,6 +301,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_table(args: argparse.Namespace) -> int:
+    import shlex
+
+    from mgpp.eval.tables import write_table
+
+    given = [*args.runs, "--out", args.out, "--title", args.title]
+    out = write_table(args.runs, args.out, args.title, "mgpp table " + shlex.join(given))
+    print(out.read_text(), end="")
+    print(f"-> {out}")
+    return 0
+
+
 def _cmd_curves(args: argparse.Namespace) -> int:
     from mgpp.eval.report import learning_curves
 
@@ -629,8 +641,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "diagnose",
         help="open-loop accuracy and render quality of a checkpoint on stored (held-out) demos",
-        description="Decode the policy on every sample of the given dataset folders exactly as evaluation "
-        "does and compare with the expert's next keyframe: per arm translation error (cm; exact voxel, "
+        description="Decode the policy on every sample of the given dataset folders with the decoder "
+        "evaluation uses (mgpp.models.decoding, the checkpoint's recommended decoding; each sample as a "
+        "first step, so the repeated-no-op repair never acts) and compare with the expert's next keyframe: per arm translation error (cm; exact voxel, "
         "within one voxel), rotation error (deg), gripper and collision accuracy, also per keyframe; and "
         "per sample whether each arm went to its own target, both to one, or swapped (within 3 cm). For "
         "Gaussian methods also PSNR of the current render and of the leader's / follower's predicted next "
@@ -759,6 +772,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("runs", nargs="+", help="eval folders or eval_info.json files")
     s.add_argument("--out", default=".", help="output folder (default: current)")
     s.set_defaults(func=_cmd_compare)
+
+    s = sub.add_parser(
+        "table",
+        help="the paper's results table from evaluations: methods x tasks, training seeds, intervals",
+        description="Read eval_info.json files (or folders holding them), one per method and training seed, "
+        "and write a Markdown table: per method and task the mean success over training seeds with their "
+        "range and a 95%% Wilson interval over the pooled episodes, each method's average and average rank "
+        "(as the paper's Table 1), and one line per run. All files must be of one split (dev or test); a "
+        "method's training seed may appear once.",
+    )
+    s.add_argument("runs", nargs="+", help="eval folders or eval_info.json files")
+    s.add_argument(
+        "--out", default="docs/results.md", help="Markdown file to write (default docs/results.md)"
+    )
+    s.add_argument("--title", default="Success rate (%)", help="the table's heading (the split is appended)")
+    s.set_defaults(func=_cmd_table)
 
     s = sub.add_parser(
         "curves",

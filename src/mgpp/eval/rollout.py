@@ -156,7 +156,7 @@ def observation_batch(
     cameras: tuple[str, ...] | list[str],
 ) -> dict[str, Any]:
     """A live simulator observation as a collated batch of one, in `SampleDataset`'s layout (for
-    `build_inputs` and the agent's `select_action`)."""
+    `build_inputs`, the agent's `act` and the decoder)."""
     from mgpp.data.samples import keyframe_time
 
     missing = [c for c in cameras if c not in obs.cameras]

@@ -75,8 +75,9 @@ class TrainConfig:
     num_workers: int | None = None  # DataLoader worker processes per rank; None = `loader_workers`: none
     # on a CPU of 4 cores or fewer, where they compete with the model's threads, else 2
     augment: bool = True  # SE(3) augmentation of every sample (scene, actions, poses, cameras)
-    aug_yaw: float = 5.0  # augmentation's yaw range, +- degrees (PerAct2: augment.YAW_DEG = 45; the mild
-    # range of the released lift_tray_mgpp_aug and dual_push_mgpp recipes, runs AD and AS)
+    aug_yaw: float = 5.0  # augmentation's yaw range, +- degrees (PerAct2: augment.YAW_DEG = 45). The mild
+    # range of the released lift_tray_mgpp_aug and dual_push_mgpp recipes (runs AD, AS); on push_box it
+    # lost to none (run AE, dev seeds), and the five-task release trained with --no-augment
     aug_shift: float = 0.25  # augmentation's translation range, a multiple of PerAct2's (augment.TRANS_FRAC;
     # PerAct2: 1)
     gripper_change_weight: float = 4.0  # samples whose target opens/closes a gripper: drawn 4x as often
