@@ -228,13 +228,23 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             f"{task}: {agg['pc_success']:.1f}% ({agg['successes']}/{agg['n_episodes']}, 95% CI {lo:.0f}-{hi:.0f}%), "
             f"mean steps {agg['mean_steps']:.1f}{crashed}"
         )
-    if info["aggregated"]["crashed"]:
+    agg = info["aggregated"]
+    print(f"-> {Path(args.out) / 'eval_info.json'}")
+    if (
+        agg["crashed"] and agg["crashed"] == agg["n_episodes"]
+    ):  # nothing measured: a script must not read success
         print(
-            f"warning: {info['aggregated']['crashed']} episode(s) crashed inside mgpp (a bug: tracebacks above); "
+            f"mgpp eval: every one of the {agg['n_episodes']} episodes crashed inside mgpp (a bug: tracebacks "
+            "above); no success rate was measured",
+            file=sys.stderr,
+        )
+        return 1
+    if agg["crashed"]:
+        print(
+            f"warning: {agg['crashed']} episode(s) crashed inside mgpp (a bug: tracebacks above); "
             "rerun the same command to retry them",
             file=sys.stderr,
         )
-    print(f"-> {Path(args.out) / 'eval_info.json'}")
     return 0
 
 

@@ -96,8 +96,8 @@ def bar_chart(comp: dict[str, Any], path: str | Path, title: str = "success rate
 
 def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
     """Write OUT/comparison.md and OUT/comparison.png from several eval_info files; returns both paths."""
-    infos = [load_eval_info(p) for p in paths]
-    comp = comparison(infos)
+    infos = _distinct_runs(paths)
+    comp = comparison([i for i in infos if not _nothing_measured(i)])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     png = bar_chart(comp, out / "comparison.png")
@@ -115,10 +115,34 @@ def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
     return md, png
 
 
+def _distinct_runs(paths: list[str | Path]) -> list[dict[str, Any]]:
+    """The eval files of ``paths``; one given twice (the same file, or the same checkpoint evaluated on the
+    same seeds and steps) is refused in one line: it would count as a second training seed."""
+    infos, seen = [], {}
+    for path in paths:
+        info = load_eval_info(path)
+        per_task = {t: tuple(a.get("seeds", ())) for t, a in info["per_task"].items()}
+        key = (info.get("checkpoint"), info.get("max_steps"), json.dumps(per_task, sort_keys=True))
+        if key in seen:
+            raise UserError(
+                f"{path}: the same evaluation as {seen[key]} (checkpoint {key[0]}); give each run once"
+            )
+        seen[key] = str(path)
+        infos.append(info)
+    return infos
+
+
+def _nothing_measured(info: dict[str, Any]) -> bool:
+    agg = info["aggregated"]
+    return bool(agg.get("crashed")) and agg.get("crashed") == agg.get("n_episodes")
+
+
 def _crashed_note(info: dict[str, Any]) -> str:
     crashed = info["aggregated"].get("crashed", 0)  # files from before crashes were counted apart have none
     if not crashed:
         return ""
+    if _nothing_measured(info):
+        return " (every episode crashed: nothing measured, left out of the table)"
     # since the seed splits (files with "split"), a crash counts as a failure; before, it was left out
     return (
         f" ({crashed} crashed, counted as failures)"

@@ -14,7 +14,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -110,9 +110,8 @@ def check_seeds(full_config: dict, tasks: Sequence[str], start_seed: int, episod
     if not (full_config.get("dataset") or {}).get("tasks"):
         log.warning("checkpoint config lists no training seeds; cannot check evaluation seeds for overlap")
     trained = (full_config.get("dataset") or {}).get("tasks", {})
-    seeds = set(range(start_seed, start_seed + episodes))
-    for task in tasks:
-        used = seeds & set(trained.get(task, {}).get("seeds", []))
+    for task in tasks:  # the training seeds inside the evaluation range: memory of the demos, not the range
+        used = {s for s in trained.get(task, {}).get("seeds", []) if start_seed <= s < start_seed + episodes}
         if used:
             hi = max(trained[task]["seeds"])
             raise UserError(
@@ -396,6 +395,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     unknown = [t for t in cfg.tasks if t not in task_names()]
     if unknown:
         raise UserError(f"unknown task(s) {unknown}; `mgpp tasks` lists them")
+    repeated = sorted({t for t in cfg.tasks if cfg.tasks.count(t) > 1})
+    if repeated:  # the same seeds twice would count as other episodes
+        raise UserError(f"--task {', '.join(repeated)} given more than once; give each task once")
     if cfg.episodes < 1 or cfg.max_steps < 1 or cfg.workers < 1:
         raise UserError("episodes, max_steps and workers must all be >= 1")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
@@ -438,6 +440,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="eval", unit="episode", dynamic_ncols=True)
+    cfg = replace(cfg, workers=max(1, min(cfg.workers, len(jobs))))  # no idle worker processes
     threads = max(1, (os.cpu_count() or 1) // cfg.workers)
     with open(log_path, "a") as log_file:
 
