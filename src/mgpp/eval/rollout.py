@@ -24,7 +24,13 @@ import torch
 from mgpp.errors import UserError
 from mgpp.fileio import atomic_write_json
 from mgpp.geometry.voxel import voxel_extent
-from mgpp.models.decoding import Decoder, DecodingConfig, recommended_decoding, with_overrides
+from mgpp.models.decoding import (
+    LEGACY_POLICY_KEYS,
+    Decoder,
+    DecodingConfig,
+    recommended_decoding,
+    with_overrides,
+)
 from mgpp.sim.splits import eval_split
 from mgpp.sim.types import ARMS, Observation
 
@@ -36,8 +42,6 @@ START_SEED = 1000  # first evaluation seed; collection starts at 0, so defaults 
 # `mgpp eval`'s decoding flags -> the `DecodingConfig` field each overrides
 DECODING_FLAGS = {"min_arm_separation": "min_arm_separation", "keep_arm_order": "arm_order_gap",
                   "avoid_noop": "avoid_repeated_noop"}  # fmt: skip
-LEGACY_RECORD_KEYS = ("min_arm_separation", "keep_arm_order", "avoid_noop")  # episode records before
-# the Decoder held these at the top level
 
 
 @dataclass
@@ -378,7 +382,7 @@ def _done_episodes(
             d = json.loads(line)
         except json.JSONDecodeError:  # a line cut by a kill: that episode is simply redone
             continue
-        for k in LEGACY_RECORD_KEYS:
+        for k in LEGACY_POLICY_KEYS:  # records from before the Decoder held these at the top level
             d.pop(k, None)
         same = (d.pop("checkpoint", None), d.pop("max_steps", None), d.pop("decoding", None))
         if same == (checkpoint, max_steps, decoding):

@@ -65,7 +65,8 @@ class DecodingConfig:
         return tuple(r for r in REPAIRS if getattr(self, r) not in (None, False))
 
 
-LEGACY_POLICY_KEYS = ("min_arm_separation", "keep_arm_order", "avoid_noop")  # decoding once in PolicyConfig
+# decoding's settings when they lived in PolicyConfig (and at the top of eval episode records)
+LEGACY_POLICY_KEYS = ("min_arm_separation", "keep_arm_order", "avoid_noop")
 
 
 def recommended_decoding(full_config: dict) -> DecodingConfig:
