@@ -155,15 +155,10 @@ def test_in_place_keeps_the_actual_pose_and_flips_the_gripper():
 
 
 def test_a_repeated_noop_is_decoded_again_outside_the_stay_cubes_and_reset_forgets():
-    agent = FakeAgent(2)
     batch = _batch(3)
     # every row's heatmap peaks where the arms are, the grippers decoded as they are: a no-op
+    agent = FakeAgent(2, stay_at=batch)
     current = world_to_voxel(batch["pose"]["pos"], agent.cfg.inputs.bounds, S)
-    for b in range(3):
-        for j in range(2):
-            agent.trans[b, j][tuple(current[b, j])] = 50.0
-    open_now = batch["proprio"][..., 0] > 0.5
-    agent.heads[1] = torch.stack([(~open_now).float(), open_now.float()], -1) * 100.0
     decoder = Decoder()
     first = _voxels(agent, decoder(agent, batch))
     np.testing.assert_array_equal(first, current.numpy())  # the first no-op is kept
