@@ -33,6 +33,9 @@ def test_short_collection_per_task(task, tmp_path):
     frames, keys = set(rec.frame_index.tolist()), rec.keyframes.tolist()
     assert set(keys) <= frames and keys[-1] == rec.num_control_steps - 1
     assert set(range(0, rec.num_control_steps, 10)) <= frames
+    # the keyframes are the expert's decisions, where its waypoints ended: few enough that a policy has
+    # room for a retry inside the 25 keyframe steps of an evaluation
+    assert keys == rec.waypoints["reached_step"].tolist() and len(keys) <= 15
     assert len(rec.waypoints["active_arm"]) >= 2
     assert rec.frames["front"]["rgb"].shape[1:] == (RES, RES, 3)
     # every stored frame's wrist camera sits at that frame's gripper: images match their states
@@ -133,6 +136,24 @@ def test_collect_records_expert_jitter_and_refuses_to_mix_it(tmp_path):
     assert load_manifest(tmp_path)["expert_jitter"] == 0.02
     cfg.expert_jitter, cfg.episodes = 0.0, 2
     with pytest.raises(UserError, match="holds expert_jitter=0.02 but this collection asks for 0.0"):
+        collect(cfg)
+
+
+def test_collect_refuses_to_resume_a_dataset_keyed_by_pauses(tmp_path):
+    """A dataset from before the waypoint rule (no keyframe_rule: PerAct2's pauses) is not mixed into."""
+    from mgpp.data.dataset import write_manifest
+    from mgpp.errors import UserError
+
+    cfg = CollectConfig("bimanual_lift_tray", 1, tmp_path, resolution=16, cameras=("front",), progress=False)
+    collect(cfg)
+    manifest = load_manifest(tmp_path)
+    assert manifest["keyframe_rule"] == "waypoints"
+    del manifest["keyframe_rule"]
+    write_manifest(tmp_path, manifest)
+    cfg.episodes = 2
+    with pytest.raises(
+        UserError, match="holds keyframe_rule='pauses' but this collection asks for 'waypoints'"
+    ):
         collect(cfg)
 
 

@@ -20,7 +20,7 @@ from mgpp.data.episode import (
     validate_episode,
     write_episode,
 )
-from mgpp.data.keyframes import discover_keyframes, stored_frame_indices
+from mgpp.data.keyframes import discover_keyframes, stored_frame_indices, waypoint_keyframes
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -39,6 +39,7 @@ __all__ = [
     "summarize",
     "validate_dataset",
     "validate_episode",
+    "waypoint_keyframes",
     "write_episode",
     "write_manifest",
 ]

@@ -166,6 +166,9 @@ def summarize(dataset_dir: Path) -> dict:
         "success_rate": float(np.mean([bool(e["success"]) for e in eps])) if n else 0.0,
         "stored_frames": sum(int(e["num_frames"]) for e in eps),
         "keyframes_mean": float(np.mean([e["num_keyframes"] for e in eps])) if n else 0.0,
+        # where the keyframes are: "waypoints" (the expert's waypoint ends); "pauses" (PerAct2's heuristic,
+        # datasets collected before the waypoint rule)
+        "keyframe_rule": m.get("keyframe_rule", "pauses"),
         "control_steps_mean": float(np.mean([e["num_control_steps"] for e in eps])) if n else 0.0,
         "cameras": list(m["cameras"]),
         "resolution": m["resolution"],
@@ -174,6 +177,9 @@ def summarize(dataset_dir: Path) -> dict:
         "replayed_from": (m.get("replayed_from") or {}).get("data"),  # collect --replay-from's source
         "per_episode": [{k: e[k] for k in ENTRY_FIELDS} for e in eps],
     }
+
+
+_RULE_WORDS = {"waypoints": "the expert's waypoint ends", "pauses": "PerAct2's pauses and gripper changes"}
 
 
 def format_summary(summary: dict, max_rows: int = 20) -> str:
@@ -189,6 +195,7 @@ def format_summary(summary: dict, max_rows: int = 20) -> str:
         f"  episodes {s['episodes']}  success {s['successes']}/{s['episodes']}"
         f" ({100 * s['success_rate']:.1f}%)",
         f"  stored frames {s['stored_frames']}  keyframes/episode {s['keyframes_mean']:.1f}"
+        f" (at {_RULE_WORDS.get(s['keyframe_rule'], s['keyframe_rule'])})"
         f"  control steps/episode {s['control_steps_mean']:.1f}",
         f"  cameras {', '.join(s['cameras'])} at {s['resolution']}x{s['resolution']}"
         f"  instruction variations {s['instruction_variations']}",

@@ -1,7 +1,13 @@
-"""Keyframe discovery on a dense bimanual trajectory (PerAct2's heuristic) and the stored-frame schedule.
+"""Keyframes of a demo, and the stored-frame schedule.
 
-This follows PerAct2's ``_keypoint_discovery_bimanual`` (the ``max(0, i - k)`` clipped variant) exactly,
-because the policy is trained and evaluated on these keyframes and their count must match the paper's data.
+An expert demo's keyframes are where its waypoints ended (`waypoint_keyframes`): each is one decision the
+keyframe executor carries out whole (a move, then the grippers), and the state it ends in is the one a
+closed-loop policy is asked from next. RLBench2's demos hold only the dense trajectory, so PerAct2 recovers
+keyframes from it by a heuristic, gripper changes and pauses of both arms (`discover_keyframes`, its
+``_keypoint_discovery_bimanual``, the ``max(0, i - k)`` clipped variant, kept exact for trajectories without
+waypoints). On our executor's trajectories the heuristic also fires on pauses that decide nothing: an arm
+converging at its target, the fingers closing, an arm stalled against a surface it presses, every 5 frames
+while it lasts (pick_laptop: 34 keyframes for 6 waypoints; lift_tray: 9 for 3).
 """
 
 from __future__ import annotations
@@ -55,6 +61,11 @@ def discover_keyframes(
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
     return keyframes
+
+
+def waypoint_keyframes(reached_steps) -> list[int]:
+    """The keyframes of an executed demo: the control steps where its waypoints ended (step 0 is the start)."""
+    return sorted({int(s) for s in reached_steps if s > 0})
 
 
 def stored_frame_indices(num_frames: int, keyframes: list[int], every: int = 10) -> list[int]:

@@ -115,17 +115,22 @@ def grippers_open(rec: EpisodeRecord) -> np.ndarray:
 
 
 def actuating_steps(rec: EpisodeRecord, runs: list[tuple[int, int]]) -> set[int]:
-    """Control steps inside a gripper actuation: from a run's first keyframe, where a gripper command
-    flipped, up to (not including) its last, settled one. The fingers are still where they were (a
-    closing gripper still looks open) while the command says otherwise; the keyframe executor finishes
-    every actuation before it observes again, so a policy is never asked from these states."""
+    """Control steps inside a gripper actuation: from the step a gripper command flipped up to (not
+    including) the settled keyframe that ends it, the last of its run. The fingers are still where they
+    were (a closing gripper still looks open) while the command says otherwise; the keyframe executor
+    finishes every actuation before it observes again, so a policy is never asked from these states.
+    (With PerAct2's heuristic the flip is itself a keyframe, a run's first; an expert waypoint's
+    keyframe comes after its actuation.)"""
     grip = grippers_open(rec)
-    return {
-        step
-        for first, last in runs
-        if first > 0 and (grip[first] != grip[first - 1]).any()
-        for step in range(first, last)
-    }
+    flips = np.flatnonzero((grip[1:] != grip[:-1]).any(axis=-1)) + 1  # steps where a command flipped
+    steps: set[int] = set()
+    previous = 0
+    for first, last in runs:
+        inside = flips[(flips > previous) & (flips <= first)]
+        if len(inside):
+            steps.update(range(int(inside[0]), last))
+        previous = last
+    return steps
 
 
 def settled_on(rec: EpisodeRecord, step: int, target: int, grid: tuple[Bounds, int]) -> bool:
