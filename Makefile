@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # Headless GL: mgpp picks EGL, else OSMesa (src/mgpp/sim/gl.py); set MUJOCO_GL to force one.
 
-.PHONY: demo test lint format bench clean-venv
+.PHONY: demo test lint format docs bench clean-venv
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -24,10 +24,12 @@ demo: $(STAMP)
 
 # Two pytest workers with one OpenMP thread each: most tests run one core (MuJoCo, subprocess start-up),
 # and two 2-thread torch jobs on 2 cores collapse (the rasterizer: 13 ms -> 238 ms). `$(PY) -m pytest`: serial.
+# The docs build first (seconds): --strict fails on a broken link or anchor, or a page left out of the nav.
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench
 	$(VENV)/bin/ruff format --check src tests bench
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 	OMP_NUM_THREADS=1 $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
@@ -37,6 +39,10 @@ lint: $(STAMP)
 format: $(STAMP)
 	$(VENV)/bin/ruff format src tests bench
 	$(VENV)/bin/ruff check --fix src tests bench
+
+# The docs site with live reload on http://127.0.0.1:8000 (mkdocs.yml; pages under docs/).
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
 
 bench: $(STAMP)
 	$(PY) bench/sim_obs.py
