@@ -344,7 +344,8 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         f"evaluate {cfg.episodes} episodes -> renders and a report in {cfg.out}"
     )
     if default:
-        print(f"(about {EXPECTED_MINUTES} minutes on a 2-core CPU; interrupt any time, rerun to resume)")
+        low, high = EXPECTED_MINUTES
+        print(f"({low}-{high} minutes on a 2-core CPU; interrupt any time, rerun to resume)")
     else:
         print("(interrupt any time, rerun the same command to resume)")
     try:
@@ -381,6 +382,8 @@ def _task_arg(name: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mgpp.quickstart import EXPECTED_MINUTES  # light: the stages import their modules when they run
+
     p = argparse.ArgumentParser(
         prog="mgpp",
         description=textwrap.dedent(
@@ -814,8 +817,9 @@ def build_parser() -> argparse.ArgumentParser:
         "quickstart",
         help="the main job at a small scale (what `make demo` runs)",
         description="Collect demos of one task, train the agent at the cpu preset, evaluate a few episodes "
-        "(with videos), render prediction grids and write OUT/report.md. Defaults take about 18 minutes on a "
-        "2-core CPU; flags scale it up. Every stage resumes when the command is rerun.",
+        "(with videos), render prediction grids and write OUT/report.md. Defaults take "
+        f"{EXPECTED_MINUTES[0]}-{EXPECTED_MINUTES[1]} minutes on a 2-core CPU after the install, depending on "
+        "the host (docs/demo.md); flags scale it up. Every stage resumes when the command is rerun.",
     )
     s.add_argument(
         "--task", default="bimanual_lift_tray", type=_task_arg, help="task (default bimanual_lift_tray)"

@@ -14,8 +14,9 @@ from typing import Any
 
 from mgpp.errors import UserError
 
-EXPECTED_MINUTES = 18  # default run on the 2-core development machine, without the install: 11.7 min at
-# ~2.1 training steps/s, 17.7 at 1.27 steps/s (docs/performance.md, a fresh clone at 37af2a2)
+EXPECTED_MINUTES = (12, 18)  # default run on the 2-core development machine, without the install: 11.7 min at
+# ~2.1 training steps/s, 17.7 at 1.27 steps/s (docs/performance.md, a fresh clone at 37af2a2); the CLI's
+# help and its first line say this range, docs/demo.md the latest measurement
 
 
 @dataclass
