@@ -6,14 +6,14 @@ subcommand fails this test, naming the file and line.
 
 Where commands are read:
 - README.md and every page under docs/ except docs/experiments.md and docs/configs/retired/. The
-  experiments log is historical: its commands are the ones each run used, some with flags removed on
-  purpose since (e.g. `--no-in-place-head`, `--keep-arm-order` as the demo once used it), and they stay
-  as they ran.
+  experiments log is historical: each command is written as its run used it at its commit, with the
+  log's shorthands (a brace list for two runs, `[a | b]` for alternatives, `--task ...` for tasks
+  elided) and any option removed since, and the log is not rewritten.
 - Code blocks fenced with no language or with bash/sh/shell/console/text (python blocks are skipped),
-  one shell line at a time: a trailing backslash continues the line, `#` starts a comment, and
-  `&&`, `||`, `;` and `|` separate commands. A command is what follows `mgpp` (or `.venv/bin/mgpp`)
-  at the start of a command (after `VAR=value` words and shell words such as `time`, `do`), or `-m mgpp.cli` anywhere (as in
-  `torchrun --nproc_per_node 2 -m mgpp.cli train ...`).
+  one shell line at a time: a trailing backslash continues the line, `#` starts a comment, and `&&`,
+  `||`, `;` and `|` separate commands. A command is what follows `mgpp` (or `.venv/bin/mgpp`) at the
+  start of a command (after `VAR=value` words and shell words such as `time`, `do`), or `-m mgpp.cli`
+  anywhere (as in `torchrun --nproc_per_node 2 -m mgpp.cli train ...`).
 - Inline code that holds such a command (`mgpp eval --checkpoint ...`), also when it wraps onto the
   next line of the paragraph.
 
@@ -22,14 +22,14 @@ How to write a command so that it is read as meant (the convention):
   Write `...` where arguments are left out on purpose (`mgpp train ... --val-data DIR`): then every
   option given must still exist for that subcommand and take a valid value, but required ones may be
   missing.
-- Inline code in prose often shows one option (`mgpp eval --workers 2`), so there the subcommand, every
-  option and every value are checked, required arguments are not. Put a command meant to be copied in a
-  code block.
-- `mgpp SUBCOMMAND` alone in inline code (and `mgpp dataset inspect`) names the subcommand. A word after
-  `mgpp` that ends in a colon is one of mgpp's messages (`mgpp eval: error: ...`), not a command.
+- Inline code in prose often names a subcommand (`mgpp eval`) or shows one option (`mgpp eval --workers
+  2`), so there the subcommand, every option and every value are checked, required arguments are not.
+  Put a command meant to be copied in a code block. A word after `mgpp` that ends in a colon is one of
+  mgpp's messages (`mgpp eval: error: ...`), not a command.
 - Placeholders: a word in capitals (S, OUT, RUN, TASK, DIR2), a word with a shell variable in it ($t,
-  bimanual_$t, data/${t}_train) or words in angle brackets (<the demo's folder>) stand for a value, and are replaced by one the argument accepts
-  (its first choice, a task name for --task, else 1). Inside a path (data/T_train) a capital is text.
+  bimanual_$t, data/${t}_train) or words in angle brackets (<the demo's folder>) stand for a value, and
+  are replaced by one the argument accepts (its first choice, a task name for --task, else 1). Inside a
+  path (data/T_train) a capital is text.
 - `{a,b}` lists expand as bash expands them; `[--flag V]` marks an optional part and is read as
   `--flag V`.
 """
@@ -288,14 +288,6 @@ def check(command: Command) -> None:
     if words[0] not in subs:
         raise CommandError(f"unknown subcommand {words[0]!r} (mgpp has {', '.join(subs)})")
     sub = subs[words[0]]
-    mention = len(words) == 1 or (words[0] == "dataset" and len(words) == 2)
-    if command.inline and mention:
-        if len(words) == 2:
-            _fill_placeholders(sub, words[1:])  # the action word must be a valid choice below
-            choices = next(a for a in sub._actions if not a.option_strings).choices
-            if words[1] not in choices:
-                raise CommandError(f"mgpp dataset: unknown action {words[1]!r}")
-        return
     fragment = command.inline or "..." in words
     words = [w for w in words if w != "..."]
     if fragment:
@@ -316,7 +308,7 @@ def failures(commands: list[Command]) -> list[str]:
         try:
             check(c)
         except CommandError as e:
-            out.append(f"{c.source}: `mgpp {' '.join(c.args)}`\n    -> {e}")
+            out.append(f"{c.source}: `{c.text}`\n    -> {e}")
     return out
 
 
@@ -349,7 +341,7 @@ mgpp eval --checkpoint checkpoints/lift_tray_mgpp --task bimanual_lift_tray --ou
 
 def test_a_planted_unknown_flag_fails():
     commands = commands_in_markdown(PLANTED, "planted.md")
-    assert [c.args[0] for c in commands] == ["collect", "eval", "tasks"]  # `mgpp tasks`: a mention
+    assert [c.args[0] for c in commands] == ["collect", "eval", "tasks"]  # `mgpp tasks` inline, too
     bad = failures(commands)
     assert len(bad) == 1 and "planted.md:6" in bad[0] and "--bogus-flag" in bad[0], bad
 
