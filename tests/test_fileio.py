@@ -1,0 +1,103 @@
+"""The OS locks every writer shares (collect, train, eval, the C++ build): one holder, its pid named, a
+killed holder never blocks, a refused run leaves no empty folder; folders that cannot be made are one line."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from mgpp.errors import UserError
+from mgpp.fileio import FolderBusy, file_lock, lock_file, make_dir, writer_lock
+
+HOLD = "import sys, time; from mgpp.fileio import writer_lock\nwith writer_lock(sys.argv[1], 'train'):\n    print('held', flush=True); time.sleep(600)"
+
+
+def test_a_second_writer_is_refused_at_once_naming_the_holder_and_a_killed_holder_never_blocks(tmp_path):
+    run = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        t0 = time.time()
+        with pytest.raises(FolderBusy) as e, writer_lock(run, "train"):
+            pass
+        assert str(e.value) == f"{run} is being written by another mgpp train (pid {holder.pid})"
+        assert e.value.pid == str(holder.pid) and time.time() - t0 < 1  # at once, never waits
+        with writer_lock(run, "eval"):  # another command's lock: evaluating into a run folder is allowed
+            pass
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    with writer_lock(run, "train"):  # the kernel dropped the killed holder's lock
+        assert lock_file(run, "train").read_text() == str(os.getpid())
+
+
+def test_a_folder_the_lock_made_is_removed_when_nothing_was_written(tmp_path):
+    fresh = tmp_path / "a" / "b"
+    with pytest.raises(UserError, match="bad flag"), writer_lock(fresh, "train"):
+        assert lock_file(fresh, "train").is_file()
+        raise UserError("bad flag")  # a refusal after the lock: the folder goes again
+    assert not fresh.exists() and (tmp_path / "a").is_dir()
+    with writer_lock(fresh, "train"):
+        (fresh / "metrics.jsonl").write_text("{}\n")
+    assert (fresh / "metrics.jsonl").is_file()  # something written: all stays
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    with writer_lock(existing, "eval"):
+        pass
+    assert existing.is_dir()  # the user's folder is never removed
+
+
+def test_a_lock_file_removed_by_its_last_holder_is_not_shared(tmp_path, monkeypatch):
+    """A waiter that opened the lock file before its holder removed it must not count that lock: it
+    retries on the path's new file, so two writers never hold two different files of one name."""
+    import mgpp.fileio as fileio
+
+    path = tmp_path / "x.lock"
+    real_flock, removed = fileio.fcntl.flock, []
+
+    def flock_after_removal(fd, op):  # the holder removes the file between our open and our lock
+        if not removed:
+            removed.append(True)
+            path.unlink()
+        return real_flock(fd, op)
+
+    monkeypatch.setattr(fileio.fcntl, "flock", flock_after_removal)
+    with file_lock(path):
+        assert path.is_file() and path.read_text() == str(os.getpid())
+
+
+def test_a_waiting_lock_is_told_the_holder_then_gets_it(tmp_path):
+    path = tmp_path / "build" / ".lock"
+    told, got = [], threading.Event()
+
+    def waiter() -> None:
+        with file_lock(path, on_wait=told.append):
+            got.set()
+
+    with file_lock(path):
+        thread = threading.Thread(target=waiter)
+        thread.start()
+        time.sleep(0.3)
+        assert not got.is_set() and told == [str(os.getpid())]
+    thread.join(timeout=10)
+    assert got.is_set()
+    with pytest.raises(FolderBusy, match="held by pid"), file_lock(path), file_lock(path, wait=False):
+        pass
+
+
+@pytest.mark.parametrize("where", ["/proc/mgpp-test/x", "FILE/x"])
+def test_a_folder_that_cannot_be_made_is_one_line(tmp_path, where):
+    (tmp_path / "FILE").write_text("x")
+    folder = where.replace("FILE", str(tmp_path / "FILE"))
+    with pytest.raises(UserError, match=f"^cannot create folder {re.escape(folder)} ") as e:
+        make_dir(folder)
+    assert "\n" not in str(e.value)
+    with pytest.raises(UserError, match="cannot create folder"), writer_lock(folder, "collect"):
+        pass
