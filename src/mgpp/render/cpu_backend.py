@@ -1,17 +1,25 @@
 """C++/OpenMP CPU rasterizer (csrc/rasterize_cpu.cpp): built on first use, cached, with a hand-written backward.
 
-The build (~30 s on 2 cores) happens once per source/compiler-flags/torch/CPU combination and is cached
-under `<cache>/torch_extensions/` (see mgpp.cache); later processes load it in milliseconds.
-`make` builds it at install time (`python -m mgpp.render.build`).
+The build (~30 s on 2 cores) happens once per combination of everything that goes into it (`build_inputs`:
+the source, flags, compiler, torch's version and include paths, Python, the CPU) and is cached under
+`<cache>/torch_extensions/<name keyed by them>/` (see mgpp.cache); later processes load it in
+milliseconds. The source is compiled from a copy inside that folder, so two checkouts or environments
+with the same inputs share one build, and two with different inputs never rebuild each other's
+(PyTorch's ninja build rebuilds in place whenever its command line changes, e.g. another include path).
+The build and the load run under that folder's file lock: no process loads a library another is
+writing. `make` builds it at install time (`python -m mgpp.render.build`).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import os
 import platform
+import subprocess
 import sys
+import sysconfig
 import threading
 import warnings
 from pathlib import Path
@@ -21,6 +29,7 @@ import torch
 from torch import Tensor
 
 from mgpp.cache import cache_root
+from mgpp.fileio import atomic_write, file_lock
 from mgpp.render.projection import (
     ALPHA_MAX,
     ALPHA_MIN,
@@ -54,15 +63,67 @@ def _cpu_signature() -> str:
         return platform.processor() or platform.machine()
 
 
+@functools.cache
+def _compiler() -> str:
+    """The C++ compiler cpp_extension runs ($CXX, else c++) and its version line."""
+    cxx = os.environ.get("CXX", "c++")
+    try:
+        done = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=30)
+        return f"{cxx} {done.stdout.splitlines()[0] if done.stdout else done.returncode}"
+    except (OSError, subprocess.TimeoutExpired):
+        return f"{cxx} (not found)"
+
+
+def build_inputs() -> list[str]:
+    """Everything the compiled library depends on, one line each: a change to any gives another build folder."""
+    from torch.utils import cpp_extension
+
+    return [
+        f"source {hashlib.sha256(SOURCE.read_bytes()).hexdigest()}",
+        f"flags {' '.join(CFLAGS)} | {' '.join(LDFLAGS)}",
+        f"compiler {_compiler()}",
+        f"torch {torch.__version__} {' '.join(cpp_extension.include_paths())}",  # also where its libs lie
+        f"python {sys.version} {sysconfig.get_paths()['include']}",
+        f"cpu {_cpu_signature()}",
+    ]
+
+
 def extension_name() -> str:
-    key = "\n".join(
-        [SOURCE.read_text(), " ".join(CFLAGS + LDFLAGS), torch.__version__, sys.version, _cpu_signature()]
-    )
+    key = "\n".join(build_inputs())
     return "mgpp_rasterize_cpu_" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
 def build_dir() -> Path:
     return cache_root() / "torch_extensions" / extension_name()
+
+
+BUILD_LOCK = ".mgpp-build.lock"  # in build_dir(): held while a process builds or loads the library
+
+
+def _load_locked(out: Path, verbose: bool) -> ModuleType:
+    """Build (if needed) and load the library in ``out``, holding its lock; waits for another builder."""
+    from torch.utils import cpp_extension
+
+    def waiting(pid: str) -> None:
+        log.warning(
+            "mgpp.render: waiting for pid %s, which builds or loads the C++ rasterizer in %s", pid, out
+        )
+
+    with file_lock(out / BUILD_LOCK, on_wait=waiting):
+        source = out / SOURCE.name  # the same path in every checkout: ninja sees one command line
+        text = SOURCE.read_bytes()
+        if not source.is_file() or source.read_bytes() != text:
+            atomic_write(source, text)
+        if not any(out.glob("*.so")):
+            log.warning("mgpp.render: compiling the C++ CPU rasterizer once (~30 s) into %s", out)
+        return cpp_extension.load(
+            name=out.name,
+            sources=[str(source)],
+            extra_cflags=list(CFLAGS),  # copies: cpp_extension appends to the lists it gets
+            extra_ldflags=list(LDFLAGS),
+            build_directory=str(out),
+            verbose=verbose,
+        )
 
 
 def load(verbose: bool = False) -> ModuleType:
@@ -73,22 +134,8 @@ def load(verbose: bool = False) -> ModuleType:
             return _module
         if _error is not None:
             raise RuntimeError(_error)
-        from torch.utils import cpp_extension
-
-        out = build_dir()
-        out.mkdir(parents=True, exist_ok=True)
-        cached = any(out.glob("*.so"))
-        if not cached:
-            log.warning("mgpp.render: compiling the C++ CPU rasterizer once (~30 s) into %s", out)
         try:
-            _module = cpp_extension.load(
-                name=extension_name(),
-                sources=[str(SOURCE)],
-                extra_cflags=list(CFLAGS),  # copies: cpp_extension appends to the lists it gets
-                extra_ldflags=list(LDFLAGS),
-                build_directory=str(out),
-                verbose=verbose,
-            )
+            _module = _load_locked(build_dir(), verbose)
         except Exception as exc:  # compiler missing, ninja missing, compile error: all mean "no fast path"
             lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
             errors = [ln for ln in lines if "error" in ln.lower() and "Error building extension" not in ln]
