@@ -192,6 +192,40 @@ def test_foreign_task_episode_is_not_adopted(tmp_path):
     assert [a["seed"] for a in manifest["attempts"]] == [0] and validate_dataset(out) == []
 
 
+def test_a_file_set_aside_never_replaces_one_set_aside_before(tmp_path, make_record, capsys):
+    from mgpp.data.collect import _adopt_orphans
+    from mgpp.data.dataset import episode_path
+    from mgpp.data.episode import write_episode
+
+    rec = make_record(seed=0)
+    manifest = {
+        "task": rec.task,
+        "resolution": rec.resolution,
+        "cameras": rec.cameras,
+        "episodes": [],
+        "attempts": [],
+    }
+    rejected = tmp_path / "rejected"
+    rejected.mkdir()
+    earlier = {
+        name: f"set aside by an earlier run: {name}".encode()
+        for name in ("episode_000007.h5", "episode_000007.1.h5")
+    }
+    for name, data in earlier.items():
+        (rejected / name).write_bytes(data)
+    stray = episode_path(tmp_path, 7)  # not the next index: set aside, not adopted
+    stray.parent.mkdir()
+    write_episode(stray, rec)
+    stray_bytes = stray.read_bytes()
+    _adopt_orphans(tmp_path, manifest)
+    assert not stray.exists() and manifest["episodes"] == []
+    assert all(
+        (rejected / name).read_bytes() == data for name, data in earlier.items()
+    )  # nothing overwritten
+    assert (rejected / "episode_000007.2.h5").read_bytes() == stray_bytes
+    assert "to rejected/episode_000007.2.h5 (expected episode_000000.h5)" in capsys.readouterr().err
+
+
 def test_second_collection_on_one_folder_exits_at_once(tmp_path):
     out, n = tmp_path / "ds", 2
     first = subprocess.Popen(_collect_cmd(out, n), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

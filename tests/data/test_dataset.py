@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -181,3 +182,36 @@ def test_foreign_episode_in_the_manifest_stops_the_sample_index(dataset, make_re
         build_samples(dataset)
     assert info.value.path == episode_path(dataset, 1).resolve()
     assert any("task" in p for p in validate_dataset(dataset))
+
+
+def test_an_episode_or_a_folder_given_twice_is_refused_not_counted_twice(dataset, tmp_path_factory):
+    from mgpp.data.samples import build_samples
+    from mgpp.errors import UserError
+
+    once = len(build_samples(dataset))
+    link = tmp_path_factory.mktemp("links") / "same_folder"
+    link.symlink_to(dataset)
+    assert len(build_samples(link)) == once
+    for dirs, said in (
+        ([dataset, dataset], f"{dataset} is given twice"),
+        ([dataset, link], "are one folder"),
+    ):
+        with pytest.raises(UserError, match=f"^--data: .*{said}.*; give each dataset once") as e:
+            build_samples(dirs)
+        assert "\n" not in str(e.value)
+    m = load_manifest(dataset)
+    write_manifest(dataset, {**m, "episodes": [*m["episodes"], dict(m["episodes"][1])]})
+    twice = f"{episode_path(dataset, 1).resolve()} is listed twice (entries 1 and 3"
+    with pytest.raises(UserError, match=re.escape(twice)):
+        build_samples(dataset)
+    s = summarize(dataset)  # inspect counts it once and says so
+    assert s["episodes"] == 3 and s["successes"] == 2 and s["repeated"] == ["episodes/episode_000001.h5"]
+    assert "lists episodes/episode_000001.h5 more than once, counted once" in format_summary(s)
+    assert any("listed twice in manifest" in p for p in validate_dataset(dataset))
+    # another name for the same file (a symlinked episode) is the same episode
+    (dataset / "episodes" / "alias.h5").symlink_to(episode_path(dataset, 1))
+    write_manifest(
+        dataset, {**m, "episodes": [*m["episodes"], {**m["episodes"][1], "file": "episodes/alias.h5"}]}
+    )
+    with pytest.raises(UserError, match=re.escape(twice)):
+        build_samples(dataset)

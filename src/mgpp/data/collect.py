@@ -32,7 +32,6 @@ from mgpp.data.dataset import (
     load_manifest,
     manifest_disagreements,
     write_manifest,
-    writer_lock,
 )
 from mgpp.data.episode import (
     SCHEMA_VERSION,
@@ -45,6 +44,7 @@ from mgpp.data.episode import (
 )
 from mgpp.data.keyframes import stored_frame_indices, waypoint_keyframes
 from mgpp.errors import UserError
+from mgpp.fileio import writer_lock
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
 from mgpp.sim.splits import SPLITS, check_demo_seeds
 from mgpp.sim.types import ARMS, CAMERAS
@@ -210,6 +210,16 @@ def _foreign(rec: EpisodeRecord, manifest: dict) -> str | None:
     return None
 
 
+def _free_name(folder: Path, name: str) -> Path:
+    """``folder/name``, or ``folder/<stem>.1<suffix>``, ``.2``, ... if taken: a file set aside never
+    replaces one set aside before (the collection holds the folder's lock, so no one else adds any)."""
+    path, k = folder / name, 0
+    while path.exists() or path.is_symlink():
+        k += 1
+        path = folder / f"{Path(name).stem}.{k}{Path(name).suffix}"
+    return path
+
+
 def _adopt_orphans(out: Path, manifest: dict) -> None:
     """Enter episode files that were written but not yet listed (killed between rename and manifest)."""
     listed = {e["file"] for e in manifest["episodes"]}
@@ -228,8 +238,9 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
             rec, problem = None, str(e)
         if problem is not None:  # only the next index can be an interrupted run's orphan: set others aside
             (out / REJECTED).mkdir(exist_ok=True)
-            path.rename(out / REJECTED / path.name)
-            print(f"collect: moved {path} to {REJECTED}/ ({problem})", file=sys.stderr)
+            moved = _free_name(out / REJECTED, path.name)
+            path.rename(moved)
+            print(f"collect: moved {path} to {REJECTED}/{moved.name} ({problem})", file=sys.stderr)
             continue
         manifest["episodes"].append(episode_entry(index, rec))
         if all(a["seed"] != rec.seed for a in manifest["attempts"]):
@@ -238,13 +249,13 @@ def _adopt_orphans(out: Path, manifest: dict) -> None:
 
 def _replay_demos(cfg: CollectConfig) -> list[Path]:
     """The episode files of ``cfg.replay_from``'s demos, in order (one attempt each)."""
-    from mgpp.data.dataset import entry_path
+    from mgpp.data.dataset import listed_files
 
     src = Path(cfg.replay_from)
     manifest = load_manifest(src)
     if manifest["task"] != cfg.task:
         raise UserError(f"collect: --replay-from {src} holds {manifest['task']} demos, not {cfg.task}")
-    return [entry_path(src, e) for e in manifest["episodes"]]
+    return [path for _, path in listed_files(src, manifest)]  # a demo listed twice is refused
 
 
 def make_env(cfg: CollectConfig):
@@ -304,7 +315,7 @@ def collect(cfg: CollectConfig) -> dict:
         raise UserError(f"collect: --out {out} is a file, not a dataset folder")
     if cfg.replay_from is None:
         check_demo_seeds(cfg.seed)  # before the simulator starts: a bad --seed fails at once
-    with writer_lock(out):
+    with writer_lock(out, "collect"):  # one writer per folder; a killed one never blocks
         return _collect_locked(cfg, out)
 
 

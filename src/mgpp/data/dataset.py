@@ -6,22 +6,20 @@ truth, and ``validate_dataset`` checks the two agree.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from mgpp.data.episode import SCHEMA_VERSION, EpisodeError, EpisodeRecord, read_episode, validate_episode
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write_json
+from mgpp.fileio import FolderBusy, atomic_write_json, lock_file
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes"
-LOCK = ".collect.lock"  # held (flock) by the one `mgpp collect` writing the folder
+LOCK = lock_file("", "collect").name  # held (flock) by the one `mgpp collect` writing the folder
 MANIFEST_FIELDS = (
     "schema_version",
     "task",
@@ -91,6 +89,37 @@ def entry_path(dataset_dir: Path, entry: object) -> Path:
     return path
 
 
+def listed_files(dataset_dir: Path, manifest: dict) -> list[tuple[dict, Path]]:
+    """(entry, resolved file) of each of the manifest's episode entries, in order (`entry_path`); a one-line
+    UserError if two entries name one file (also through a symlink): every reader would count it twice."""
+    first: dict[Path, int] = {}
+    out = []
+    for k, entry in enumerate(manifest["episodes"]):
+        path = entry_path(dataset_dir, entry)
+        if path in first:
+            raise UserError(
+                f"{Path(dataset_dir).resolve() / MANIFEST}: {path} is listed twice (entries {first[path]} and {k} "
+                "of 'episodes', from 0); a manifest lists each episode once (`mgpp dataset validate` lists "
+                "every problem)"
+            )
+        first[path] = k
+        out.append((entry, path))
+    return out
+
+
+def distinct_folders(dirs: Sequence[Path | str], flag: str = "--data") -> list[Path]:
+    """The dataset folders resolved (symlinks followed); a one-line UserError if two name one folder
+    (``D D``, or D and a link to D): its episodes would be indexed, and trained on, twice."""
+    first: dict[Path, str] = {}
+    for d in dirs:
+        r = Path(d).resolve()
+        if r in first:
+            same = f"{d} is given twice" if str(d) == first[r] else f"{first[r]} and {d} are one folder ({r})"
+            raise UserError(f"{flag}: {same}; give each dataset once (its episodes would count twice)")
+        first[r] = str(d)
+    return list(first)
+
+
 def manifest_disagreements(rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> list[str]:
     """What an episode file says differently from its dataset's manifest: task, resolution or cameras (a
     foreign episode), and every field of its manifest ``entry`` (e.g. a seed a run would record wrongly)."""
@@ -122,31 +151,8 @@ def write_manifest(dataset_dir: Path, manifest: dict) -> None:
     atomic_write_json(Path(dataset_dir) / MANIFEST, manifest, indent=1)
 
 
-class DatasetBusy(UserError):
-    """Another process holds the dataset folder's writer lock."""
-
-
-@contextlib.contextmanager
-def writer_lock(dataset_dir: Path) -> Iterator[None]:
-    """Hold the folder's exclusive writer lock for the ``with`` body, or raise DatasetBusy at once.
-
-    An OS file lock (flock): the kernel drops it when the holder exits, killed or not, so a crashed
-    collection never blocks the next one. The holder's pid is written into the lock file for the message.
-    """
-    d = Path(dataset_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    fd = os.open(d / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            raise DatasetBusy(f"{d} is being written by another mgpp collect (pid {pid})") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
+# Another process holds the dataset folder's writer lock (`mgpp.fileio.writer_lock(DIR, "collect")`).
+DatasetBusy = FolderBusy
 
 
 def _disk_bytes(dataset_dir: Path) -> int:
@@ -156,7 +162,11 @@ def _disk_bytes(dataset_dir: Path) -> int:
 def summarize(dataset_dir: Path) -> dict:
     """Counts from the manifest plus the bytes on disk; no episode file is opened."""
     m = load_manifest(dataset_dir)
-    eps = m["episodes"]
+    eps, seen, repeated = [], set(), []  # an entry listed twice is counted once, and said so
+    for e in m["episodes"]:
+        file = os.path.normpath(str(e.get("file"))) if isinstance(e, dict) else repr(e)
+        (repeated if file in seen else eps).append(e)
+        seen.add(file)
     n = len(eps)
     return {
         "dir": str(dataset_dir),
@@ -176,6 +186,7 @@ def summarize(dataset_dir: Path) -> dict:
         "mib": _disk_bytes(dataset_dir) / 2**20,
         "replayed_from": (m.get("replayed_from") or {}).get("data"),  # collect --replay-from's source
         "per_episode": [{k: e[k] for k in ENTRY_FIELDS} for e in eps],
+        "repeated": [str(e.get("file")) if isinstance(e, dict) else repr(e) for e in repeated],
     }
 
 
@@ -201,6 +212,11 @@ def format_summary(summary: dict, max_rows: int = 20) -> str:
         f"  instruction variations {s['instruction_variations']}",
         f"  on disk {s['mib']:.2f} MiB",
     ]
+    if s.get("repeated"):
+        lines.append(
+            f"  warning: the manifest lists {', '.join(s['repeated'][:3])}{' ...' if len(s['repeated']) > 3 else ''} "
+            f"more than once, counted once above; training refuses it (`mgpp dataset validate {s['dir']}`)"
+        )
     if 0 < s["episodes"] <= max_rows:
         lines.append("  index    seed  success  frames  keyframes  steps")
         for e in s["per_episode"]:

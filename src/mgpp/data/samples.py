@@ -20,7 +20,7 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset, get_worker_info
 
-from mgpp.data.dataset import check_belongs, entry_path, load_manifest
+from mgpp.data.dataset import check_belongs, distinct_folders, listed_files, load_manifest
 from mgpp.data.episode import IMAGE_FIELDS, READ_ERRORS, EpisodeError, EpisodeRecord, read_episode
 from mgpp.data.labels import DEFAULT_CLASSES, instance_labels
 from mgpp.geometry.discretize import ROTATION_RESOLUTION, discretize_arm
@@ -216,10 +216,9 @@ def build_samples(
     """
     dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
     samples: list[Sample] = []
-    for d in map(Path, dirs):
+    for d in distinct_folders(dirs):  # a folder given twice, or an episode listed twice, is refused
         manifest = load_manifest(d)
-        for entry in manifest["episodes"]:
-            path = entry_path(d, entry)
+        for entry, path in listed_files(d, manifest):
             rec = read_episode(path, load_images=False)
             check_belongs(path, rec, manifest, entry)
             for cam in cameras or ():

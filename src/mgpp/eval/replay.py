@@ -80,14 +80,13 @@ def replay_episode(env: Any, rec: Any, cfg: ReplayConfig) -> ReplayEpisode:
 
 def replay(cfg: ReplayConfig, progress: bool = True) -> dict[str, Any]:
     """Replay every episode of the folders; writes OUT/replay_info.json and returns its content."""
-    from mgpp.data.dataset import entry_path, load_manifest
+    from mgpp.data.dataset import distinct_folders, listed_files, load_manifest
     from mgpp.data.episode import read_episode
     from mgpp.sim.env import BimanualEnv
 
     jobs = []
-    for d in map(Path, cfg.data):
-        entries = load_manifest(d)["episodes"]
-        jobs += [entry_path(d, e) for e in entries[: cfg.episodes]]
+    for d in distinct_folders(cfg.data):  # nothing replayed, or counted, twice
+        jobs += [path for _, path in listed_files(d, load_manifest(d))[: cfg.episodes]]
     if not jobs:
         raise UserError(f"replay: no episodes in {cfg.data}")
     bar = None
