@@ -282,6 +282,27 @@ def test_missing_and_corrupt_files_name_the_path(tmp_path):
     assert load_checkpoint(folder, model)["step"] == 4  # weights alone still load
 
 
+def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(tmp_path):
+    model, opt = make(0)
+    with torch.no_grad():
+        model.hidden.weight[0, 1] = float("nan")
+        model.hidden.weight[2, 3] = float("-inf")
+    folder = save_checkpoint(tmp_path / "run", 1, model, opt, {})
+    fresh, fresh_opt = make(1)
+    before = {k: v.clone() for k, v in fresh.state_dict().items()}
+    for load in (
+        lambda: load_checkpoint(tmp_path / "run", fresh, fresh_opt),  # eval, --resume
+        lambda: load_weights(tmp_path / "run", fresh),  # --init-from
+        lambda: export_release(tmp_path / "run", tmp_path / "release"),
+    ):
+        with pytest.raises(CheckpointError) as e:
+            load()
+        msg = one_line(e, folder / "model.safetensors")
+        assert "tensor hidden.weight holds 2 NaN or inf values of 16" in msg
+    assert all(torch.equal(before[k], v) for k, v in fresh.state_dict().items())  # nothing was loaded
+    assert not (tmp_path / "release").exists()
+
+
 def test_shape_mismatch_names_the_key(tmp_path):
     model, _ = make(0, width=4)
     save_checkpoint(tmp_path, 0, model, None, {})

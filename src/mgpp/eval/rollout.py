@@ -88,17 +88,13 @@ class EpisodeResult:
 
 def load_agent(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, dict, Path, int]:
     """(agent in eval mode, the run's full config dict, checkpoint folder, its training step)."""
-    from mgpp.models.configuration_mgpp import AgentConfig
+    from mgpp.models.configuration_mgpp import run_agent_config
     from mgpp.models.modeling_mgpp import MGPPAgent
     from mgpp.train.checkpoint import load_checkpoint, read_config, resolve_checkpoint
 
     path = resolve_checkpoint(Path(checkpoint))
     full = read_config(path)
-    try:
-        cfg = AgentConfig.from_dict(full["agent"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{path / 'config.json'}: {e}") from None
-    agent = MGPPAgent(cfg)
+    agent = MGPPAgent(run_agent_config(full, path / "config.json"))  # types checked: one line naming the key
     state = load_checkpoint(path, agent, restore_rng=False)
     return agent.to(device).eval(), full, path, int(state["step"])
 

@@ -7,7 +7,10 @@ checkpoint's config.json holds.
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
+import types
+import typing
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -137,8 +140,20 @@ class AgentConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> AgentConfig:
-        return _from_dict(cls, d)
+    def from_dict(cls, d: dict[str, Any], path: str = "agent") -> AgentConfig:
+        """The config of a JSON object (``path``: what messages call it); one-line UserError if it does not fit."""
+        return _from_dict(cls, d, path)
+
+
+def run_agent_config(full: Any, where: object) -> AgentConfig:
+    """The agent config of a run's config.json content ``full``, read from ``where``: a UserError naming
+    that file, the key and the value if it is missing or malformed (`check_config_types`)."""
+    if not isinstance(full, dict) or "agent" not in full:
+        raise UserError(f"{where}: no 'agent' section (is this a config.json that mgpp train wrote?)")
+    try:
+        return AgentConfig.from_dict(full["agent"])
+    except (TypeError, ValueError) as e:  # ValueError: UserError, or a dataclass's own check
+        raise UserError(f"{where}: {e}") from None
 
 
 MOVED = object()  # a retired key whose value now lives elsewhere: accepted whatever it is
@@ -180,9 +195,80 @@ def _migrate(cls_name: str, d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
-def _from_dict(cls: type, d: dict[str, Any]) -> Any:
-    """Nested dataclass from a JSON dict; tuples come back as tuples; unknown keys are an error, retired
-    ones (`RETIRED_KEYS`) are accepted when off and refused, in one line, when on."""
+def _type_name(hint: Any) -> str:
+    """A field's type as a config.json reader would say it: bool, a list of str, int or null, ..."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is type(None):
+        return "null"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in args)
+    if origin in (tuple, list, collections.abc.Sequence):
+        inner = {a for a in args if a is not Ellipsis}
+        return f"a list of {_type_name(inner.pop())}" if len(inner) == 1 else "a list"
+    if origin is dict:
+        return f"an object of {_type_name(args[1])} values" if args else "an object"
+    if dataclasses.is_dataclass(hint):
+        return f"an object ({hint.__name__})"
+    return getattr(hint, "__name__", str(hint))
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether a JSON value fits a field's declared type (ints count as floats, never bools as numbers)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if hint is type(None):
+        return value is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (tuple, list, collections.abc.Sequence):
+        if not isinstance(value, list | tuple):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            return len(value) == len(args) and all(_fits(v, a) for v, a in zip(value, args, strict=True))
+        return not args or all(_fits(v, args[0]) for v in value)
+    if origin is dict:
+        return isinstance(value, dict) and (not args or all(_fits(v, args[1]) for v in value.values()))
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, dict)
+    return True  # a type this check does not know: the dataclass decides
+
+
+def check_config_types(cls: type, d: Any, path: str) -> None:
+    """UserError, one line naming the key (``path.key``), the value and the expected type, for the first
+    value of the JSON object ``d`` that does not fit ``cls``'s declared field type (a string where a bool
+    or a list is expected would otherwise build another network, or crash far from the file). Unknown
+    keys are left to the caller."""
+    if not isinstance(d, dict):
+        raise UserError(f"{path} ({cls.__name__}): expected a JSON object, got {json_type(d)}")
+    hints = typing.get_type_hints(cls)
+    for key, value in d.items():
+        if key in hints and not _fits(value, hints[key]):
+            raise UserError(
+                f"{path}.{key} = {value!r:.60}: expected {_type_name(hints[key])}, got {json_type(value)}"
+            )
+
+
+def json_type(value: Any) -> str:
+    """The JSON name of a parsed value's type (null, bool, int, float, string, list, object)."""
+    names = {type(None): "null", bool: "bool", int: "int", float: "float", str: "string"}
+    return names.get(type(value)) or ("list" if isinstance(value, list | tuple) else "object")
+
+
+def _from_dict(cls: type, d: dict[str, Any], path: str) -> Any:
+    """Nested dataclass from a JSON dict (``path``: its keys' prefix in messages); tuples come back as
+    tuples; unknown keys and values of another type than the field's (`check_config_types`) are an
+    error, retired ones (`RETIRED_KEYS`) are accepted when off and refused, in one line, when on."""
+    if not isinstance(d, dict):
+        raise UserError(f"{path} ({cls.__name__}): expected a JSON object, got {json_type(d)}")
     d = _migrate(cls.__name__, d)
     known = {f.name: f for f in fields(cls)}
     retired = RETIRED_KEYS.get(cls.__name__, {})
@@ -197,12 +283,13 @@ def _from_dict(cls: type, d: dict[str, Any]) -> Any:
     unknown = set(d) - set(known)
     if unknown:
         raise UserError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    check_config_types(cls, d, path)
     kwargs = {}
     defaults = cls()
     for name, value in d.items():
         current = getattr(defaults, name)
         if dataclasses.is_dataclass(current):
-            kwargs[name] = _from_dict(type(current), value)
+            kwargs[name] = _from_dict(type(current), value, f"{path}.{name}")
         elif isinstance(current, tuple) and isinstance(value, list):
             kwargs[name] = tuple(value)
         else:

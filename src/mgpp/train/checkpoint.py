@@ -363,6 +363,19 @@ def _check_fit(file: Path, state: dict[str, torch.Tensor], expected: dict[str, A
         raise CheckpointError(f"{file} does not fit the model: " + "; ".join(problems))
 
 
+def _check_finite(file: Path, state: dict[str, torch.Tensor]) -> None:
+    """CheckpointError naming the first tensor holding NaN or inf: such weights would evaluate as an
+    ordinary failing policy (every score NaN, the argmax arbitrary) and a resume would train on from
+    them. No healthy run saves one: training stops before an update that would make one."""
+    for key, t in state.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise CheckpointError(
+                f"{file}: tensor {key} holds {bad} NaN or inf values of {t.numel()} (a damaged file or a "
+                "diverged run); use an earlier checkpoint"
+            )
+
+
 def load_weights(path: Path, model: nn.Module) -> list[str]:
     """Load a checkpoint's (or a release's) weights into ``model`` to start a new run from them; returns the
     model's keys the checkpoint lacks (modules the new config adds, left at their init). Keys the model
@@ -373,6 +386,7 @@ def load_weights(path: Path, model: nn.Module) -> list[str]:
         state = load_file(file, device="cpu")
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"corrupt checkpoint file {file}: {e}") from None
+    _check_finite(file, state)
     target = unwrap_model(model)
     expected = target.state_dict()
     missing = [k for k in expected if k not in state]
@@ -395,6 +409,7 @@ def load_checkpoint(
         state = load_file(file, device=str(map_location))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"corrupt checkpoint file {file}: {e}") from None
+    _check_finite(file, state)
     target = unwrap_model(model)
     _check_fit(file, state, target.state_dict())
     target.load_state_dict(state, strict=True)
@@ -434,6 +449,7 @@ def export_release(src: Path, dst: Path, fp16: bool = True) -> Path:
     if dst.exists() and any(dst.iterdir()):
         raise CheckpointError(f"{dst} exists and is not empty; choose another folder or remove it")
     state = load_file(folder / MODEL_FILE)
+    _check_finite(folder / MODEL_FILE, state)  # nothing to share
     if fp16:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     (dst / STATE_DIR).mkdir(parents=True, exist_ok=True)
