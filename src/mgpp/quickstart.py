@@ -51,7 +51,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.eval.rollout import EvalConfig, evaluate
     from mgpp.models.configuration_mgpp import make_config, sharp_gaussians
     from mgpp.train.checkpoint import list_checkpoints, read_config, resolve_checkpoint
-    from mgpp.train.trainer import TrainConfig, Trainer, resume_conflicts
+    from mgpp.train.trainer import TrainConfig, Trainer, episode_changes, resume_conflicts
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -88,7 +88,11 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
                      save_every=max(cfg.steps // 4, 1), image_every=max(cfg.steps // 4, 1))  # fmt: skip
     if done:  # a rerun continues the run it finds, so that run must be this one (more steps are fine)
         chosen = ("method", "preset", "config", "lr", "seed", "augment")  # config: heads, Gaussians too
-        conflicts = resume_conflicts(read_config(resolve_checkpoint(run_dir)), agent_cfg, tc, chosen)
+        saved = read_config(resolve_checkpoint(run_dir))
+        conflicts = resume_conflicts(saved, agent_cfg, tc, chosen)
+        changed = episode_changes(run_dir, saved, tc.data)  # e.g. more --demos: other data than it trained on
+        if changed:
+            conflicts.append(f"other demos ({'; '.join(changed[:2])}{'; ...' if len(changed) > 2 else ''})")
         if conflicts:
             raise UserError(
                 f"{run_dir} holds a run with other settings: {'; '.join(conflicts)}; "

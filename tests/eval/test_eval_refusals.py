@@ -1,7 +1,12 @@
-"""Evaluation refuses what would count twice or measure nothing: a repeated task, the same run twice in
-`compare`, an evaluation whose every episode crashed; the rollout's own crash path records a crash."""
+"""Evaluation refuses what would count twice or measure nothing: a repeated task, a second evaluation
+into one folder, the same run twice in `compare`, an evaluation whose every episode crashed; the
+rollout's own crash path records a crash."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -83,3 +88,27 @@ def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, ti
         rollout._WORKER.clear()
     assert result.crashed and not result.success
     assert result.failure == "crash: RuntimeError: a bug inside the policy"
+
+
+HOLD = "import sys, time; from mgpp.fileio import writer_lock\nwith writer_lock(sys.argv[1], 'eval'):\n    print('held', flush=True); time.sleep(600)"
+
+
+def test_a_second_evaluation_into_one_folder_exits_at_once_and_a_killed_one_never_blocks(tmp_path):
+    """The folder's lock comes first: before the checkpoint is read (none exists here) or anything runs."""
+    out = tmp_path / "ev"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True)
+    args = [sys.executable, "-m", "mgpp.cli", "eval", "--checkpoint", str(tmp_path / "none"), "--task", TASK,
+            "--out", str(out)]  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        busy = subprocess.run(args, capture_output=True, text=True, timeout=300)
+        assert busy.returncode == 2, busy.stderr[-2000:]
+        assert (
+            busy.stderr
+            == f"mgpp eval: error: {out} is being written by another mgpp eval (pid {holder.pid})\n"
+        )
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    free = subprocess.run(args, capture_output=True, text=True, timeout=300)  # the lock died with its holder
+    assert free.returncode == 2 and "no checkpoint at" in free.stderr and "being written" not in free.stderr

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from mgpp.errors import UserError
 from mgpp.train.checkpoint import list_checkpoints, load_checkpoint, resolve_checkpoint
 from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
 
@@ -249,7 +250,29 @@ def test_unknown_optimizer_or_schedule_is_refused(tiny_config):
         make_optimizer(agent, TrainConfig(schedule="step"))
 
 
-def test_bad_arguments_are_refused_before_the_model_is_built(tmp_path, tiny_config, tiny_dataset):
+def test_bad_arguments_are_refused_before_the_model_is_built(
+    tmp_path, tiny_config, tiny_dataset, monkeypatch
+):
+    import mgpp.train.trainer as trainer
+
+    def no_model(cfg):
+        raise AssertionError("the model was built for refused arguments")
+
+    monkeypatch.setattr(trainer, "MGPPAgent", no_model)
+    link = tmp_path / "link"
+    link.symlink_to(tiny_dataset)
+    for bad, message in (
+        ({"num_workers": -1}, "--workers must be between 0 .* got -1"),
+        ({"num_workers": 1000}, "--workers must be between 0 .* and 64, got 1000"),
+        ({"save_every": 0}, "--save-every must be >= 1, got 0"),
+        ({"log_every": 0}, "--log-every must be >= 1, got 0"),
+        ({"data": [str(tiny_dataset), str(link)]}, f"--data: {tiny_dataset} and {link} are one folder"),
+        ({"val_data": [str(link), str(link)]}, f"--val-data: {link} is given twice"),
+    ):
+        tc = TrainConfig(**{"data": [str(tiny_dataset)], "out": str(tmp_path / "r"), "steps": 2, **bad})
+        with pytest.raises(UserError, match=message):
+            Trainer(tiny_config("mgpp"), tc).fit()
+        assert not (tmp_path / "r").exists()
     for steps in (0, -5):
         with pytest.raises(ValueError, match="--steps must be >= 1"):
             Trainer(
@@ -457,3 +480,117 @@ def test_kept_memory_trains_the_same_loss_curve(tmp_path, config_file, tiny_data
     assert [[m[k] for k in keys if k in m] for m in runs["1"].values()] == [
         [m[k] for k in keys if k in m] for m in runs["0"].values()
     ]
+
+
+def test_one_train_per_run_folder_a_second_exits_at_once_and_a_killed_one_never_blocks(
+    tmp_path, config_file, tiny_dataset
+):
+    run, lock = tmp_path / "run", tmp_path / "run" / ".train.lock"
+    first = subprocess.Popen([*MGPP, *_train_args(config_file, tiny_dataset, run, 500, "--workers", "0")],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.time() + 120
+    while not (lock.is_file() and lock.read_text() == str(first.pid)):
+        assert first.poll() is None and time.time() < deadline, "the first run never took the lock"
+        time.sleep(0.05)
+    t0 = time.time()
+    second = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 500, "--workers", "0")],
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    waited = time.time() - t0
+    assert first.poll() is None, first.stderr.read()[-2000:]  # the holder was running all along
+    assert second.returncode == 2 and waited < 30, second.stderr[-2000:]
+    assert (
+        second.stderr
+        == f"mgpp train: error: {run} is being written by another mgpp train (pid {first.pid})\n"
+    )
+    while not ((run / "metrics.jsonl").is_file() and max(_metrics(run)) >= 4):  # past its first checkpoint
+        assert first.poll() is None and time.time() < deadline + 120, first.stderr.read()[-2000:]
+        time.sleep(0.05)
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait()
+    steps = [json.loads(ln)["step"] for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(len(steps)))  # one run's log, no line of a second
+    last = max(s for s, _ in list_checkpoints(run))
+    # the kernel dropped the killed holder's lock: the next run takes it at once and goes on
+    resumed = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, last + 1, "--workers", "0"),
+                              "--resume"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert max(s for s, _ in list_checkpoints(run)) == last + 1
+    assert lock.read_text() != str(first.pid)  # the resumed run wrote its own pid
+
+
+def test_only_rank_0_of_a_launch_takes_the_run_folder_lock(tmp_path, tiny_config, tiny_dataset, monkeypatch):
+    run = tmp_path / "run"
+    tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=1, num_workers=0)
+    monkeypatch.setenv("RANK", "1")
+    other_rank = Trainer(tiny_config("mgpp"), tc)  # rank 1 writes nothing, so it does not lock
+    assert not (run / ".train.lock").exists()
+    monkeypatch.setenv("RANK", "0")
+    main = Trainer(tiny_config("mgpp"), tc)
+    assert (run / ".train.lock").read_text() == str(os.getpid())
+    with pytest.raises(UserError, match="is being written by another mgpp train"):
+        Trainer(tiny_config("mgpp"), tc)
+    main._hold.close()
+    del other_rank
+    assert not run.exists()  # the lock's folder, with nothing written into it, is gone again
+
+
+def _run_on(tmp_path, tiny_config, data: Path, steps: int) -> Path:
+    run = tmp_path / "run"
+    tc = TrainConfig(
+        data=[str(data)], out=str(run), steps=steps, num_workers=0, image_every=0, progress=False
+    )
+    Trainer(tiny_config("mgpp"), tc).fit()
+    return run
+
+
+def test_resume_refuses_data_that_changed_and_a_config_of_the_wrong_types(
+    tmp_path, tiny_config, tiny_dataset
+):
+    from mgpp.data.dataset import episode_path, load_manifest, write_manifest
+
+    data = _copy_dataset(tiny_dataset, tmp_path / "data")  # copytree keeps the files' times
+    manifest = load_manifest(data)
+    write_manifest(data, {**manifest, "episodes": manifest["episodes"][:1]})
+    run = _run_on(tmp_path, tiny_config, data, 1)  # trained on episode 0 alone
+
+    def resume(**kw):
+        tc = TrainConfig(data=[str(data)], out=str(run), steps=2, num_workers=0, progress=False)
+        return Trainer(tiny_config("mgpp"), tc, resume=True, **kw)
+
+    resume()._hold.close()  # the same data: resumes
+    write_manifest(data, manifest)  # the dataset gained an episode
+    with pytest.raises(UserError) as e:
+        resume()
+    said = str(e.value)
+    assert "\n" not in said and said.startswith(f"--resume: the data {run} was trained on has changed: ")
+    assert (
+        f"{data.resolve()}: episodes/episode_000001.h5 (seed {manifest['episodes'][1]['seed']}) added" in said
+    )
+    assert said.endswith("add --allow-new-data to continue on the data as it is now")
+    allowed = resume(allow_new_data=True)
+    assert allowed.tc.data == [str(data.resolve())]
+    allowed._hold.close()
+    write_manifest(data, {**manifest, "episodes": manifest["episodes"][:1]})
+    first = episode_path(data, 0)
+    os.utime(first, (first.stat().st_atime, first.stat().st_mtime + 10))  # rewritten in place
+    with pytest.raises(UserError, match="episodes/episode_000000.h5 was rewritten"):
+        resume()
+    # a hand-edited config: one line naming the file, the key, the value and the type expected
+    config = resolve_checkpoint(run) / "config.json"
+    saved = json.loads(config.read_text())
+    for section, key, value, said in (
+        ("train", "augment", "no", "train.augment = 'no': expected bool, got string"),
+        ("train", "data", str(data), "train.data = '/"),
+        (
+            "agent",
+            "classes",
+            ["table"],
+            "agent.classes = ['table']: expected an object of int values, got list",
+        ),
+    ):
+        edited = json.loads(json.dumps(saved))
+        edited[section][key] = value
+        config.write_text(json.dumps(edited))
+        with pytest.raises(UserError) as e:
+            resume(allow_new_data=True)
+        assert str(e.value).startswith(f"{config.resolve()}: ") and said in str(e.value), str(e.value)

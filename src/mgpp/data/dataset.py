@@ -120,6 +120,46 @@ def distinct_folders(dirs: Sequence[Path | str], flag: str = "--data") -> list[P
     return list(first)
 
 
+def data_fingerprint(dirs: Sequence[Path | str]) -> dict[str, list[list]]:
+    """Per dataset folder (resolved), its listed episodes as [file, seed, bytes, mtime in whole seconds]:
+    what `mgpp train --resume` compares to tell the data a run trained on from other data.
+
+    Cheap on purpose (one stat per episode, no byte read): a resume of a thousand-episode dataset is
+    checked in milliseconds, where hashing would read every image again. It is enough here because mgpp
+    writes an episode file once (tmp + rename) and never changes it in place, so another size or time
+    is another file; a copy that keeps times (cp -p, rsync -t, shutil.copytree) reads as the same, one
+    that does not reads as changed (refused; --allow-new-data overrides). Whole seconds: filesystems and
+    copy tools keep times at different precisions."""
+    out = {}
+    for d in distinct_folders(dirs):
+        rows = []
+        for entry, path in listed_files(d, load_manifest(d)):
+            st = path.stat() if path.is_file() else None
+            size, mtime = (st.st_size, int(st.st_mtime)) if st else (None, None)
+            rows.append([entry.get("file"), entry.get("seed"), size, mtime])
+        out[str(d)] = rows
+    return out
+
+
+def fingerprint_changes(before: dict[str, list], now: dict[str, list]) -> list[str]:
+    """How the folders' episodes in ``now`` differ from ``before`` (`data_fingerprint`), one phrase each;
+    folders ``before`` does not record are not compared."""
+    changes = []
+    for d, rows in now.items():
+        if d not in before:
+            continue
+        old = {r[0]: r for r in before[d]}
+        new = {r[0]: r for r in rows}
+        changes += [f"{d}: {f} (seed {new[f][1]}) added" for f in new if f not in old]
+        changes += [f"{d}: {f} (seed {old[f][1]}) gone" for f in old if f not in new]
+        changes += [
+            f"{d}: {f} {'is another episode' if old[f][1] != new[f][1] else 'was rewritten (size or time differs)'}"
+            for f in new
+            if f in old and list(old[f]) != list(new[f])
+        ]
+    return changes
+
+
 def manifest_disagreements(rec: EpisodeRecord, manifest: dict, entry: dict | None = None) -> list[str]:
     """What an episode file says differently from its dataset's manifest: task, resolution or cameras (a
     foreign episode), and every field of its manifest ``entry`` (e.g. a seed a run would record wrongly)."""

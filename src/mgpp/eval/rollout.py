@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write_json
+from mgpp.fileio import atomic_write_json, writer_lock
 from mgpp.geometry.voxel import voxel_extent
 from mgpp.models.decoding import (
     LEGACY_POLICY_KEYS,
@@ -402,6 +402,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         raise UserError("episodes, max_steps and workers must all be >= 1")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
         raise UserError(f"--out {cfg.out} is a file, not a folder")
+    # one evaluation per folder (a second would run every episode again); a killed one never blocks
+    with writer_lock(cfg.out, "eval"):
+        return _evaluate_locked(cfg, progress)
+
+
+def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
     device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
@@ -419,7 +425,6 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     # workers load exactly this folder, on the resolved device
     cfg = EvalConfig(**{**asdict(cfg), "checkpoint": str(ckpt), "device": device, "decoding": decoding})
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     log_path = out / "episodes.jsonl"
     done = _done_episodes(log_path, str(ckpt), cfg.max_steps, decoding)
     jobs = [

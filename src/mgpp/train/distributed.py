@@ -42,6 +42,11 @@ def _env_int(name: str, default: int) -> int:
         raise UserError(f"environment variable {name}: expected an integer, got {raw!r}") from None
 
 
+def env_rank() -> int:
+    """This process's global rank as torchrun set it (0 without torchrun), known before any process group."""
+    return _env_int("RANK", 0)
+
+
 def pick_device(device: str, local_rank: int = 0) -> torch.device:
     """ "auto" (cuda if available, else cpu), "cpu", "cuda" or "cuda:N" -> a device; one-line error if absent."""
     if device == "auto":

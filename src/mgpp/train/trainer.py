@@ -13,6 +13,7 @@ RUN/
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -28,13 +29,13 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from mgpp.data.augment import TRANS_FRAC, SampleAugmentation
-from mgpp.data.dataset import load_manifest
+from mgpp.data.dataset import data_fingerprint, distinct_folders, fingerprint_changes, load_manifest
 from mgpp.data.episode import EpisodeError
 from mgpp.data.recolour import ColourSwap, Compose
 from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write, atomic_write_json
-from mgpp.models.configuration_mgpp import AgentConfig, make_config
+from mgpp.fileio import atomic_write, atomic_write_json, writer_lock
+from mgpp.models.configuration_mgpp import AgentConfig, check_config_types, make_config, run_agent_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
 from mgpp.models.language_match import mean_tokens
@@ -48,7 +49,15 @@ from mgpp.train.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from mgpp.train.distributed import DistInfo, all_reduce_mean, cleanup, init_distributed, is_main, wrap_ddp
+from mgpp.train.distributed import (
+    DistInfo,
+    all_reduce_mean,
+    cleanup,
+    env_rank,
+    init_distributed,
+    is_main,
+    wrap_ddp,
+)
 from mgpp.train.sampler import step_loader
 from mgpp.train.validation import open_loop
 
@@ -109,6 +118,7 @@ SAFE_ON_RESUME = frozenset(
     {"steps", "device", "num_workers", "progress", "log_every", "image_every", "save_every", "keep_checkpoints",
      "val_data", "val_every", "val_samples"}
 )  # fmt: skip
+MAX_LOADER_WORKERS = 64  # DataLoader processes per rank: more only multiply the memory (each holds the index)
 # TrainConfig field -> the `mgpp train` flag that sets it, where the two differ
 FLAGS = {"num_workers": "--workers", "warmup_steps": "--warmup", "augment": "--no-augment",
          "merge_keyframes_m": "--merge-keyframes"}  # fmt: skip
@@ -177,6 +187,44 @@ def _absolute(dirs: list[str]) -> list[str]:
     return [str(Path(d).resolve()) for d in dirs]
 
 
+def _check_counts(tc: TrainConfig) -> None:
+    """Counts a flag (or a resumed config) sets that would fail only later, deep in torch or the loop."""
+    if tc.steps < 1:
+        raise UserError(f"--steps must be >= 1, got {tc.steps}")
+    if tc.aug_yaw < 0 or tc.aug_shift < 0:
+        raise UserError(f"--aug-yaw and --aug-shift must be >= 0, got {tc.aug_yaw} and {tc.aug_shift}")
+    if tc.num_workers is not None and not 0 <= tc.num_workers <= MAX_LOADER_WORKERS:
+        raise UserError(
+            f"--workers must be between 0 (no worker processes) and {MAX_LOADER_WORKERS}, got {tc.num_workers}"
+        )
+    for name in ("log_every", "save_every"):
+        if getattr(tc, name) < 1:
+            raise UserError(f"{flag_name(name)} must be >= 1, got {getattr(tc, name)}")
+
+
+def episode_changes(run: Path, saved: dict, data: Sequence[str]) -> list[str]:
+    """How the episodes of the folders ``data`` differ from those the run (its config.json ``saved``)
+    trained on (`data_fingerprint`), one phrase each; none for a run saved before mgpp recorded them."""
+    before = (saved.get("dataset") or {}).get("episodes")
+    if not isinstance(before, dict):
+        log.warning("%s: its config.json lists no episodes; cannot check its data is unchanged", run)
+        return []
+    return fingerprint_changes(before, data_fingerprint(data))
+
+
+def _check_same_episodes(run: Path, saved: dict, data: list[str]) -> None:
+    """--resume without --allow-new-data: the folders must still hold the episodes the run trained on,
+    or the resumed run would continue, silently, on other data."""
+    changes = episode_changes(run, saved, data)
+    if changes:
+        more = f" (+{len(changes) - 3} more)" if len(changes) > 3 else ""
+        raise UserError(
+            f"--resume: the data {run} was trained on has changed: {'; '.join(changes[:3])}{more}. A resumed "
+            "run continues exactly only on the same episodes: restore them, or add --allow-new-data to "
+            "continue on the data as it is now"
+        )
+
+
 def _metrics_truncate(path: Path, before_step: int) -> list[dict]:
     """Drop metric lines of steps a resumed run will redo (they happened after the last checkpoint);
     returns the records kept."""
@@ -226,24 +274,44 @@ class Trainer:
         self._resume_from: Path | None = None
         if self.run.exists() and not self.run.is_dir():
             raise UserError(f"--out {self.run} is a file, not a run folder")
-        if train_cfg.steps < 1:
-            raise UserError(f"--steps must be >= 1, got {train_cfg.steps}")
-        if train_cfg.aug_yaw < 0 or train_cfg.aug_shift < 0:
-            raise UserError(
-                f"--aug-yaw and --aug-shift must be >= 0, got {train_cfg.aug_yaw} and {train_cfg.aug_shift}"
-            )
-        # absolute, so config.json says which folders these were and a resume from elsewhere finds them
-        data, val_data = _absolute(train_cfg.data), _absolute(train_cfg.val_data)
+        _check_counts(train_cfg)
+        # One writer per run folder, held from here to the end of fit: a second `mgpp train` into it stops
+        # now, naming the holder's pid, before anything is read, built or written (two runs would
+        # interleave metrics.jsonl and replace each other's checkpoints). Only rank 0 writes, so only rank
+        # 0 of a torchrun launch takes it; the kernel drops it with a killed holder.
+        self._hold = contextlib.ExitStack()
+        if env_rank() == 0:
+            self._hold.enter_context(writer_lock(self.run, "train"))
+        try:
+            self._configure(agent_cfg, train_cfg, resume, allow_new_data, given)
+        except BaseException:
+            self._hold.close()
+            raise
+
+    def _configure(
+        self,
+        agent_cfg: AgentConfig,
+        train_cfg: TrainConfig,
+        resume: bool,
+        allow_new_data: bool,
+        given: Collection[str],
+    ) -> None:
+        """The run's configs: the asked ones for a new run, the checkpoint's (checked) for --resume."""
+        # absolute, so config.json says which folders these were and a resume from elsewhere finds them;
+        # a folder given twice (also through a link) would be trained on twice
+        data = [str(d) for d in distinct_folders(train_cfg.data, "--data")]
+        val_data = [str(d) for d in distinct_folders(train_cfg.val_data, "--val-data")]
         if resume:
             if not list_checkpoints(self.run):
                 raise TrainingError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
             self._resume_from = resolve_checkpoint(self.run)
             saved, where = read_config(self._resume_from), self._resume_from / "config.json"
-            try:  # the network is the checkpoint's, whatever was asked
-                self.cfg = AgentConfig.from_dict(saved["agent"])
-            except (KeyError, TypeError, ValueError) as e:
+            self.cfg = run_agent_config(saved, where)  # the network is the checkpoint's, whatever was asked
+            try:  # one line naming the key, its value and the type it should have
+                check_config_types(TrainConfig, saved.setdefault("train", {}), "train")
+            except UserError as e:
                 raise UserError(f"{where}: {e}") from None
-            unknown = sorted(set(saved.get("train", {})) - {f.name for f in fields(TrainConfig)})
+            unknown = sorted(set(saved["train"]) - {f.name for f in fields(TrainConfig)})
             if unknown:
                 raise UserError(f"{where}: unknown train config keys {unknown}")
             conflicts = resume_conflicts(saved, agent_cfg, train_cfg, given)
@@ -258,7 +326,7 @@ class Trainer:
             saved_train.update(
                 {k: getattr(train_cfg, k) for k in SAFE_ON_RESUME & set(given)}
             )  # e.g. --save-every
-            before = _absolute(saved_train["data"])
+            before = _absolute(saved_train.get("data", []))
             if data and data != before and not allow_new_data:
                 raise UserError(
                     f"--resume: {self.run} was trained on {' '.join(before)}, not {' '.join(data)}; "
@@ -266,7 +334,10 @@ class Trainer:
                 )
             saved_train["data"] = data if allow_new_data and data else before
             saved_train["val_data"] = _absolute(saved_train.get("val_data", []))
+            if not allow_new_data:
+                _check_same_episodes(self.run, saved, saved_train["data"])
             self.tc = TrainConfig(**saved_train)
+            _check_counts(self.tc)
         elif list_checkpoints(self.run):
             raise TrainingError(
                 f"{self.run} already holds checkpoints; pass --resume to continue it or choose another --out"
@@ -359,12 +430,15 @@ class Trainer:
     # ------------------------------------------------------------------ loop
     def fit(self) -> dict[str, Any]:
         """Train up to `steps`; returns a summary (last metrics, steps done, seconds, last checkpoint)."""
-        dist = init_distributed(self.tc.device)
         try:
-            return self._fit(dist)
+            dist = init_distributed(self.tc.device)
+            try:
+                return self._fit(dist)
+            finally:
+                self.model = getattr(self, "agent", None)  # the DDP wrapper holds the process group
+                cleanup(dist)
         finally:
-            self.model = getattr(self, "agent", None)  # the DDP wrapper holds the process group
-            cleanup(dist)
+            self._hold.close()  # the run folder's lock, taken in __init__
 
     def _fit(self, dist: DistInfo) -> dict[str, Any]:
         self.world_size = dist.world_size
@@ -489,7 +563,7 @@ class Trainer:
 
 
 def dataset_info(dirs: list[str]) -> dict[str, Any]:
-    """Image size, cameras and per-task demo seeds of the training folders (from their manifests)."""
+    """Image size, per-task demo seeds and the episodes (`data_fingerprint`) of the training folders."""
     tasks: dict[str, Any] = {}
     resolutions = set()
     for d in dirs:
@@ -502,7 +576,9 @@ def dataset_info(dirs: list[str]) -> dict[str, Any]:
         raise TrainingError(
             f"dataset folders mix image sizes {sorted(resolutions)}; collect them at one size"
         )
-    return {"resolution": resolutions.pop() if resolutions else None, "tasks": tasks}
+    # the episodes trained on, which --resume checks are still there unchanged
+    episodes = data_fingerprint(dirs)
+    return {"resolution": resolutions.pop() if resolutions else None, "tasks": tasks, "episodes": episodes}
 
 
 def param_groups(agent: torch.nn.Module) -> list[dict[str, Any]]:
