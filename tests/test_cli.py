@@ -86,6 +86,66 @@ def test_unknown_key_in_a_checkpoint_config_names_file_and_key(tmp_path, tiny_co
     assert str(ckpt / "config.json") in line and "no_such_knob" in line
 
 
+@pytest.mark.parametrize(
+    "edit, said",
+    [
+        (
+            ("policy", "local_features", "false"),
+            "agent.policy.local_features = 'false': expected bool, got string",
+        ),
+        (
+            ("inputs", "cameras", "front"),
+            "agent.inputs.cameras = 'front': expected a list of str, got string",
+        ),
+        (("render", "views_per_step", 1.5), "agent.render.views_per_step = 1.5: expected int, got float"),
+        ((None, "policy", None), "agent.policy = None: expected an object (PolicyConfig), got null"),
+        ((None, None, None), "no 'agent' section"),
+    ],
+)
+def test_a_checkpoint_config_of_the_wrong_types_or_nan_weights_is_one_line(
+    tmp_path, tiny_config, capsys, edit, said
+):
+    """eval (and diagnose, render, --resume) check config.json's values against the config dataclasses,
+    and the weights for NaN/inf, before building anything from them: one line naming file and key."""
+    import torch
+
+    from mgpp import cli
+    from mgpp.models.modeling_mgpp import MGPPAgent
+    from mgpp.train.checkpoint import save_checkpoint
+
+    cfg = tiny_config("peract2")
+    agent, (section, key, value) = cfg.to_dict(), edit
+    if key is None:
+        agent = None
+    else:
+        (agent[section] if section else agent)[key] = value
+    full = {"train": {}} if agent is None else {"agent": agent, "train": {}}
+    ckpt = save_checkpoint(tmp_path / "run", 2, MGPPAgent(cfg), None, full)
+    args = [
+        "eval",
+        "--checkpoint",
+        str(tmp_path / "run"),
+        "--task",
+        "bimanual_push_box",
+        "--out",
+        str(tmp_path / "ev"),
+    ]
+    assert cli.main(args) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"mgpp eval: error: {ckpt / 'config.json'}: ") and said in line, line
+    if edit == ("policy", "local_features", "false"):  # the right config, NaN weights: the tensor named
+        agent["policy"]["local_features"] = False
+        broken = MGPPAgent(cfg)
+        with torch.no_grad():
+            next(broken.parameters()).fill_(float("nan"))
+        ckpt = save_checkpoint(tmp_path / "nan", 2, broken, None, {"agent": agent, "train": {}})
+        assert cli.main([*args[:2], str(tmp_path / "nan"), *args[3:]]) == 2
+        (line,) = capsys.readouterr().err.splitlines()
+        name = next(iter(broken.state_dict()))
+        assert f"{ckpt / 'model.safetensors'}: tensor {name} holds" in line
+    assert not (tmp_path / "ev").exists()
+
+
 def test_only_a_user_error_is_one_line_anything_else_keeps_its_traceback(monkeypatch, capsys):
     from mgpp import cli
     from mgpp.errors import UserError
@@ -130,3 +190,57 @@ def test_a_reader_that_goes_away_is_not_an_internal_error():
     err = proc.stderr.read()
     assert proc.wait(timeout=300) in (0, 141)
     assert "Traceback" not in err and "internal error" not in err, err[-2000:]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("collect", "--task", "bimanual_push_box", "--episodes", "1"),
+        ("train", "--data", "no/such/data", "--steps", "1"),
+        ("eval", "--checkpoint", "no/such/run", "--task", "bimanual_push_box"),
+    ],
+)
+@pytest.mark.parametrize("out", ["/proc/mgpp-test/out", "FILE/out"])
+def test_an_out_folder_that_cannot_be_made_is_one_line(tmp_path, capsys, args, out):
+    """Under /proc, or under a file: refused as the folder is made, before any work, in one line."""
+    from mgpp import cli
+
+    (tmp_path / "FILE").write_text("x")
+    out = out.replace("FILE", str(tmp_path / "FILE"))
+    assert cli.main([*args, "--out", out]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line == f"mgpp {args[0]}: error: cannot create folder {out} " + (
+        "(No such file or directory)" if out.startswith("/proc") else "(Not a directory)"
+    )
+
+
+def test_user_mistakes_that_gave_tracebacks_are_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    from mgpp import cli
+
+    # a negative count of DataLoader workers: refused by the parser, before the model is built
+    with pytest.raises(SystemExit) as e:
+        cli.main(["train", "--data", "d", "--out", str(tmp_path / "r"), "--workers", "-1"])
+    assert e.value.code == 2 and "argument --workers: must be >= 0, got -1" in capsys.readouterr().err
+    # a MUJOCO_GL mujoco refuses: said before anything imports mujoco (a task name's check would)
+    monkeypatch.setenv("MUJOCO_GL", "bogus")
+    assert (
+        cli.main(["collect", "--task", "bimanual_push_box", "--episodes", "1", "--out", str(tmp_path / "c")])
+        == 2
+    )
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("mgpp: error: environment variable MUJOCO_GL='bogus' is not a rendering backend")
+    monkeypatch.delenv("MUJOCO_GL")
+
+    # a full disk, a read-only mount, no permission: the system's refusal, on the file named, not a bug
+    def full(args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "metrics.jsonl"))
+
+    monkeypatch.setattr(cli, "_cmd_tasks", full)
+    assert cli.main(["tasks"]) == 2
+    assert (
+        capsys.readouterr().err
+        == f"mgpp tasks: error: {tmp_path / 'run' / 'metrics.jsonl'}: No space left on device\n"
+    )
+    assert not (tmp_path / "c").exists() and not (tmp_path / "r").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 import textwrap
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from mgpp import __version__
 from mgpp.errors import UserError
+from mgpp.sim.gl import gl_setting_problem
 from mgpp.sim.splits import EVAL_SPLITS
 
 
@@ -35,6 +37,17 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (`mgpp train --workers`: 0 = no worker processes)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
 
 
@@ -149,9 +162,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         try:
             raw = json.loads(Path(args.config).read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise UserError(f"--config {args.config}: cannot read JSON ({e})") from None
-        cfg = AgentConfig.from_dict(raw.get("agent", raw))  # a run's config.json or a bare agent config
+        if not isinstance(raw, dict):
+            raise UserError(f"--config {args.config}: expected a JSON object, got {type(raw).__name__}")
+        try:  # a run's config.json or a bare agent config
+            cfg = AgentConfig.from_dict(raw.get("agent", raw), "agent" if "agent" in raw else "config")
+        except (TypeError, ValueError) as e:
+            raise UserError(f"--config {args.config}: {e}") from None
         if "seed" in chosen:  # --seed sets the init too, as it does without --config
             cfg = replace(cfg, seed=tc.seed)
     else:
@@ -275,9 +293,11 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
     from mgpp.eval.open_loop import format_open_loop, open_loop
     from mgpp.eval.rollout import load_agent
+    from mgpp.fileio import make_dir
     from mgpp.models.decoding import recommended_decoding
     from mgpp.models.language import LanguageEncoder
 
+    out = make_dir(Path(args.out).parent) / Path(args.out).name  # a folder it cannot make: refused first
     agent, full, path, step = load_agent(args.checkpoint)
     language = LanguageEncoder.from_config(agent.cfg.language, "cpu")
     res = open_loop(
@@ -285,8 +305,6 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
         progress=not args.no_progress, decoding=recommended_decoding(full),
     )  # fmt: skip
     res.update(checkpoint=str(path), step=step, method=agent.cfg.method, data=[str(d) for d in args.data])
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"{agent.cfg.method} @ step {step} ({path})")
     print(format_open_loop(res))
@@ -498,13 +516,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--lr", type=float, default=None, help="peak learning rate (default 1e-3; upstream LAMB 5e-4)"
     )
-    s.add_argument("--warmup", type=int, default=None, help="linear warm-up steps (default 200)")
+    s.add_argument(
+        "--warmup", type=_non_negative_int, default=None, help="linear warm-up steps (default 200)"
+    )
     s.add_argument(
         "--schedule", default=None, choices=["cosine", "constant"], help="after warm-up (default cosine)"
     )
     s.add_argument(
         "--workers",
-        type=int,
+        type=_non_negative_int,
         default=None,
         help="DataLoader worker processes (default: none on a CPU of 4 cores or fewer, where they slow a step, "
         "else 2)",
@@ -588,14 +608,18 @@ def build_parser() -> argparse.ArgumentParser:
         "lacks start from their init, the optimizer and schedule from step 0; the instruction match keeps "
         "the centre it was trained with",
     )
-    s.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
+    s.add_argument(
+        "--log-every", type=_positive_int, default=None, help="steps between metric lines (default 10)"
+    )
     s.add_argument(
         "--image-every",
-        type=int,
+        type=_non_negative_int,
         default=None,
         help="steps between TensorBoard image grids (default 200; 0: off)",
     )
-    s.add_argument("--save-every", type=int, default=None, help="steps between checkpoints (default 500)")
+    s.add_argument(
+        "--save-every", type=_positive_int, default=None, help="steps between checkpoints (default 500)"
+    )
     s.add_argument("--device", default=None, help="auto (cuda if available), cpu, cuda, cuda:N")
     s.add_argument(
         "--resume",
@@ -613,10 +637,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--val-data", nargs="+", metavar="DIR", help="held-out dataset folders for open-loop validation"
     )
     s.add_argument(
-        "--val-every", type=int, default=None, help="steps between validations -> RUN/val.jsonl (0: off)"
+        "--val-every",
+        type=_non_negative_int,
+        default=None,
+        help="steps between validations -> RUN/val.jsonl (0: off)",
     )
     s.add_argument(
-        "--val-samples", type=int, default=None, help="held-out samples per validation (default 48)"
+        "--val-samples", type=_positive_int, default=None, help="held-out samples per validation (default 48)"
     )
     s.set_defaults(func=_cmd_train)
 
@@ -855,10 +882,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# What the system refuses whatever mgpp does: a full disk or quota, a read-only filesystem, no permission
+SYSTEM_REFUSALS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM})
+
+
+def _system_refusal(e: BaseException) -> str | None:
+    """One line for an OSError the system raised on a named file for one of `SYSTEM_REFUSALS` (the user's
+    disk, mount or permissions to fix, not a bug in mgpp); None for anything else."""
+    if isinstance(e, OSError) and e.errno in SYSTEM_REFUSALS and e.filename is not None:
+        return f"{e.filename}: {e.strerror or e}"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     from mgpp.allocator import keep_freed_memory
 
     keep_freed_memory()  # big tensors stay in the heap between passes (no page-fault storms)
+    gl_problem = gl_setting_problem()  # before parsing: checking a task name imports mujoco
+    if gl_problem is not None:
+        print(f"mgpp: error: {gl_problem}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -872,7 +915,11 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # the reader went away (`mgpp dataset inspect DIR | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit-time flush stays quiet
         return 141  # what a shell reports for a process ended by SIGPIPE
-    except Exception:  # anything else is ours to fix: keep the traceback
+    except Exception as e:  # anything else is ours to fix (keep the traceback), but what the system refused
+        refused = _system_refusal(e)
+        if refused is not None:
+            print(f"mgpp {args.command}: error: {refused}", file=sys.stderr)
+            return 2
         traceback.print_exc()
         print(
             f"mgpp {args.command}: internal error (a bug in mgpp {__version__}, not in your input); "

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from mgpp.errors import UserError
+from mgpp.fileio import make_dir
 
 EXPECTED_MINUTES = (12, 18)  # default run on the 2-core development machine, without the install: 11.7 min at
 # ~2.1 training steps/s, 17.7 at 1.27 steps/s (docs/performance.md, a fresh clone at 37af2a2); the CLI's
@@ -54,7 +55,7 @@ def run(cfg: QuickstartConfig, log: Any = print) -> Path:
     from mgpp.train.trainer import TrainConfig, Trainer, episode_changes, resume_conflicts
 
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     times: dict[str, float] = {}
     demos, run_dir, eval_dir, renders = out / "demos", out / "train", out / "eval", out / "renders"
 

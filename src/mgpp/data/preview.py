@@ -8,6 +8,7 @@ import imageio.v2 as imageio
 import numpy as np
 
 from mgpp.data.episode import read_episode
+from mgpp.fileio import make_dir
 
 # distinct colours for instance ids 0.. (background black)
 INSTANCE_PALETTE = np.array(
@@ -33,6 +34,6 @@ def frame_grid(episode: Path, frame: int = 0) -> np.ndarray:
 
 def write_frame_grid(episode: Path, out: Path, frame: int = 0) -> Path:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(out.parent)
     imageio.imwrite(out, frame_grid(episode, frame))
     return out

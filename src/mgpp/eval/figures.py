@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mgpp.errors import UserError
+from mgpp.fileio import make_dir
 from mgpp.models.scene_grid import COLUMNS, scene_grid
 from mgpp.render.grids import with_header, write_png
 
@@ -54,7 +55,7 @@ def render_episode(
                        classes=agent.cfg.classes)  # fmt: skip
     language = LanguageEncoder.from_config(agent.cfg.language, dev)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     written = []
     for k in range(len(ds)):
         s = samples[k]

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from mgpp.errors import UserError
+from mgpp.fileio import make_dir
 
 METHOD_ORDER = ("peract2", "gs", "manigaussian", "task_gs", "mgpp")
 
@@ -99,7 +100,7 @@ def compare(paths: list[str | Path], out: str | Path) -> tuple[Path, Path]:
     infos = _distinct_runs(paths)
     comp = comparison([i for i in infos if not _nothing_measured(i)])
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_dir(out)
     png = bar_chart(comp, out / "comparison.png")
     runs = "\n".join(
         f"- `{info['method']}` (train seed {info.get('train_seed')}, step {info.get('step')}): "
@@ -185,7 +186,7 @@ def _save_figure(fig: Any, path: str | Path) -> Path:
 
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(path.parent)
     fig.savefig(path)
     plt.close(fig)
     return path

@@ -18,6 +18,7 @@ import numpy as np
 from mgpp.errors import UserError
 from mgpp.eval.report import METHOD_ORDER, load_eval_info
 from mgpp.eval.rollout import wilson_interval
+from mgpp.fileio import make_dir
 
 
 def gather(paths: list[str | Path]) -> dict[str, Any]:
@@ -145,6 +146,6 @@ def write_table(
     """Write the Markdown table of ``paths`` to ``out`` (a .md file); returns its path."""
     text = markdown(gather(paths), title, command)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(out.parent)
     out.write_text(text)
     return out

@@ -8,6 +8,7 @@ leave the current process unable to try another backend.
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
 import sys
 
@@ -21,6 +22,22 @@ def _works(backend: str) -> bool:
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0
+
+
+def gl_setting_problem() -> str | None:
+    """Why an explicit MUJOCO_GL cannot work (a value mujoco refuses, with a traceback, as it is imported),
+    or None. Read without importing mujoco; the values are mujoco's own list."""
+    value = os.environ.get("MUJOCO_GL", "").lower().strip()
+    valid = ["", "disable", "disabled", "off", "false", "0", "enable", "enabled", "on", "true", "1", "glfw"]
+    valid += {"Linux": ["glx", "egl", "osmesa"], "Windows": ["wgl"], "Darwin": ["cgl"]}.get(
+        platform.system(), []
+    )
+    if value in valid:
+        return None
+    return (
+        f"environment variable MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a rendering backend mujoco knows "
+        f"(headless: egl or osmesa); unset it and mgpp picks one"
+    )
 
 
 def select_gl_backend() -> str:

@@ -35,7 +35,7 @@ from torch import nn
 from torch.optim import Optimizer
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_file, atomic_write, fsync_dir, fsync_file
+from mgpp.fileio import atomic_file, atomic_write, fsync_dir, fsync_file, make_dir
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -452,7 +452,7 @@ def export_release(src: Path, dst: Path, fp16: bool = True) -> Path:
     _check_finite(folder / MODEL_FILE, state)  # nothing to share
     if fp16:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
-    (dst / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    make_dir(dst / STATE_DIR)
     save_file({k: v.contiguous() for k, v in state.items()}, str(dst / MODEL_FILE))
     shutil.copyfile(folder / CONFIG_FILE, dst / CONFIG_FILE)
     info = _read_json(folder / STATE_DIR / STEP_FILE)
