@@ -16,14 +16,25 @@ import pytest
 from mgpp.errors import UserError
 from mgpp.fileio import FolderBusy, file_lock, lock_file, make_dir, writer_lock
 
-HOLD = "import sys, time; from mgpp.fileio import writer_lock\nwith writer_lock(sys.argv[1], 'train'):\n    print('held', flush=True); time.sleep(600)"
+# holds the lock, with a forked child (as a DataLoader worker is) that outlives it when it is killed
+HOLD = """import os, sys, time
+from mgpp.fileio import writer_lock
+with writer_lock(sys.argv[1], 'train'):
+    child = os.fork()
+    if child == 0:
+        time.sleep(600)
+        os._exit(0)
+    print('held', child, flush=True)
+    time.sleep(600)
+"""
 
 
 def test_a_second_writer_is_refused_at_once_naming_the_holder_and_a_killed_holder_never_blocks(tmp_path):
     run = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", HOLD, str(run)], stdout=subprocess.PIPE, text=True)
     try:
-        assert holder.stdout.readline().strip() == "held"
+        said, child = holder.stdout.readline().split()
+        assert said == "held"
         t0 = time.time()
         with pytest.raises(FolderBusy) as e, writer_lock(run, "train"):
             pass
@@ -34,8 +45,12 @@ def test_a_second_writer_is_refused_at_once_naming_the_holder_and_a_killed_holde
     finally:
         os.kill(holder.pid, signal.SIGKILL)
         holder.wait()
-    with writer_lock(run, "train"):  # the kernel dropped the killed holder's lock
-        assert lock_file(run, "train").read_text() == str(os.getpid())
+    try:
+        os.kill(int(child), 0)  # its forked child still runs ...
+        with writer_lock(run, "train"):  # ... and yet the kernel dropped the killed holder's lock
+            assert lock_file(run, "train").read_text() == str(os.getpid())
+    finally:
+        os.kill(int(child), signal.SIGKILL)
 
 
 def test_a_folder_the_lock_made_is_removed_when_nothing_was_written(tmp_path):

@@ -80,6 +80,23 @@ def make_dir(path: Path | str) -> Path:
     return path
 
 
+_HELD: set[int] = set()  # fds of the locks this process holds
+
+
+def _close_held_in_child() -> None:
+    """A forked child (a DataLoader or pool worker) closes its copies of the lock fds: a flock belongs to
+    the open file, which the fork shares, so a child outliving its killed parent would still hold the
+    parent's lock (a resumed run refused for the seconds a DataLoader worker takes to notice). Closing a
+    copy leaves the parent's lock as it is; exec'd children get none (O_CLOEXEC)."""
+    for fd in list(_HELD):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _HELD.clear()
+
+
+os.register_at_fork(after_in_child=_close_held_in_child)
+
+
 def _open_locked(path: Path, wait: bool) -> int:
     """An fd of ``path`` holding its exclusive flock (waiting for it when ``wait``), this pid written in;
     FolderBusy naming the holder's pid when it is held and not ``wait``.
@@ -108,6 +125,7 @@ def _open_locked(path: Path, wait: bool) -> int:
         if current:
             os.ftruncate(fd, 0)
             os.pwrite(fd, str(os.getpid()).encode(), 0)
+            _HELD.add(fd)
             return fd
         os.close(fd)
 
@@ -129,7 +147,12 @@ def file_lock(
     try:
         yield
     finally:
-        os.close(fd)  # releases the lock
+        _release(fd)
+
+
+def _release(fd: int) -> None:
+    _HELD.discard(fd)
+    os.close(fd)  # releases the lock (a forked child closed its copy)
 
 
 def lock_file(folder: Path | str, command: str) -> Path:
@@ -160,4 +183,4 @@ def writer_lock(folder: Path | str, command: str) -> Iterator[None]:
             if created and [p.name for p in d.iterdir()] == [path.name]:
                 path.unlink()  # while still held: a process waiting on it retries on a fresh file
                 d.rmdir()
-        os.close(fd)
+        _release(fd)
