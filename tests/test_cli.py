@@ -244,3 +244,13 @@ def test_user_mistakes_that_gave_tracebacks_are_one_line(tmp_path, capsys, monke
         == f"mgpp tasks: error: {tmp_path / 'run' / 'metrics.jsonl'}: No space left on device\n"
     )
     assert not (tmp_path / "c").exists() and not (tmp_path / "r").exists()
+
+
+def test_a_refused_collection_leaves_no_folder_behind(tmp_path, capsys):
+    from mgpp import cli
+
+    out = tmp_path / "ds"
+    assert cli.main(["collect", "--task", "bimanual_push_box", "--episodes", "1", "--resolution", "5",
+                     "--out", str(out)]) == 2  # fmt: skip
+    assert "resolution 5 is outside 8..256" in capsys.readouterr().err
+    assert not out.exists()  # not even the lock file and an empty episodes/

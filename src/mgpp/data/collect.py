@@ -320,11 +320,11 @@ def collect(cfg: CollectConfig) -> dict:
 
 
 def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
-    (out / EPISODES).mkdir(parents=True, exist_ok=True)
     for tmp in leftover_tmp_files(out):  # leftovers of a killed write: the episode is simply redone
         tmp.unlink(missing_ok=True)
-    env = make_env(cfg)
+    env = make_env(cfg)  # first: a refused setting (--resolution 5) leaves no folder behind (writer_lock)
     try:
+        (out / EPISODES).mkdir(parents=True, exist_ok=True)
         if (out / "manifest.json").exists():
             manifest = load_manifest(out)
             _check_compatible(manifest, cfg, out)
