@@ -305,14 +305,15 @@ def make_config(method: str = "mgpp", preset: str = "cpu", seed: int = 0) -> Age
     cpu: small enough to learn on a 2-core laptop in minutes: 50^3 voxels (1.8-2.7 cm), 1,000 patch tokens,
     256 x 128 latents, 4,096 Gaussians, narrow ResNet-FCs, 1x1 translation head (the 3x3x3 head at 64
     channels costs ~27 GMAC at 50^3, more than all the rest), warm-ups at 1/10 of upstream's steps.
-    Both presets have the recipe's options on (`policy.local_features`, `policy.in_place_head`): they
-    differ in sizes only.
+    Both presets have the recipe's options on (`policy.local_features`, `policy.in_place_head`,
+    `policy.language_match` "column": the instruction matched to the colours observed under each voxel,
+    what grounds a named colour, at ~2% of a cpu-preset step): they differ in sizes only.
     """
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     cfg = AgentConfig(method=method, preset=preset, seed=seed)
     # the recipe's policy options, in both presets (released configs that predate them load them off)
-    recipe = {"in_place_head": True}
+    recipe = {"in_place_head": True, "language_match": "column"}
     if preset == "paper":
         cfg.inputs.voxel_size = PAPER_VOXEL_SIZE
         cfg.policy = dataclasses.replace(cfg.policy, **recipe)
