@@ -11,7 +11,7 @@ set -euo pipefail
 MGPP=${MGPP:-.venv/bin/mgpp}
 DATA=${DATA:-data/ten}
 RUNS=${RUNS:-runs/ten_task}
-STEPS=${STEPS:-10000}  # optimizer steps per run (the same for every method)
+STEPS=${STEPS:-12000}  # optimizer steps per run, the same for every method (~0.5 s each at the cpu preset)
 TASKS=(lift_tray push_box dual_push_buttons handover_item handover_item_easy straighten_rope
   sweep_to_dustpan pick_laptop put_bottle_in_fridge take_tray_out_of_oven)
 dirs=(); task_flags=()
