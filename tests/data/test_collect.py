@@ -15,6 +15,7 @@ import pytest
 from mgpp.data.collect import CollectConfig, collect, record_episode
 from mgpp.data.dataset import load_manifest, validate_dataset
 from mgpp.data.episode import read_episode
+from mgpp.data.samples import keyframe_runs
 from mgpp.sim.tasks import task_names
 
 RES = 32
@@ -33,9 +34,9 @@ def test_short_collection_per_task(task, tmp_path):
     frames, keys = set(rec.frame_index.tolist()), rec.keyframes.tolist()
     assert set(keys) <= frames and keys[-1] == rec.num_control_steps - 1
     assert set(range(0, rec.num_control_steps, 10)) <= frames
-    # the keyframes are the expert's decisions, where its waypoints ended: few enough that a policy has
-    # room for a retry inside the 25 keyframe steps of an evaluation
-    assert keys == rec.waypoints["reached_step"].tolist() and len(keys) <= 15
+    # merged into action steps (near-duplicate pauses are one), a demo leaves a policy room for retries
+    # inside the 25 keyframe steps of an evaluation
+    assert len(keys) >= len(rec.waypoints["reached_step"]) and len(keyframe_runs(rec)) <= 20
     assert len(rec.waypoints["active_arm"]) >= 2
     assert rec.frames["front"]["rgb"].shape[1:] == (RES, RES, 3)
     # every stored frame's wrist camera sits at that frame's gripper: images match their states
@@ -139,20 +140,27 @@ def test_collect_records_expert_jitter_and_refuses_to_mix_it(tmp_path):
         collect(cfg)
 
 
-def test_collect_refuses_to_resume_a_dataset_keyed_by_pauses(tmp_path):
-    """A dataset from before the waypoint rule (no keyframe_rule: PerAct2's pauses) is not mixed into."""
+def test_collect_refuses_to_resume_a_dataset_keyed_by_waypoints(tmp_path):
+    """A dataset collected while keyframes were the waypoint ends is not mixed into; one whose manifest
+    names no rule (from before either) is PerAct2's, as ours."""
     from mgpp.data.dataset import write_manifest
     from mgpp.errors import UserError
 
     cfg = CollectConfig("bimanual_lift_tray", 1, tmp_path, resolution=16, cameras=("front",), progress=False)
     collect(cfg)
     manifest = load_manifest(tmp_path)
-    assert manifest["keyframe_rule"] == "waypoints"
+    assert manifest["keyframe_rule"] == "pauses"
     del manifest["keyframe_rule"]
     write_manifest(tmp_path, manifest)
     cfg.episodes = 2
+    collect(cfg)  # an older manifest: resumed
+    manifest = load_manifest(tmp_path)
+    assert len(manifest["episodes"]) == 2
+    manifest["keyframe_rule"] = "waypoints"
+    write_manifest(tmp_path, manifest)
+    cfg.episodes = 3
     with pytest.raises(
-        UserError, match="holds keyframe_rule='pauses' but this collection asks for 'waypoints'"
+        UserError, match="holds keyframe_rule='waypoints' but this collection asks for 'pauses'"
     ):
         collect(cfg)
 

@@ -52,7 +52,7 @@ def test_replayed_targets_are_executable_bin_centres(one_demo_per_task):
     rec = read_episode(d / load_manifest(d)["episodes"][0]["file"], load_images=False)
     raw = replay_actions(rec, False, 50, SCENE_BOUNDS)
     disc = replay_actions(rec, True, 50, SCENE_BOUNDS)
-    assert len(raw) == len(disc) == len(action_keyframes(rec)) == len(rec.keyframes) == 3  # its waypoints
+    assert len(raw) == len(disc) == len(action_keyframes(rec)) < len(rec.keyframes)  # merged steps
     lo, hi = np.array(WORKSPACE_BOUNDS[:3]), np.array(WORKSPACE_BOUNDS[3:])
     for a, b in zip(raw, disc, strict=True):
         for arm in ("right", "left"):

@@ -1,8 +1,8 @@
 """Expert demonstration collection: seeded, resumable, one atomic HDF5 file per kept episode.
 
 The dense trajectory is recorded cheaply (proprioception and the MuJoCo state per control step); only
-after the episode are the stored frames (the keyframes, where the expert's waypoints ended, plus every
-10th control step) re-rendered by restoring their states. So no camera is rendered for frames nobody keeps.
+after the episode, when the keyframes are known, are the stored frames (keyframes plus every 10th
+control step) re-rendered by restoring their states. So no camera is rendered for frames nobody keeps.
 
 Resuming: attempts are made with seeds ``seed, seed + 1, ...``; the manifest records every attempt,
 so a rerun of the same command continues with the next untried seed and ends with exactly N kept
@@ -42,7 +42,7 @@ from mgpp.data.episode import (
     validate_episode,
     write_episode,
 )
-from mgpp.data.keyframes import stored_frame_indices, waypoint_keyframes
+from mgpp.data.keyframes import discover_keyframes, stored_frame_indices, waypoint_keyframes
 from mgpp.errors import UserError
 from mgpp.fileio import writer_lock
 from mgpp.geometry.voxel import CPU_VOXEL_SIZE, SCENE_BOUNDS
@@ -52,7 +52,8 @@ from mgpp.sim.types import ARMS, CAMERAS
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
 FAILED = "failed"  # folder for failed attempts kept with --keep-failed
 REJECTED = "rejected"  # episode files found outside the manifest that could not be adopted
-KEYFRAME_RULE = "waypoints"  # the manifest's name for `waypoint_keyframes`; "pauses": PerAct2's heuristic
+KEYFRAME_RULE = "pauses"  # the manifest's name for expert demos' keyframes (PerAct2's `discover_keyframes`);
+# "waypoints": the expert's waypoint ends, datasets collected while that rule was tried (not mixed in)
 
 
 @dataclass
@@ -81,9 +82,9 @@ def record_episode(
 ) -> tuple[EpisodeRecord, str | None]:
     """Run the task expert from `seed` and return the episode (images rendered at stored frames only).
 
-    The keyframes are the steps where the waypoints ended (`waypoint_keyframes`). ``replay`` (variation,
-    BimanualActions): send those keyframe actions instead (`run_replay`); then only the keyframes (and
-    step 0) are stored, whatever ``frame_every``."""
+    ``replay`` (variation, BimanualActions): send those keyframe actions instead (`run_replay`); the
+    keyframes are then the steps where the executor observed again (`waypoint_keyframes`), and only they
+    (and step 0) are stored, whatever ``frame_every``."""
     from mgpp.data.replayed import run_replay
     from mgpp.sim.experts import run_expert
 
@@ -97,10 +98,11 @@ def record_episode(
 
     run = run_expert(env, on_step) if replay is None else run_replay(env, replay[1], on_step)
     dense = dense_from_observations(observations, np.stack(states))
-    keyframes = waypoint_keyframes(run.reached_steps)
     if replay is None:
+        keyframes = discover_keyframes(dense["gripper_open"], dense["joint_vel"])
         stored = stored_frame_indices(len(observations), keyframes, every=frame_every)
     else:
+        keyframes = waypoint_keyframes(run.reached_steps)
         stored = [0, *keyframes]
     frames: dict[str, dict[str, list]] = {cam: {} for cam in env.cameras}
     for i in stored:
@@ -187,7 +189,7 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
         "keyframe_rule": KEYFRAME_RULE,
     }
     # older datasets: exact expert demos, keyframes by PerAct2's heuristic
-    held = {"expert_jitter": 0.0, "replayed_from": None, "keyframe_rule": "pauses", **manifest}
+    held = {"expert_jitter": 0.0, "replayed_from": None, "keyframe_rule": KEYFRAME_RULE, **manifest}
     for key, value in want.items():
         if held[key] != value:
             raise UserError(

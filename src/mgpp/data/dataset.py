@@ -216,8 +216,8 @@ def summarize(dataset_dir: Path) -> dict:
         "success_rate": float(np.mean([bool(e["success"]) for e in eps])) if n else 0.0,
         "stored_frames": sum(int(e["num_frames"]) for e in eps),
         "keyframes_mean": float(np.mean([e["num_keyframes"] for e in eps])) if n else 0.0,
-        # where the keyframes are: "waypoints" (the expert's waypoint ends); "pauses" (PerAct2's heuristic,
-        # datasets collected before the waypoint rule)
+        # where the keyframes are: "pauses" (PerAct2's heuristic; older manifests say nothing) or
+        # "waypoints" (the expert's waypoint ends, a rule tried and dropped)
         "keyframe_rule": m.get("keyframe_rule", "pauses"),
         "control_steps_mean": float(np.mean([e["num_control_steps"] for e in eps])) if n else 0.0,
         "cameras": list(m["cameras"]),

@@ -1,13 +1,12 @@
-"""Keyframes of a demo, and the stored-frame schedule.
+"""Keyframe discovery on a dense bimanual trajectory (PerAct2's heuristic) and the stored-frame schedule.
 
-An expert demo's keyframes are where its waypoints ended (`waypoint_keyframes`): each is one decision the
-keyframe executor carries out whole (a move, then the grippers), and the state it ends in is the one a
-closed-loop policy is asked from next. RLBench2's demos hold only the dense trajectory, so PerAct2 recovers
-keyframes from it by a heuristic, gripper changes and pauses of both arms (`discover_keyframes`, its
-``_keypoint_discovery_bimanual``, the ``max(0, i - k)`` clipped variant, kept exact for trajectories without
-waypoints). On our executor's trajectories the heuristic also fires on pauses that decide nothing: an arm
-converging at its target, the fingers closing, an arm stalled against a surface it presses, every 5 frames
-while it lasts (pick_laptop: 34 keyframes for 6 waypoints; lift_tray: 9 for 3).
+An expert demo's keyframes follow PerAct2's ``_keypoint_discovery_bimanual`` (the ``max(0, i - k)``
+clipped variant) exactly: gripper changes and pauses of both arms. On our executor's trajectories it also
+fires on pauses that decide nothing (an arm converging, the fingers closing, an arm stalled against what it
+presses), which `mgpp.data.samples.keyframe_runs` merges into one action step. Keyframes at the expert's
+waypoint ends alone (`waypoint_keyframes`, what a replay through the executor stores) were tried for expert
+demos and lost: lift_tray at the quickstart's recipe 16% and 36% on 25 dev episodes against this rule's 44%
+and 76% (two training seeds each, docs/experiments.md, "Issue 45").
 """
 
 from __future__ import annotations
@@ -64,7 +63,7 @@ def discover_keyframes(
 
 
 def waypoint_keyframes(reached_steps) -> list[int]:
-    """The keyframes of an executed demo: the control steps where its waypoints ended (step 0 is the start)."""
+    """The control steps where a run's waypoints ended (step 0 is the start): a replay's keyframes."""
     return sorted({int(s) for s in reached_steps if s > 0})
 
 
