@@ -345,10 +345,18 @@ def test_two_workers_collect_the_one_process_dataset(tmp_path):
 
 
 def _pool_workers(pid: int) -> list[int]:
-    """The multiprocessing spawn children of ``pid`` (not its resource tracker)."""
+    """The multiprocessing spawn children of ``pid`` (not its resource tracker). A child that exits while
+    it is listed (a short-lived helper process) is skipped, as is a parent that just exited."""
     found = []
-    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-        cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except FileNotFoundError:
+        return found
+    for child in children:
+        try:
+            cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+        except (FileNotFoundError, ProcessLookupError):
+            continue
         if b"spawn_main" in cmd:
             found.append(int(child))
     return found
