@@ -20,10 +20,13 @@ from mgpp.fileio import FolderBusy, file_lock, lock_file, make_dir, writer_lock
 HOLD = """import os, sys, time
 from mgpp.fileio import writer_lock
 with writer_lock(sys.argv[1], 'train'):
+    ready_r, ready_w = os.pipe()
     child = os.fork()
     if child == 0:
+        os.write(ready_w, b'1')  # the fork hooks have run here: the child dropped its copy of the lock
         time.sleep(600)
         os._exit(0)
+    os.read(ready_r, 1)  # else a loaded host may kill the holder before the child ever ran
     print('held', child, flush=True)
     time.sleep(600)
 """
