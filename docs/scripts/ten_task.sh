@@ -30,7 +30,7 @@ case ${1:-} in
   eval)
     "$MGPP" eval --checkpoint "$RUNS/${2}_s$3" "${task_flags[@]}" --split test --episodes 25 --workers 2 \
       --no-progress --out "docs/evals/ten_task/${2}_s$3" ;;
-  table)
+  table)  # rewrites docs/results.md: update the README's results table from it (tests/docs/test_readme.py)
     "$MGPP" table docs/evals/ten_task/* --out docs/results.md --title "Ten tasks, one multi-task agent per method" ;;
   *) sed -n 2,9p "$0"; exit 2 ;;
 esac

@@ -29,26 +29,24 @@ def _task_weight(text: str) -> tuple[str, float]:
     return name, w
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (a count of steps, episodes, demos, workers)."""
+def _int_at_least(text: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (a count of steps, episodes, demos, workers)."""
+    return _int_at_least(text, 1)
 
 
 def _non_negative_int(text: str) -> int:
     """argparse type: an integer >= 0 (`mgpp train --workers`: 0 = no worker processes)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    return _int_at_least(text, 0)
 
 
 def _metres(text: str) -> float:
