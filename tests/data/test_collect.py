@@ -277,6 +277,7 @@ def test_replayed_collection_records_the_executor_states_with_the_sent_targets(t
     assert validate_dataset(out) == []
     manifest = load_manifest(out)
     assert manifest["replayed_from"]["voxel_size"] == 50
+    assert manifest["keyframe_rule"] == "waypoints"  # its keyframes are where the executor observed again
     demos = [read_episode(src / e["file"], load_images=False) for e in load_manifest(src)["episodes"]]
     index = build_samples(out, cameras=["front"])
     dataset = SampleDataset(index, ["front"])

@@ -53,7 +53,12 @@ _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
 FAILED = "failed"  # folder for failed attempts kept with --keep-failed
 REJECTED = "rejected"  # episode files found outside the manifest that could not be adopted
 KEYFRAME_RULE = "pauses"  # the manifest's name for expert demos' keyframes (PerAct2's `discover_keyframes`);
-# "waypoints": the expert's waypoint ends, datasets collected while that rule was tried (not mixed in)
+# "waypoints": the waypoint ends, a replay's (and expert demos' while that rule was tried: not mixed in)
+
+
+def _keyframe_rule(cfg: CollectConfig) -> str:
+    """What the manifest says keys this collection's frames (`record_episode`)."""
+    return KEYFRAME_RULE if cfg.replay_from is None else "waypoints"
 
 
 @dataclass
@@ -164,7 +169,7 @@ def _new_manifest(cfg: CollectConfig, env) -> dict:
         "first_seed": cfg.seed,
         "expert_jitter": cfg.expert_jitter,
         "replayed_from": _replay_source(cfg),
-        "keyframe_rule": KEYFRAME_RULE,
+        "keyframe_rule": _keyframe_rule(cfg),
     }
 
 
@@ -186,10 +191,10 @@ def _check_compatible(manifest: dict, cfg: CollectConfig, out: Path) -> None:
         "cameras": list(cfg.cameras),
         "expert_jitter": cfg.expert_jitter,
         "replayed_from": _replay_source(cfg),
-        "keyframe_rule": KEYFRAME_RULE,
+        "keyframe_rule": _keyframe_rule(cfg),
     }
     # older datasets: exact expert demos, keyframes by PerAct2's heuristic
-    held = {"expert_jitter": 0.0, "replayed_from": None, "keyframe_rule": KEYFRAME_RULE, **manifest}
+    held = {"expert_jitter": 0.0, "replayed_from": None, "keyframe_rule": _keyframe_rule(cfg), **manifest}
     for key, value in want.items():
         if held[key] != value:
             raise UserError(

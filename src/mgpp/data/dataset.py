@@ -216,9 +216,9 @@ def summarize(dataset_dir: Path) -> dict:
         "success_rate": float(np.mean([bool(e["success"]) for e in eps])) if n else 0.0,
         "stored_frames": sum(int(e["num_frames"]) for e in eps),
         "keyframes_mean": float(np.mean([e["num_keyframes"] for e in eps])) if n else 0.0,
-        # where the keyframes are: "pauses" (PerAct2's heuristic; older manifests say nothing) or
-        # "waypoints" (the expert's waypoint ends, a rule tried and dropped)
-        "keyframe_rule": m.get("keyframe_rule", "pauses"),
+        # where the keyframes are: "pauses" (PerAct2's heuristic) or "waypoints" (the waypoint ends: a
+        # replay's, or expert demos' while that rule was tried); older manifests say nothing
+        "keyframe_rule": m.get("keyframe_rule", "waypoints" if m.get("replayed_from") else "pauses"),
         "control_steps_mean": float(np.mean([e["num_control_steps"] for e in eps])) if n else 0.0,
         "cameras": list(m["cameras"]),
         "resolution": m["resolution"],
@@ -230,7 +230,7 @@ def summarize(dataset_dir: Path) -> dict:
     }
 
 
-_RULE_WORDS = {"waypoints": "the expert's waypoint ends", "pauses": "PerAct2's pauses and gripper changes"}
+_RULE_WORDS = {"waypoints": "the waypoint ends", "pauses": "PerAct2's pauses and gripper changes"}
 
 
 def format_summary(summary: dict, max_rows: int = 20) -> str:
