@@ -134,6 +134,45 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from mgpp.data.lerobot import export_lerobot
+
+    t0 = time.time()
+    try:
+        info = export_lerobot(
+            args.dataset,
+            args.out,
+            args.crf,
+            progress=not args.no_progress,
+            fast_render=not args.no_fast_render,
+        )
+    except KeyboardInterrupt:
+        print(
+            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
+        )
+        return 130
+    print(
+        f"exported {info['total_episodes']} episodes, {info['total_frames']} frames at {info['fps']} fps, "
+        f"as a LeRobot {info['codebase_version']} dataset in {time.time() - t0:.0f} s -> {args.out}"
+    )
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from mgpp.data.dataset import format_summary, summarize
+    from mgpp.data.lerobot import import_lerobot
+
+    try:
+        import_lerobot(args.src, args.out, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(
+            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
+        )
+        return 130
+    print(format_summary(summarize(Path(args.out))))
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import fields
 
@@ -699,6 +738,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_diagnose)
+
+    s = sub.add_parser(
+        "export",
+        help="write a dataset folder in another format (LeRobotDataset v3.0), resumable",
+        description="Write DATASET as a LeRobotDataset (v3.0) at OUT: one frame per 20 Hz control step with both "
+        "arms' state and the commanded action, the cameras' RGB as AV1 videos (the steps between stored "
+        "frames rendered again from the recorded simulator states), depth and instance masks exact in the "
+        "Parquet files, keyframes and the instruction in the metadata (docs/lerobot.md). Interrupt any time; "
+        "the same command resumes.",
+    )
+    s.add_argument("--format", required=True, choices=["lerobot"], help="the format to write: lerobot")
+    s.add_argument("dataset", metavar="DATASET", help="dataset folder (made by `mgpp collect`)")
+    s.add_argument("out", metavar="OUT", help="new folder for the export (reused to resume)")
+    s.add_argument(
+        "--crf",
+        type=int,
+        default=30,
+        help="AV1 quality, 0..63, lower is closer to the renders and larger (default 30, LeRobot's)",
+    )
+    s.add_argument(
+        "--no-fast-render",
+        action="store_true",
+        help="render the steps between stored frames with full-detail meshes (for data collected so)",
+    )
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_export)
+
+    s = sub.add_parser(
+        "import",
+        help="read a dataset in another format (LeRobotDataset v3, as `mgpp export` writes it) into a dataset folder",
+        description="Read the LeRobot dataset IN back into a dataset folder OUT that trains to the same samples "
+        "(RGB within the video codec's tolerance, the rest exact). A LeRobot dataset without depth, instance "
+        "masks or camera calibration, or without mgpp's episode metadata, is refused. Resumable.",
+    )
+    s.add_argument("--format", required=True, choices=["lerobot"], help="the format to read: lerobot")
+    s.add_argument("src", metavar="IN", help="LeRobot dataset folder (the one with meta/info.json)")
+    s.add_argument("out", metavar="OUT", help="new dataset folder (reused to resume)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_import)
 
     s = sub.add_parser("dataset", help="inspect or validate a dataset folder")
     s.add_argument(
