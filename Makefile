@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # Headless GL: mgpp picks EGL, else OSMesa (src/mgpp/sim/gl.py); set MUJOCO_GL to force one.
 
-.PHONY: demo test lint format docs bench clean-venv
+.PHONY: demo test lint format docs bench clean-venv lerobot-venv
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -26,11 +26,17 @@ demo: $(STAMP)
 # and two 2-thread torch jobs on 2 cores collapse (the rasterizer: 13 ms -> 238 ms). `$(PY) -m pytest`: serial.
 # The docs build first (seconds): --strict fails on a broken link or anchor, or a page left out of the nav.
 TEST_WORKERS ?= 2
-test: $(STAMP)
+test: $(STAMP) lerobot-venv
 	$(VENV)/bin/ruff check src tests bench
 	$(VENV)/bin/ruff format --check src tests bench
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 	OMP_NUM_THREADS=1 $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+
+# LeRobot's own LeRobotDataset, for the test that loads `mgpp export --format lerobot` with it: a venv of its
+# own over .venv (~300 MB, ~40 s; kept while tests/data/lerobot/lerobot_requirements.txt is unchanged).
+# Where it cannot be built (no package index) it says why and that test skips with the same reason.
+lerobot-venv: $(STAMP)
+	-$(PY) tests/data/lerobot/lerobot_env.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests bench
@@ -55,4 +61,4 @@ bench: $(STAMP)
 	$(PY) bench/eval.py   # needs a run: make demo first
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) .venv-lerobot
