@@ -23,6 +23,7 @@ nav:
   - The system:
       - Benchmark and tasks: benchmark.md
       - Data and demonstrations: data.md
+      - LeRobot export and import: lerobot.md
       - Rendering: rendering.md
       - The agent and its options: agent.md
       - Training: training.md
