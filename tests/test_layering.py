@@ -1,4 +1,4 @@
-"""The package layering is the data flow: sim -> geometry -> data -> render -> models -> train -> eval.
+"""The package layering is the data flow: sim -> geometry -> data -> render -> models -> train -> eval -> view.
 
 Every module under src/mgpp is parsed with `ast` (nothing is imported or run). A module of one stage
 may import modules of its own or an earlier stage, never of a later one (top-level or inside a
@@ -21,7 +21,8 @@ SRC = ROOT / "src"
 PACKAGE = SRC / "mgpp"
 
 # geometry (voxel grid, bounds, action bins: math on sim's types) comes before data, whose samples use it
-STAGES = ("sim", "geometry", "data", "render", "models", "train", "eval")
+# view (the 3D viewer) reads everything before it: episodes, checkpoints, and eval's traces and live batches
+STAGES = ("sim", "geometry", "data", "render", "models", "train", "eval", "view")
 BASE = (
     "mgpp",
     "mgpp.allocator",
