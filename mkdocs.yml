@@ -27,6 +27,7 @@ nav:
       - The agent and its options: agent.md
       - Training: training.md
       - Evaluation and diagnostics: evaluation.md
+      - The 3D viewer (mgpp view): viewer.md
   - Results:
       - Releases and results: releases.md
       - Five-task table (generated): results.md
