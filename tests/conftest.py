@@ -1,3 +1,5 @@
+import logging
+import os
 import sys
 from pathlib import Path
 
@@ -5,6 +7,9 @@ from mgpp.allocator import keep_freed_memory
 from mgpp.sim.gl import select_gl_backend
 
 select_gl_backend()  # EGL, else OSMesa, before any test module imports mujoco
+# A test's Ray cluster (`ray_cluster`) on 127.0.0.1 only: Ray gives a Linux node the address of its network
+# interface unless this is off (read as ray is imported; inherited by the commands the tests start)
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 keep_freed_memory()  # as every mgpp command does (tests/test_allocator.py checks both settings apart)
 
 # bench/_scenes.py (test scenes of Gaussians) is shared with the bench scripts; appended, so it shadows nothing.
@@ -51,3 +56,51 @@ def tiny_dataset(tmp_path_factory):
         CollectConfig("bimanual_lift_tray", 2, out, resolution=32, cameras=tuple(CAMERAS), progress=False)
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A local Ray cluster of 2 CPUs on loopback, started by this pytest process (a start costs seconds: one
+    per process, shared by the --ray tests); yields its address for ``--ray``. mgpp uses the connection the
+    process already has (`mgpp.cluster.ray_session`); a command started by a test connects by the address."""
+    import ray
+
+    ray.init(
+        num_cpus=2, include_dashboard=False, object_store_memory=128 * 2**20, logging_level=logging.WARNING
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
+def _descendants(pid: int) -> list[int]:
+    found, todo = [], [pid]
+    while todo:
+        for task in Path(f"/proc/{todo.pop()}/task").glob("*"):
+            try:
+                children = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:  # exited while listed
+                continue
+            found += children
+            todo += children
+    return found
+
+
+@pytest.fixture(scope="session")
+def ray_workers():
+    """Factory: ray_workers(b"ray::NAME") -> pids of the workers of this process's `ray_cluster` running a
+    task of that name now (a Ray worker's process title is ``ray::<task name>``, ``ray::IDLE`` between
+    tasks). Only processes under this pytest process are looked at: it started the cluster."""
+
+    def find(title: bytes) -> list[int]:
+        pids = []
+        for pid in _descendants(os.getpid()):
+            try:
+                if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(title):
+                    pids.append(pid)
+            except OSError:
+                continue
+        return pids
+
+    return find

@@ -60,6 +60,60 @@ def _metres(text: str) -> float:
     return value
 
 
+def _gpu_share(text: str) -> float:
+    """argparse type: a GPU share per Ray task, in (0, 1] or a whole number of GPUs."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of GPUs, got {text!r}") from None
+    if not (0 < value <= 1 or (value > 1 and value.is_integer() and value < float("inf"))):
+        raise argparse.ArgumentTypeError(f"must be a share in (0, 1] or a whole number, got {text}")
+    return value
+
+
+def _add_ray_flags(s: argparse.ArgumentParser, unit: str, gpus: bool = False) -> None:
+    """`--ray [ADDRESS]` and the resources of each task (`mgpp collect`, `mgpp eval`; docs/cluster.md)."""
+    s.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help=f"run the {unit}s as tasks on a Ray cluster instead of --workers processes here (needs the "
+        "'ray' extra, with mgpp, on every node); this process still writes --out alone. ADDRESS: HOST:PORT "
+        "of the head (`ray start --head`), ray://HOST:10001 (Ray Client), auto (a cluster started on this "
+        "machine) or local (a new one here); without it Ray looks at $RAY_ADDRESS, then for a cluster on "
+        "this machine, else starts one",
+    )
+    s.add_argument(
+        "--ray-cpus",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help=f"with --ray: CPUs each {unit} task reserves and renders with (default 1)",
+    )
+    if gpus:
+        s.add_argument(
+            "--ray-gpus",
+            type=_gpu_share,
+            default=None,
+            metavar="F",
+            help=f"with --ray and the policy on CUDA (--device cuda or auto on a cluster with GPUs): the share "
+            f"of a GPU each {unit} task reserves (default 0.25: four episodes per GPU)",
+        )
+
+
+def _ray_settings(args: argparse.Namespace, command: str) -> dict:
+    """The Config fields of the --ray flags given; --ray-cpus / --ray-gpus without --ray are refused."""
+    given = {k: v for k in ("ray_cpus", "ray_gpus") if (v := getattr(args, k, None)) is not None}
+    if args.ray is None:
+        if given:
+            flag = "--" + next(iter(given)).replace("_", "-")
+            raise UserError(f"{command}: {flag} only applies with --ray")
+        return {}
+    return {"ray": args.ray, **given}
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from mgpp.sim.tasks import task_info, task_names
 
@@ -92,6 +146,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
         replay_from=None if args.replay_from is None else Path(args.replay_from),
         workers=args.workers,
         **({} if args.voxel_size is None else {"voxel_size": args.voxel_size}),
+        **_ray_settings(args, "collect"),
     )
     if args.replay_from is None and args.voxel_size is not None:
         raise UserError("collect: --voxel-size only applies with --replay-from")
@@ -269,6 +324,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         min_arm_separation=args.min_arm_separation,
         avoid_noop=args.avoid_noop,
         keep_arm_order=args.keep_arm_order,
+        **_ray_settings(args, "eval"),
     )
     try:
         info = evaluate(cfg, progress=not args.no_progress)
@@ -541,6 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="episode processes (one core each; default 1). Attempts are still stored in seed order, so the "
         "dataset equals a one-process collection's",
     )
+    _add_ray_flags(s, "attempt")
     s.set_defaults(func=_cmd_collect)
 
     s = sub.add_parser(
@@ -890,8 +947,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--device",
         default="cpu",
-        help="where the policy runs: cpu (default), cuda, cuda:N, auto (cuda if available)",
+        help="where the policy runs: cpu (default), cuda, cuda:N, auto (cuda if available; with --ray: if "
+        "the cluster has GPUs)",
     )
+    _add_ray_flags(s, "episode", gpus=True)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_eval)
 

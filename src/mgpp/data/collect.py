@@ -12,10 +12,14 @@ episodes. A file that was renamed into place but not yet entered in the manifest
 action keyframes discretized as a policy's, through the keyframe executor (`mgpp.data.replayed`), from
 that demo's seed and variation. Its keyframes are where the executor observed again, and only those
 frames are stored: the states a closed-loop policy that predicts the right bins is asked from.
+
+Attempts run here, in a pool of local processes (`collect_pool`, ``workers``) or as tasks on a Ray cluster
+(`collect_ray`, ``ray``); this process is the folder's one writer in every case and stores them in order.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from dataclasses import dataclass
@@ -52,6 +56,8 @@ from mgpp.sim.types import ARMS, CAMERAS
 _ACTIVE_ARM = {"right": 0, "left": 1, "both": 2}
 FAILED = "failed"  # folder for failed attempts kept with --keep-failed
 REJECTED = "rejected"  # episode files found outside the manifest that could not be adopted
+WORKER_DIED = "the worker process running this attempt died"  # the error of an attempt that killed its
+# worker on every try (`collect_pool`, `collect_ray`)
 KEYFRAME_RULE = "pauses"  # the manifest's name for expert demos' keyframes (PerAct2's `discover_keyframes`);
 # "waypoints": the waypoint ends, a replay's (and expert demos' while that rule was tried: not mixed in)
 
@@ -80,6 +86,9 @@ class CollectConfig:
     bounds: tuple[float, ...] = SCENE_BOUNDS  # replay_from: that grid's bounds
     workers: int = 1  # episode processes (`collect_pool`); attempts are still stored in attempt order, so
     # the dataset is the one a single process collects
+    ray: str | None = None  # attempts as tasks on this Ray cluster (`collect_ray`; "" = Ray finds it), not
+    # `workers`; stored in attempt order all the same. None: on this machine
+    ray_cpus: int = 1  # CPUs each Ray task reserves (its env renders with as many threads)
 
 
 def record_episode(
@@ -280,14 +289,22 @@ def make_env(cfg: CollectConfig):
 def attempt(env, cfg: CollectConfig, k: int, replays: list[Path] | None):
     """Attempt ``k``: the expert from seed ``cfg.seed + k``, or the k-th demo of ``replays`` replayed.
     Returns (seed, record, error, seconds)."""
+    t0 = time.time()
+    demo = None if replays is None else read_episode(replays[k], load_images=False)
+    seed, rec, error, _ = run_attempt(env, cfg, k, demo)
+    return seed, rec, error, time.time() - t0
+
+
+def run_attempt(env, cfg: CollectConfig, k: int, demo: EpisodeRecord | None):
+    """`attempt` with its replayed demo already read (None: the expert from seed ``cfg.seed + k``): the body
+    of a Ray task, whose node may not see the demo's file."""
     from mgpp.data.replayed import replay_actions
 
     t0 = time.time()
-    if replays is None:
+    if demo is None:
         seed = cfg.seed + k
         rec, error = record_episode(env, seed, cfg.frame_every)
     else:
-        demo = read_episode(replays[k], load_images=False)
         seed, actions = demo.seed, replay_actions(demo, True, cfg.voxel_size, cfg.bounds)
         rec, error = record_episode(env, seed, replay=(demo.variation, actions))
     return seed, rec, error, time.time() - t0
@@ -322,7 +339,12 @@ def collect(cfg: CollectConfig) -> dict:
         raise UserError(f"collect: --out {out} is a file, not a dataset folder")
     if cfg.replay_from is None:
         check_demo_seeds(cfg.seed)  # before the simulator starts: a bad --seed fails at once
-    with writer_lock(out, "collect"):  # one writer per folder; a killed one never blocks
+    with writer_lock(out, "collect"), contextlib.ExitStack() as cluster:  # one writer per folder; a killed
+        # one never blocks. A refused --ray address leaves no folder behind (writer_lock removes it)
+        if cfg.ray is not None:
+            from mgpp.cluster import ray_session
+
+            cluster.enter_context(ray_session(cfg.ray))
         return _collect_locked(cfg, out)
 
 
@@ -352,7 +374,13 @@ def _collect_locked(cfg: CollectConfig, out: Path) -> dict:
             disable=not cfg.progress,
         )
         first = len(manifest["attempts"])
-        if min(cfg.workers, cfg.episodes - len(manifest["episodes"])) <= 1:  # a pool for one episode: slower
+        if cfg.ray is not None:  # the cluster's workers attempt; this process stays the one writer
+            from mgpp.data.collect_ray import ray_attempts
+
+            attempts = ray_attempts(
+                cfg, first, max_attempts, replays, cfg.episodes - len(manifest["episodes"])
+            )
+        elif min(cfg.workers, cfg.episodes - len(manifest["episodes"])) <= 1:  # a pool for one: slower
             attempts = (attempt(env, cfg, k, replays) for k in range(first, max_attempts))
         else:
             from mgpp.data.collect_pool import pooled_attempts

@@ -17,10 +17,10 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from mgpp.allocator import keep_freed_memory
-from mgpp.data.collect import CollectConfig, attempt, make_env
+from mgpp.cluster import WORKER_RETRIES  # reruns of an attempt whose worker died, before it counts as failed
+from mgpp.data.collect import WORKER_DIED, CollectConfig, attempt, make_env
 from mgpp.data.episode import read_episode
 
-WORKER_RETRIES = 2  # reruns of an attempt whose worker died, before it counts as failed
 _WORKER: dict = {}  # a worker process's env and job
 
 
@@ -66,7 +66,7 @@ def pooled_attempts(cfg: CollectConfig, first: int, stop: int, replays: list[Pat
                         f"collect: attempt {k} (seed {seed}) killed its worker; counted failed",
                         file=sys.stderr,
                     )
-                    result = (seed, None, "the worker process running this attempt died", 0.0)
+                    result = (seed, None, WORKER_DIED, 0.0)
                 k, reruns = k + 1, 0
                 yield result
         finally:

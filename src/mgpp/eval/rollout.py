@@ -3,11 +3,14 @@ succeeds or the keyframe-step budget is spent; an executor failure ends the epis
 
 Results go to OUT/eval_info.json (LeRobot-style: per-episode entries with seeds, aggregated `pc_success`
 per task and overall). Each finished episode is also appended to OUT/episodes.jsonl, so an interrupted
-evaluation rerun with the same arguments skips the episodes it already has.
+evaluation rerun with the same arguments skips the episodes it already has. Episodes run in this process,
+in ``workers`` local processes, or as tasks on a Ray cluster (`rollout_ray`); this process alone writes
+OUT in every case.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -22,7 +25,7 @@ import numpy as np
 import torch
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write_json, writer_lock
+from mgpp.fileio import atomic_write, atomic_write_json, writer_lock
 from mgpp.geometry.voxel import voxel_extent
 from mgpp.models.decoding import (
     LEGACY_POLICY_KEYS,
@@ -59,6 +62,10 @@ class EvalConfig:
     # per arm (target, gripper, collisions), where the arm was before it and the executor's outcome
     workers: int = 1  # parallel episode processes
     device: str = "cpu"  # where the policy runs: cpu, cuda, cuda:N or auto (cuda if available)
+    ray: str | None = None  # episodes as tasks on this Ray cluster (`rollout_ray`; "" = Ray finds it) instead
+    # of `workers` processes here; None: on this machine
+    ray_cpus: int = 1  # CPUs each Ray task reserves (torch and the renderer use as many threads)
+    ray_gpus: float = 0.25  # share of a GPU each Ray task reserves when the policy runs on CUDA
     # Decoding overrides (`mgpp.models.decoding.DecodingConfig`); None = the checkpoint's recommended value
     min_arm_separation: float | None = None  # metres between the arms' targets, at least; 0 = off
     keep_arm_order: float | None = None  # metres the left arm's target lies on the +y side of the right
@@ -402,15 +409,25 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         raise UserError("episodes, max_steps and workers must all be >= 1")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
         raise UserError(f"--out {cfg.out} is a file, not a folder")
-    # one evaluation per folder (a second would run every episode again); a killed one never blocks
-    with writer_lock(cfg.out, "eval"):
+    # one evaluation per folder (a second would run every episode again); a killed one never blocks. A
+    # refused --ray address leaves no folder behind (writer_lock removes it)
+    with writer_lock(cfg.out, "eval"), contextlib.ExitStack() as cluster:
+        if cfg.ray is not None:
+            from mgpp.cluster import ray_session
+
+            cluster.enter_context(ray_session(cfg.ray))
         return _evaluate_locked(cfg, progress)
 
 
 def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
     from mgpp.train.distributed import pick_device
 
-    device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
+    if cfg.ray is None:
+        device = str(pick_device(cfg.device))  # refused here, once, if CUDA is asked for and absent
+    else:  # the cluster's GPUs count, not this machine's
+        from mgpp.eval.rollout_ray import ray_device
+
+        device = ray_device(cfg)
     agent, full, ckpt, step = load_agent(cfg.checkpoint, "cpu")
     decoding = resolve_decoding(full, cfg)
     S = agent.cfg.inputs.voxel_size
@@ -471,7 +488,14 @@ def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
                     shown["crashed"] = n_crashed
                 bar.set_postfix(shown, refresh=False)
 
-        if cfg.workers == 1:
+        if cfg.ray is not None:  # the cluster's workers run the episodes; this process writes every file
+            from mgpp.eval.rollout_ray import ray_episodes
+
+            for r, files in ray_episodes(cfg, resolution, jobs):
+                for name, data in files.items():  # videos/..., traces/...: before the episode is logged
+                    atomic_write(out / name, data)
+                record(r)
+        elif cfg.workers == 1:
             _worker_init(cfg, resolution, torch.get_num_threads())
             try:
                 for job in jobs:

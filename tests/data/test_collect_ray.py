@@ -1,0 +1,68 @@
+"""`mgpp collect --ray` on a local Ray cluster: the dataset a local collection stores, also when a worker is
+killed mid-attempt (its attempt rerun, nothing lost or stored twice)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mgpp.data.collect import CollectConfig, collect
+from mgpp.data.dataset import load_manifest, validate_dataset
+from mgpp.data.episode import read_episode
+from mgpp.sim.types import CAMERAS
+
+# the settings of conftest's tiny_dataset, the local collection compared with
+TASK, EPISODES, RES = "bimanual_lift_tray", 2, 32
+
+
+def same_datasets(a: Path, b: Path) -> None:
+    """Same attempts (seed, outcome, error), each once, and the same episode files, array by array."""
+    ma, mb = load_manifest(a), load_manifest(b)
+    strip = lambda m: [{k: v for k, v in x.items() if k != "seconds"} for x in m["attempts"]]  # noqa: E731
+    assert strip(ma) == strip(mb)
+    seeds = [x["seed"] for x in mb["attempts"]]
+    assert len(seeds) == len(set(seeds))
+    assert ma["episodes"] == mb["episodes"]
+    for entry in ma["episodes"]:
+        ra, rb = read_episode(a / entry["file"]), read_episode(b / entry["file"])
+        assert np.array_equal(ra.dense["sim_state"], rb.dense["sim_state"])
+        assert np.array_equal(ra.keyframes, rb.keyframes) and np.array_equal(ra.frame_index, rb.frame_index)
+        for cam in ra.frames:
+            for name, value in ra.frames[cam].items():
+                assert np.array_equal(value, rb.frames[cam][name]), f"{entry['file']}: {cam} {name}"
+    assert sorted(p.name for p in (b / "episodes").iterdir()) == sorted(
+        p.name for p in (a / "episodes").iterdir()
+    )
+
+
+def test_a_ray_collection_stores_the_local_dataset_also_when_a_worker_is_killed_mid_attempt(
+    ray_cluster, ray_workers, tiny_dataset, tmp_path
+):
+    """tiny_dataset is the local collection (this process, no Ray) of the same settings."""
+    out = tmp_path / "ds"
+    cfg = CollectConfig(TASK, EPISODES, out, resolution=RES, cameras=CAMERAS, progress=False, ray=ray_cluster)
+    done: list = []
+    run = threading.Thread(target=lambda: done.append(collect(cfg)))  # the writer; this thread kills
+    run.start()
+    title = f"ray::collect {TASK}".encode()  # a worker's process title while it runs an attempt
+    killed, deadline = None, time.time() + 300
+    while killed is None and run.is_alive() and time.time() < deadline:
+        workers = ray_workers(title)
+        if workers:
+            time.sleep(1.0)  # into its attempt
+            if workers[0] in ray_workers(title):  # still at an attempt (this or its next one)
+                os.kill(workers[0], signal.SIGKILL)
+                killed = workers[0]
+        time.sleep(0.1)
+    run.join(timeout=600)
+    assert killed is not None, "no collection task to kill appeared"
+    assert done, "the collection raised (its traceback is above)"
+    assert validate_dataset(out) == []
+    same_datasets(tiny_dataset, out)
+    collect(cfg)  # a rerun finds its episodes: nothing is attempted again
+    same_datasets(tiny_dataset, out)
