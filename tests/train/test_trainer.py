@@ -208,14 +208,22 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_process_gloo_torchrun(tmp_path, config_file, tiny_dataset):
-    run = tmp_path / "ddp"
-    cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_port()),
-        "-m", "mgpp.cli", *_train_args(config_file, tiny_dataset, run, 3, "--workers", "0", "--device", "cpu"),
-    ]  # fmt: skip
+def _torchrun(*launch: str) -> list[str]:
+    return [sys.executable, "-m", "torch.distributed.run", *launch, "-m", "mgpp.cli"]
+
+
+@pytest.fixture(scope="module")
+def ddp_run(tmp_path_factory, config_file, tiny_dataset) -> tuple[Path, subprocess.CompletedProcess]:
+    """3 steps of `mgpp train` on one node with two gloo processes (a torchrun launch)."""
+    run = tmp_path_factory.mktemp("ddp") / "run"
+    cmd = [*_torchrun("--nproc_per_node", "2", "--master_port", str(_free_port())),
+           *_train_args(config_file, tiny_dataset, run, 3, "--workers", "0", "--device", "cpu")]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    return run, subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+
+
+def test_two_process_gloo_torchrun(ddp_run):
+    run, res = ddp_run
     assert res.returncode == 0, res.stderr[-3000:]
     assert [s for s, _ in list_checkpoints(run)] == [3]
     lines = (run / "metrics.jsonl").read_text().splitlines()
@@ -223,6 +231,55 @@ def test_two_process_gloo_torchrun(tmp_path, config_file, tiny_dataset):
     assert res.stdout.count("checkpoint:") == 1
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["world_size"] == 2
+
+
+def test_two_nodes_on_loopback_train_the_weights_of_one_node_with_two_processes(
+    tmp_path, config_file, tiny_dataset, ddp_run
+):
+    """docs/cluster.md's multi-node recipe: one torchrun per node (--nnodes 2, its --node_rank, node 0's
+    address as --master_addr), here both nodes on this machine, rendezvous on loopback. The same 3 steps as
+    one node with two processes, bit for bit; node 0's rank 0 alone writes."""
+    from safetensors.torch import load_file
+
+    one, _ = ddp_run
+    run, port = tmp_path / "nodes", str(_free_port())
+    args = _train_args(config_file, tiny_dataset, run, 3, "--workers", "0", "--device", "cpu")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    nodes = [
+        subprocess.Popen(
+            [
+                *_torchrun(
+                    "--nnodes",
+                    "2",
+                    "--node_rank",
+                    str(n),
+                    "--nproc_per_node",
+                    "1",
+                    "--master_addr",
+                    "127.0.0.1",
+                    "--master_port",
+                    port,
+                ),
+                *args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )  # fmt: skip
+        for n in (0, 1)
+    ]
+    done = [node.communicate(timeout=600) for node in nodes]
+    for node, (_, err) in zip(nodes, done, strict=True):
+        assert node.returncode == 0, err[-3000:]
+    assert [out.count("checkpoint:") for out, _ in done] == [1, 0]
+    assert json.loads((run / "config.json").read_text())["world_size"] == 2
+    assert [s for s, _ in list_checkpoints(run)] == [3]
+    a = load_file(resolve_checkpoint(one) / "model.safetensors")
+    b = load_file(resolve_checkpoint(run) / "model.safetensors")
+    assert sorted(a) == sorted(b)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
+    assert [m["loss"] for m in _metrics(run).values()] == [m["loss"] for m in _metrics(one).values()]
 
 
 def test_learning_rate_schedule_warms_up_then_decays_to_its_floor():
