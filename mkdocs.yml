@@ -29,6 +29,7 @@ nav:
       - Training: training.md
       - Evaluation and diagnostics: evaluation.md
       - The 3D viewer (mgpp view): viewer.md
+      - Beyond one machine (Ray, torchrun): cluster.md
   - Results:
       - Releases and results: releases.md
       - Five-task table (generated): results.md
