@@ -1,5 +1,6 @@
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -65,8 +66,12 @@ def ray_cluster():
     process already has (`mgpp.cluster.ray_session`); a command started by a test connects by the address."""
     import ray
 
-    ray.init(
-        num_cpus=2, include_dashboard=False, object_store_memory=128 * 2**20, logging_level=logging.WARNING
+    ray.init(  # "local": a new cluster of this process even where `ray start` left one on the machine
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        object_store_memory=128 * 2**20,
+        logging_level=logging.WARNING,
     )
     try:
         yield ray.get_runtime_context().gcs_address
@@ -89,18 +94,25 @@ def _descendants(pid: int) -> list[int]:
 
 @pytest.fixture(scope="session")
 def ray_workers():
-    """Factory: ray_workers(b"ray::NAME") -> pids of the workers of this process's `ray_cluster` running a
-    task of that name now (a Ray worker's process title is ``ray::<task name>``, ``ray::IDLE`` between
-    tasks). Only processes under this pytest process are looked at: it started the cluster."""
+    """Factory: ray_workers(b"ray::NAME", simulating=False) -> pids of the workers of this process's
+    `ray_cluster` running a task of that name now (a Ray worker's process title is ``ray::<task name>``,
+    ``ray::IDLE`` between tasks); with ``simulating``, only those whose simulator has rendered (its GL library
+    is loaded: mgpp's modules load none, an env's first frame does). Only processes under this pytest
+    process are looked at: it started the cluster."""
 
-    def find(title: bytes) -> list[int]:
+    def find(title: bytes, simulating: bool = False) -> list[int]:
         pids = []
         for pid in _descendants(os.getpid()):
             try:
-                if Path(f"/proc/{pid}/cmdline").read_bytes().startswith(title):
-                    pids.append(pid)
-            except OSError:
+                if not Path(f"/proc/{pid}/cmdline").read_bytes().startswith(title):
+                    continue
+                if simulating and not re.search(
+                    rb"lib(EGL|OSMesa|GL)\.so", Path(f"/proc/{pid}/maps").read_bytes()
+                ):
+                    continue
+            except OSError:  # exited while looked at
                 continue
+            pids.append(pid)
         return pids
 
     return find

@@ -52,13 +52,11 @@ def test_a_ray_collection_stores_the_local_dataset_also_when_a_worker_is_killed_
     title = f"ray::collect {TASK}".encode()  # a worker's process title while it runs an attempt
     killed, deadline = None, time.time() + 300
     while killed is None and run.is_alive() and time.time() < deadline:
-        workers = ray_workers(title)
+        workers = ray_workers(title, simulating=True)  # its env made: in the attempt
         if workers:
-            time.sleep(1.0)  # into its attempt
-            if workers[0] in ray_workers(title):  # still at an attempt (this or its next one)
-                os.kill(workers[0], signal.SIGKILL)
-                killed = workers[0]
-        time.sleep(0.1)
+            os.kill(workers[0], signal.SIGKILL)
+            killed = workers[0]
+        time.sleep(0.05)
     run.join(timeout=600)
     assert killed is not None, "no collection task to kill appeared"
     assert done, "the collection raised (its traceback is above)"

@@ -64,13 +64,11 @@ def test_a_ray_evaluation_equals_the_local_one_also_when_a_worker_is_killed_mid_
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed, deadline = None, time.time() + 300
     while killed is None and proc.poll() is None and time.time() < deadline:
-        workers = ray_workers(b"ray::eval episode")
+        workers = ray_workers(b"ray::eval episode", simulating=True)  # policy loaded, its episode's env made
         if workers:
-            time.sleep(2.0)  # past loading the policy, into the episode
-            if workers[0] in ray_workers(b"ray::eval episode"):
-                os.kill(workers[0], signal.SIGKILL)
-                killed = workers[0]
-        time.sleep(0.1)
+            os.kill(workers[0], signal.SIGKILL)
+            killed = workers[0]
+        time.sleep(0.05)
     stdout, stderr = proc.communicate(timeout=600)
     assert killed is not None, "no episode task to kill appeared"
     assert proc.returncode == 0, stderr[-3000:]
