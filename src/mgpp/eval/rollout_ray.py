@@ -108,6 +108,8 @@ def ray_episodes(
     connected to (`mgpp.cluster.ray_session`). A task whose worker dies is rerun by Ray
     (`mgpp.cluster.WORKER_RETRIES` times); an episode that kills its worker on every try is recorded as
     crashed, as one that raises is (a failure in pc_success, counted apart, retried by a rerun)."""
+    if not jobs:  # every episode is in the log already
+        return
     ray = import_ray()
     gpus = cfg.ray_gpus if cfg.device == "cuda" else 0.0
     slots = task_slots(ray, cfg.ray_cpus, gpus)
