@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's main table on our benchmark (issue 45): ten tasks, one multi-task agent per method, the same
-# demos, recipe and steps for every method, training seeds, the test split. Every stage resumes when rerun.
+# demos, recipe and training minutes for every method, training seeds, the test split. Every stage resumes when rerun.
 #
 #   bash docs/scripts/ten_task.sh collect              # 50 demos per task (seeds 0-...), ~25 min on 2 cores
 #   bash docs/scripts/ten_task.sh replay               # discretized replay of every demo: the ceiling
@@ -11,7 +11,10 @@ set -euo pipefail
 MGPP=${MGPP:-.venv/bin/mgpp}
 DATA=${DATA:-data/ten}
 RUNS=${RUNS:-runs/ten_task}
-STEPS=${STEPS:-12000}  # optimizer steps per run, the same for every method (~0.5 s each at the cpu preset)
+# Optimizer steps per run: the same training minutes for every method. peract2's step costs ~0.8x the
+# Gaussian methods' (docs/training.md, "Step time": 0.47 s against 0.57-0.60 s), so it gets 1.2x the steps.
+STEPS=${STEPS:-12000}
+steps_for() { case $1 in peract2) echo $((STEPS * 6 / 5)) ;; *) echo "$STEPS" ;; esac; }
 TASKS=(lift_tray push_box dual_push_buttons handover_item handover_item_easy straighten_rope
   sweep_to_dustpan pick_laptop put_bottle_in_fridge take_tray_out_of_oven)
 dirs=(); task_flags=()
@@ -25,7 +28,7 @@ case ${1:-} in
   train)
     method=$2 seed=$3 out="$RUNS/${2}_s$3"
     resume=(); [ -e "$out/checkpoints/last" ] && resume=(--resume)
-    "$MGPP" train --method "$method" --seed "$seed" --data "${dirs[@]}" --steps "$STEPS" --colour-swap \
+    "$MGPP" train --method "$method" --seed "$seed" --data "${dirs[@]}" --steps "$(steps_for "$method")" --colour-swap \
       --save-every 500 --out "$out" --no-progress "${resume[@]}" ;;
   eval)
     "$MGPP" eval --checkpoint "$RUNS/${2}_s$3" "${task_flags[@]}" --split test --episodes 25 --workers 2 \
