@@ -130,7 +130,9 @@ def test_nan_gradient_stops_before_the_update(tmp_path, tiny_config, tiny_datase
     assert rows and all(math.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in rows)
 
 
-def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, config_file, tiny_dataset):
+def test_existing_run_needs_resume_and_cli_reports_training_errors(
+    tmp_path, config_file, tiny_dataset, capsys
+):
     run = tmp_path / "run"
     ok = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 2, "--workers", "0")],
                         capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -138,8 +140,19 @@ def test_existing_run_needs_resume_and_cli_reports_training_errors(tmp_path, con
     assert "checkpoint:" in ok.stdout and (run / "tensorboard").is_dir()
     again = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, run, 2, "--workers", "0")],
                            capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert again.returncode == 1
-    assert "already holds checkpoints; pass --resume" in again.stderr
+    # the user's mistakes, not training that stopped: one line, exit 2 (as every UserError)
+    assert again.returncode == 2
+    assert again.stderr == (
+        f"mgpp train: error: {run} already holds checkpoints; pass --resume to continue it or choose another --out\n"
+    )
+    from mgpp import cli
+
+    assert cli.main(_train_args(config_file, tiny_dataset, tmp_path / "none", 2, "--resume")) == 2
+    assert (
+        capsys.readouterr().err
+        == f"mgpp train: error: --resume: no checkpoint under {tmp_path / 'none' / 'checkpoints'}\n"
+    )
+    assert not (tmp_path / "none").exists()  # the refused run leaves no folder behind
     # a new run from its weights with arm conditioning added: that module starts from its init, the rest loads
     grown = json.loads(config_file.read_text())
     grown["policy"]["arm_conditioning"] = True
@@ -651,3 +664,4 @@ def test_resume_refuses_data_that_changed_and_a_config_of_the_wrong_types(
         with pytest.raises(UserError) as e:
             resume(allow_new_data=True)
         assert str(e.value).startswith(f"{config.resolve()}: ") and said in str(e.value), str(e.value)
+

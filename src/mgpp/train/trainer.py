@@ -76,7 +76,9 @@ log = logging.getLogger(__name__)
 
 
 class TrainingError(RuntimeError):
-    """Training stopped; the message says why, at which step, and which checkpoint is the last good one."""
+    """Training stopped on its own (a non-finite loss or gradient, a setting that cannot be built); the
+    message says why, at which step, and which checkpoint is the last good one. Mistakes in what was given
+    (an --out that holds a run, --resume without a checkpoint, no data) are `UserError`s: exit 2, not 1."""
 
 
 def training_instructions(data: Sequence[str]) -> list[str]:
@@ -176,7 +178,7 @@ class Trainer:
         val_data = [str(d) for d in distinct_folders(train_cfg.val_data, "--val-data")]
         if resume:
             if not list_checkpoints(self.run):
-                raise TrainingError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
+                raise UserError(f"--resume: no checkpoint under {self.run / 'checkpoints'}")
             self._resume_from = resolve_checkpoint(self.run)
             saved, where = read_config(self._resume_from), self._resume_from / "config.json"
             self.cfg = run_agent_config(saved, where)  # the network is the checkpoint's, whatever was asked
@@ -212,14 +214,14 @@ class Trainer:
             self.tc = TrainConfig(**saved_train)
             check_counts(self.tc)
         elif list_checkpoints(self.run):
-            raise TrainingError(
+            raise UserError(
                 f"{self.run} already holds checkpoints; pass --resume to continue it or choose another --out"
             )
         else:
             init = absolute([train_cfg.init_from])[0] if train_cfg.init_from else ""
             self.tc = replace(train_cfg, data=data, val_data=val_data, init_from=init)
         if not self.tc.data:
-            raise TrainingError("no dataset folders given (--data DIR [DIR ...])")
+            raise UserError("no dataset folders given (--data DIR [DIR ...])")
 
     def config_dict(self) -> dict[str, Any]:
         return {
@@ -238,7 +240,7 @@ class Trainer:
             tc.data, cams, tc.merge_keyframes_m, tc.skip_actuating, grid, keyframe_starts=tc.keyframe_starts
         )
         if not len(index):
-            raise TrainingError(f"no training samples in {tc.data}")
+            raise UserError(f"no training samples in {tc.data}")
         self.index = index
         try:
             weights = task_uniform_weights(index, tc.gripper_change_weight, tc.task_weights)
@@ -446,9 +448,7 @@ def dataset_info(dirs: list[str]) -> dict[str, Any]:
         entry["dirs"].append(str(Path(d).resolve()))
         entry["seeds"] = sorted(set(entry["seeds"]) | {int(e["seed"]) for e in m["episodes"]})
     if len(resolutions) > 1:
-        raise TrainingError(
-            f"dataset folders mix image sizes {sorted(resolutions)}; collect them at one size"
-        )
+        raise UserError(f"dataset folders mix image sizes {sorted(resolutions)}; collect them at one size")
     # the episodes trained on, which --resume checks are still there unchanged
     episodes = data_fingerprint(dirs)
     return {"resolution": resolutions.pop() if resolutions else None, "tasks": tasks, "episodes": episodes}
