@@ -116,3 +116,61 @@ def ray_workers():
         return pids
 
     return find
+
+
+class FullDisk:
+    """Runs a command whose output folder lies on a disk that fills up: a tmpfs of the given size mounted on
+    that folder in the command's own mount namespace (``unshare -m`` as root, ``unshare -rm`` where user
+    namespaces are allowed; nothing is mounted outside it, and the mount goes with the command), or, where
+    neither works, every file of the command capped at that size by RLIMIT_FSIZE (then a write is refused
+    with EFBIG, "File too large", instead of ENOSPC). ``how`` says which; ``refusal`` is the message."""
+
+    def __init__(self) -> None:
+        import shutil
+        import subprocess
+        import tempfile
+
+        self.unshare: list[str] | None = None
+        if shutil.which("unshare"):
+            with tempfile.TemporaryDirectory() as d:
+                for prefix in (["unshare", "-m"], ["unshare", "-rm"]):
+                    probe = [*prefix, "sh", "-c", 'mount -t tmpfs -o size=64k tmpfs "$0"', d]
+                    if subprocess.run(probe, capture_output=True, timeout=60).returncode == 0:
+                        self.unshare = prefix
+                        break
+        self.how = "tmpfs" if self.unshare else "RLIMIT_FSIZE"
+        self.refusal = "No space left on device" if self.unshare else "File too large"
+
+    def run(
+        self, cmd: list[str], folder: Path, size: int, timeout: float = 300
+    ) -> tuple[int, str, list[str]]:
+        """(exit status, stderr, the files and folders left under ``folder``) of ``cmd`` run with ``folder``
+        (made here, empty) on a disk of ``size`` bytes."""
+        import os
+        import subprocess
+
+        folder.mkdir(parents=True)
+        if self.unshare:  # the listing is taken inside the namespace, where the tmpfs is
+            script = (
+                'mount -t tmpfs -o size="$1" tmpfs "$0" || exit 97; shift; "$@"; rc=$?; '
+                'echo "@@left@@"; find "$0" -mindepth 1 -printf "%P\\n"; exit $rc'
+            )
+            res = subprocess.run([*self.unshare, "sh", "-c", script, str(folder), str(size), *cmd],
+                                 capture_output=True, text=True, timeout=timeout)  # fmt: skip
+            assert res.returncode != 97, res.stderr
+            left = res.stdout.split("@@left@@\n", 1)[1].splitlines()
+            return res.returncode, res.stderr, sorted(left)
+
+        def cap() -> None:  # in the child, before exec; Python ignores SIGXFSZ, so a write gets EFBIG
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, preexec_fn=cap)
+        left = [str(Path(r, n).relative_to(folder)) for r, ds, fs in os.walk(folder) for n in ds + fs]
+        return res.returncode, res.stderr, sorted(left)
+
+
+@pytest.fixture(scope="session")
+def full_disk() -> FullDisk:
+    return FullDisk()

@@ -119,3 +119,37 @@ def test_a_folder_that_cannot_be_made_is_one_line(tmp_path, where):
     assert "\n" not in str(e.value)
     with pytest.raises(UserError, match="cannot create folder"), writer_lock(folder, "collect"):
         pass
+
+
+def test_a_write_the_disk_refuses_names_its_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    """A full disk raises ENOSPC from write() or close() with no file name; atomic writes and appended logs
+    name the file they were writing (the CLI's one line), and an atomic write leaves no .tmp behind."""
+    import errno
+
+    from mgpp.fileio import append_text, atomic_write, naming
+
+    with pytest.raises(OSError) as e, naming(tmp_path / "x"):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    assert (e.value.errno, e.value.filename) == (errno.ENOSPC, str(tmp_path / "x"))
+    with pytest.raises(OSError) as e, naming(tmp_path / "x"):
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", "other")
+    assert e.value.filename == "other"  # one that names its file is left as it is
+
+    real_fsync = os.fsync
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError) as e:
+        atomic_write(tmp_path / "a.json", b"{}")
+    assert e.value.filename == str(tmp_path / "a.json") and os.listdir(tmp_path) == []
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    log = tmp_path / "metrics.jsonl"
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OSError) as e:
+        append_text(tmp_path / "d", "line\n")  # a folder: the system names it itself
+    assert e.value.filename == str(tmp_path / "d")
+    append_text(log, "a\n")
+    append_text(log, "b\n")
+    assert log.read_text() == "a\nb\n"

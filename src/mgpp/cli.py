@@ -1106,8 +1106,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# What the system refuses whatever mgpp does: a full disk or quota, a read-only filesystem, no permission
-SYSTEM_REFUSALS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM})
+# What the system refuses whatever mgpp does: a full disk or quota, a file over the size limit (ulimit -f,
+# the filesystem's), a read-only filesystem, no permission
+SYSTEM_REFUSALS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM})
 
 
 def _system_refusal(e: BaseException) -> str | None:

@@ -31,23 +31,45 @@ def fsync_dir(path: Path | str) -> None:
 
 
 @contextlib.contextmanager
+def naming(path: Path | str) -> Iterator[None]:
+    """An OSError the system raised without a file name (a ``write`` or ``close`` on a full disk: ENOSPC,
+    EDQUOT, EFBIG) leaves the body carrying ``path`` as its file name, so the CLI can say which file it
+    could not write in one line (`mgpp.cli`); one that names its file already passes unchanged."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is not None or e.errno is None:
+            raise
+        raise OSError(e.errno, e.strerror or os.strerror(e.errno), str(path)) from e
+
+
+@contextlib.contextmanager
 def atomic_file(path: Path | str, durable: bool = True) -> Iterator[BinaryIO]:
     """A binary file to write ``path`` through, so a reader (or a kill) never sees half of it: a
     temporary file of this process next to it (``<name>.<random>.tmp``, so concurrent writers never
-    share one), fsynced when ``durable``, then ``os.replace``d on a clean exit; removed if anything fails."""
+    share one), fsynced when ``durable``, then ``os.replace``d on a clean exit; removed if anything fails
+    (a full disk leaves nothing behind, and its OSError names ``path``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with naming(path):
+            with os.fdopen(fd, "wb") as f:
+                yield f
+                if durable:
+                    f.flush()
+                    os.fsync(f.fileno())
+            os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def append_text(path: Path | str, text: str) -> None:
+    """Append ``text`` to a log (``metrics.jsonl``, ``val.jsonl``); a write the disk refuses is an OSError
+    naming ``path`` (see `naming`)."""
+    with naming(path), open(path, "a") as f:
+        f.write(text)
 
 
 def atomic_write(path: Path | str, data: bytes, durable: bool = True) -> None:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -260,6 +261,21 @@ def test_second_collection_on_one_folder_exits_at_once(tmp_path):
     killed.wait()
     subprocess.run(_collect_cmd(out, n + 1), check=True, capture_output=True)
     assert len(load_manifest(out)["episodes"]) == n + 1
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_partial_episode(tmp_path, full_disk):
+    """The disk fills as the first episode is written (a real tmpfs, or a file-size cap where none can be
+    mounted: `full_disk`): one line naming the episode, exit 2; no traceback, no crash, no .tmp left."""
+    disk = tmp_path / "disk"
+    rc, err, left = full_disk.run(_collect_cmd(disk / "ds", 1), disk, 32 * 1024)
+    said = re.findall(r"mgpp collect[^\r\n]*", err)  # (the progress bar may precede it on its line)
+    episode = disk / "ds" / "episodes" / "episode_000000.h5"
+    assert rc == 2 and said == [f"mgpp collect: error: {episode}: {full_disk.refusal}"], (
+        full_disk.how,
+        err[-3000:],
+    )
+    assert "Traceback" not in err and "Fatal Python error" not in err, err[-3000:]
+    assert left == ["ds", "ds/.collect.lock", "ds/episodes", "ds/manifest.json"], left  # nothing half-written
 
 
 def test_replayed_collection_records_the_executor_states_with_the_sent_targets(tmp_path):

@@ -192,23 +192,35 @@ from mgpp.data import episode
 sys.path.insert(0, os.environ["TEST_DIR"])
 from conftest import synthetic_record
 
-def die(h5, rec):
+def die_building(h5, rec):
     h5.create_group("frames/front").create_dataset("rgb", data=rec.frames["front"]["rgb"])
     h5.flush()
     os._exit(9)  # like SIGKILL: no cleanup, no exception handlers
 
-episode._write_frames = die
+def die_writing(fd):  # half the file's bytes reached the disk
+    os.ftruncate(fd, os.fstat(fd).st_size // 2)
+    os._exit(9)
+
+if sys.argv[2] == "building":
+    episode._write_frames = die_building
+else:
+    os.fsync = die_writing
 episode.write_episode(Path(sys.argv[1]), synthetic_record())
 """
 
 
-def test_killed_write_leaves_only_a_tmp_file(tmp_path):
+@pytest.mark.parametrize("when", ["building", "writing"])
+def test_killed_write_leaves_at_most_a_tmp_file(tmp_path, when):
+    """The file is built in memory (nothing on disk if killed then) and written under a temporary name."""
     env = dict(os.environ, MGPP_SRC=str(Path(mgpp.__file__).parents[1]), TEST_DIR=str(Path(__file__).parent))
     path = tmp_path / "episode_000000.h5"
     proc = subprocess.run(
-        [sys.executable, "-c", KILL_SCRIPT, str(path)], env=env, capture_output=True, timeout=60
+        [sys.executable, "-c", KILL_SCRIPT, str(path), when], env=env, capture_output=True, timeout=60
     )
     assert proc.returncode == 9, proc.stderr.decode()
+    if when == "building":
+        assert list(tmp_path.iterdir()) == []
+        return
     (left,) = tmp_path.iterdir()  # episode_000000.h5.<pid>.tmp: unique per writing process
     assert left.name.startswith("episode_000000.h5.") and left.suffix == ".tmp"
     with pytest.raises(EpisodeError):  # the leftover itself is never mistaken for a finished episode

@@ -665,3 +665,21 @@ def test_resume_refuses_data_that_changed_and_a_config_of_the_wrong_types(
             resume(allow_new_data=True)
         assert str(e.value).startswith(f"{config.resolve()}: ") and said in str(e.value), str(e.value)
 
+
+def test_a_full_disk_is_one_line_and_keeps_no_partial_checkpoint(tmp_path, config_file, tiny_config, tiny_dataset,
+                                                                  full_disk):  # fmt: skip
+    """The run folder's disk holds the weights of a checkpoint but not its optimizer state (twice their
+    size): one line naming the file, exit 2, the half-written checkpoint removed."""
+    import re
+
+    from mgpp.models.modeling_mgpp import MGPPAgent
+
+    weights = sum(p.numel() * p.element_size() for p in MGPPAgent(tiny_config("mgpp")).parameters())
+    disk = tmp_path / "disk"
+    args = _train_args(config_file, tiny_dataset, disk / "run", 2, "--workers", "0", "--save-every", "1")
+    rc, err, left = full_disk.run([*MGPP, *args], disk, int(1.5 * weights))
+    where = re.escape(str(disk / "run" / "checkpoints"))
+    assert rc == 2 and re.fullmatch(
+        rf"mgpp train: error: {where}/\.tmp-1-\d+/training_state/optimizer\.pt: {full_disk.refusal}\n", err
+    ), (full_disk.how, err[-3000:])
+    assert "run/checkpoints" in left and not [p for p in left if "/checkpoints/" in p], left

@@ -13,6 +13,7 @@ Layout (SCHEMA_VERSION 1), arm axis in ``ARMS`` order (right, left):
 from __future__ import annotations
 
 import functools
+import io
 import json
 import os
 from collections.abc import Callable
@@ -24,7 +25,7 @@ import h5py
 import numpy as np
 
 from mgpp.errors import UserError
-from mgpp.fileio import fsync_dir, fsync_file
+from mgpp.fileio import fsync_dir, naming
 from mgpp.sim.types import ARMS, ArmState, CameraFrame, Observation
 
 SCHEMA_VERSION = 1
@@ -197,34 +198,42 @@ def _write_frames(h5: h5py.File, rec: EpisodeRecord) -> None:
 
 def write_episode(path: Path, rec: EpisodeRecord) -> None:
     """Write ``rec`` to ``path`` atomically; a crash leaves at most ``<name>.h5.<pid>.tmp``, never a partial
-    .h5 (the temporary name is unique per process, so two writers never share one)."""
+    .h5 (the temporary name is unique per process, so two writers never share one).
+
+    The HDF5 file is built in memory and written out with one plain write: HDF5 writing to a full disk
+    itself prints dozens of tracebacks and then crashed the process as it closed the file (h5py 3.16,
+    HDF5 2.0), while a plain write is an OSError naming the file, the temporary file removed."""
     _validate_record(rec)
     path = Path(path)
     tmp = path.with_suffix(f".h5.{os.getpid()}.tmp")
+    image = io.BytesIO()
+    # libver latest: checksummed superblock, object headers and indices (metadata damage is an error too)
+    with h5py.File(image, "w", libver="latest") as h5:
+        a = h5.attrs
+        a["schema_version"] = SCHEMA_VERSION
+        a["task"], a["instruction"] = rec.task, rec.instruction
+        a["seed"], a["variation"] = int(rec.seed), int(rec.variation)
+        a["success"] = bool(rec.success)
+        a["num_control_steps"], a["resolution"] = rec.num_control_steps, int(rec.resolution)
+        a["cameras"] = json.dumps(list(rec.cameras))
+        a["instance_names"] = json.dumps({str(k): v for k, v in rec.instance_names.items()})
+        a["roles"] = json.dumps(rec.roles)
+        a["replayed"] = bool(rec.replayed)
+        dense = h5.create_group("dense")
+        for k, (_, dtype) in DENSE_FIELDS.items():
+            _create(dense, k, rec.dense[k], dtype)
+        _create(h5, "keyframes", rec.keyframes, np.int64)
+        _create(h5, "frame_index", rec.frame_index, np.int64)
+        _write_frames(h5, rec)
+        wp = h5.create_group("waypoints")
+        for k, (_, dtype) in WAYPOINT_FIELDS.items():
+            _create(wp, k, rec.waypoints[k], dtype)
+        a["complete"] = True  # last, so a file without it was never finished
     try:
-        # libver latest: checksummed superblock, object headers and indices (metadata damage is an error too)
-        with h5py.File(tmp, "w", libver="latest") as h5:
-            a = h5.attrs
-            a["schema_version"] = SCHEMA_VERSION
-            a["task"], a["instruction"] = rec.task, rec.instruction
-            a["seed"], a["variation"] = int(rec.seed), int(rec.variation)
-            a["success"] = bool(rec.success)
-            a["num_control_steps"], a["resolution"] = rec.num_control_steps, int(rec.resolution)
-            a["cameras"] = json.dumps(list(rec.cameras))
-            a["instance_names"] = json.dumps({str(k): v for k, v in rec.instance_names.items()})
-            a["roles"] = json.dumps(rec.roles)
-            a["replayed"] = bool(rec.replayed)
-            dense = h5.create_group("dense")
-            for k, (_, dtype) in DENSE_FIELDS.items():
-                _create(dense, k, rec.dense[k], dtype)
-            _create(h5, "keyframes", rec.keyframes, np.int64)
-            _create(h5, "frame_index", rec.frame_index, np.int64)
-            _write_frames(h5, rec)
-            wp = h5.create_group("waypoints")
-            for k, (_, dtype) in WAYPOINT_FIELDS.items():
-                _create(wp, k, rec.waypoints[k], dtype)
-            a["complete"] = True  # last, so a file without it was never finished
-        fsync_file(tmp)
+        with naming(path), open(tmp, "wb") as f:
+            f.write(image.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
         fsync_dir(path.parent)  # make the rename itself durable
     except BaseException:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write, atomic_write_json, writer_lock
+from mgpp.fileio import atomic_write, atomic_write_json, naming, writer_lock
 from mgpp.geometry.voxel import voxel_extent
 from mgpp.models.decoding import (
     LEGACY_POLICY_KEYS,
@@ -468,18 +468,10 @@ def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
 
         def record(r: EpisodeResult) -> None:
             results.append(r)
-            log_file.write(
-                json.dumps(
-                    {
-                        **asdict(r),
-                        "checkpoint": str(ckpt),
-                        "max_steps": cfg.max_steps,
-                        "decoding": decoding,
-                    }
-                )
-                + "\n"
-            )
-            log_file.flush()
+            line = {**asdict(r), "checkpoint": str(ckpt), "max_steps": cfg.max_steps, "decoding": decoding}
+            with naming(log_path):  # a full disk: one line naming the log, not a traceback
+                log_file.write(json.dumps(line) + "\n")
+                log_file.flush()
             if bar is not None:
                 n_ok, n_crashed = sum(x.success for x in results), sum(x.crashed for x in results)
                 bar.update(1)

@@ -19,6 +19,7 @@ removed by the next save.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import random
@@ -30,12 +31,13 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 from torch import nn
 from torch.optim import Optimizer
 
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_file, atomic_write, fsync_dir, fsync_file, make_dir
+from mgpp.fileio import atomic_write, fsync_dir, make_dir
 
 CHECKPOINTS = "checkpoints"
 LAST = "last"
@@ -139,8 +141,11 @@ def _write_json(path: Path, obj: Any, what: str) -> None:
 
 
 def _torch_save(obj: Any, path: Path) -> None:
-    with atomic_file(path) as f:
-        torch.save(obj, f)
+    # serialized in memory first: torch.save's own writer turns a full disk into a RuntimeError without
+    # an errno; a plain write of the bytes is an OSError naming the file (one line from the CLI)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write(path, buffer.getvalue())
 
 
 def _pid_alive(pid: int) -> bool:
@@ -212,10 +217,9 @@ def save_checkpoint(
     try:
         (tmp / STATE_DIR).mkdir(parents=True)
         _write_json(tmp / CONFIG_FILE, config, "config")
-        save_file(
-            _safetensors_dict(unwrap_model(model).state_dict()), tmp / MODEL_FILE, metadata={"format": "pt"}
-        )
-        fsync_file(tmp / MODEL_FILE)
+        # bytes first, then a plain write (safetensors' save_file reports a full disk as a SafetensorError)
+        weights = _safetensors_dict(unwrap_model(model).state_dict())
+        atomic_write(tmp / MODEL_FILE, safetensors_bytes(weights, metadata={"format": "pt"}))
         if optimizer is not None:
             _torch_save(optimizer.state_dict(), tmp / STATE_DIR / OPTIMIZER_FILE)
         _torch_save(capture_rng_state(), tmp / STATE_DIR / RNG_FILE)
@@ -453,7 +457,7 @@ def export_release(src: Path, dst: Path, fp16: bool = True) -> Path:
     if fp16:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     make_dir(dst / STATE_DIR)
-    save_file({k: v.contiguous() for k, v in state.items()}, str(dst / MODEL_FILE))
+    atomic_write(dst / MODEL_FILE, safetensors_bytes({k: v.contiguous() for k, v in state.items()}))
     shutil.copyfile(folder / CONFIG_FILE, dst / CONFIG_FILE)
     info = _read_json(folder / STATE_DIR / STEP_FILE)
     _write_json(

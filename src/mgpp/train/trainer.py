@@ -34,7 +34,7 @@ from mgpp.data.episode import EpisodeError
 from mgpp.data.recolour import ColourSwap, Compose
 from mgpp.data.samples import SampleDataset, build_samples, task_uniform_weights
 from mgpp.errors import UserError
-from mgpp.fileio import atomic_write, atomic_write_json, writer_lock
+from mgpp.fileio import append_text, atomic_write, atomic_write_json, writer_lock
 from mgpp.models.configuration_mgpp import AgentConfig, check_config_types, make_config, run_agent_config
 from mgpp.models.inputs import build_inputs
 from mgpp.models.language import LanguageEncoder
@@ -366,8 +366,7 @@ class Trainer:
                 info["it_per_s"] = (done - self.start_step) / (time.perf_counter() - t0)
                 last_info = info
                 if main:
-                    with open(self.run / "metrics.jsonl", "a") as f:
-                        f.write(json.dumps({"step": step, **info}) + "\n")
+                    append_text(self.run / "metrics.jsonl", json.dumps({"step": step, **info}) + "\n")
                     for k, v in info.items():
                         writer.add_scalar(f"train/{k}", v, step)
             if bar is not None:
@@ -419,8 +418,7 @@ class Trainer:
         for k, v in res.get("render", {}).get("front", {}).items():
             rec[f"front_{k}"] = v
         self._val_s += time.perf_counter() - t
-        with open(self.run / "val.jsonl", "a") as f:
-            f.write(json.dumps(rec) + "\n")
+        append_text(self.run / "val.jsonl", json.dumps(rec) + "\n")
         for k, v in rec.items():
             if k != "step" and math.isfinite(v):
                 writer.add_scalar(f"val/{k}", v, step)
