@@ -79,3 +79,26 @@ def test_expert_succeeds_and_success_latches(env, seed):
     assert {c for c, p in env.env.pressed.items() if p} == set(named)
     env.reset(seed)
     assert not env.success()  # the latch is cleared on reset
+
+
+def test_success_needs_both_named_buttons_and_a_press_past_the_threshold(env):
+    """Caps set down by hand, nothing else moved: one named button, or a named one and the third, or a
+    press short of PRESS_FRACTION, is no success; the two named ones are."""
+    env.reset(2)
+    first, second = PAIRS[env.variation]
+    (third,) = set(COLOURS) - {first, second}
+    sim = env.env.sim
+
+    def press(colour: str, depth: float) -> None:
+        sim.data.set_joint_qpos(env.env.buttons[colour].joint, -depth)
+        sim.forward()
+
+    press(first, 0.9 * PRESS_FRACTION * TRAVEL)  # not far enough
+    assert not env.success() and not env.env.pressed[first]
+    press(first, TRAVEL)
+    assert not env.success()  # one of the two
+    press(first, 0.0)  # released: it stays latched
+    press(third, TRAVEL)
+    assert not env.success()  # a named one and the wrong one
+    press(second, TRAVEL)
+    assert env.success()

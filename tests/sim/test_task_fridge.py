@@ -7,7 +7,7 @@ import pytest
 
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
-from mgpp.sim.tasks.put_bottle_in_fridge import BOTTLE_HALF_HEIGHT, TEMPLATES, WALL
+from mgpp.sim.tasks.put_bottle_in_fridge import BOTTLE_HALF_HEIGHT, BOX_HEIGHT, TEMPLATES, WALL
 
 TASK = "bimanual_put_bottle_in_fridge"
 
@@ -65,10 +65,14 @@ def test_success_false_at_reset_and_true_with_the_bottle_inside_and_hands_empty(
     task.sim.data.set_joint_qpos(task.bottle.joints[0], np.r_[inside, 1.0, 0.0, 0.0, 0.0])
     task.sim.forward()
     assert env.success()
-    beside = task.fridge_origin() + (0.0, 0.25, BOTTLE_HALF_HEIGHT)  # on the table next to the box
-    task.sim.data.set_joint_qpos(task.bottle.joints[0], np.r_[beside, 1.0, 0.0, 0.0, 0.0])
-    task.sim.forward()
-    assert not env.success()
+    for where in (
+        (0.0, 0.25, BOTTLE_HALF_HEIGHT),  # on the table next to the box
+        (0.0, 0.0, BOX_HEIGHT + BOTTLE_HALF_HEIGHT + 0.05),  # over the box, above its walls
+    ):
+        spot = task.fridge_origin() + where
+        task.sim.data.set_joint_qpos(task.bottle.joints[0], np.r_[spot, 1.0, 0.0, 0.0, 0.0])
+        task.sim.forward()
+        assert not env.success(), where
 
 
 def test_instruction_and_roles(env):
@@ -80,8 +84,19 @@ def test_instruction_and_roles(env):
 @pytest.mark.parametrize("seed", [12])  # one seed here: bench/experts.py runs 50
 def test_expert_puts_the_bottle_in_and_both_hands_let_go(env, seed):
     env.reset(seed, images=False)
-    run = run_expert(env)
+    task = env.env
+    held_in = []  # the bottle inside while the right hand still holds the lid's handle: not yet a success
+
+    def check():
+        handle = task._check_grasp(
+            gripper=task.robots[0].gripper["right"], object_geoms=["fridge_handle_col"]
+        )
+        if handle and task.in_fridge(task.body_pos(task.bottle.root_body)):
+            held_in.append(env.success())
+
+    run = run_expert(env, on_control_step=check)
     assert run.error is None, run.error
     assert run.success
+    assert held_in and not any(held_in)  # the empty hands matter
     arms = [wp.arm for wp in run.waypoints]
     assert set(arms[:5]) == {"right"} and "left" in arms[5:]

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from mgpp.sim.env import BimanualEnv
-from mgpp.sim.experts import run_expert
-from mgpp.sim.tasks.handover_item import COLORS
+from mgpp.sim.experts import arm_action, hold, run_expert
+from mgpp.sim.tasks.handover_item import COLORS, SUCCESS_HEIGHT
+from mgpp.sim.types import BimanualAction
 
 TASKS = ("bimanual_handover_item_easy", "bimanual_handover_item")
 EXPERT_SEEDS = (0, 1, 2)
@@ -63,13 +65,41 @@ def test_instruction_matches_variation(env):
 
 
 @pytest.mark.parametrize("seed", EXPERT_SEEDS)
-def test_expert_succeeds(env, seed):
+def test_expert_succeeds(env, seed, opened, grasps):
     env.reset(seed)
     assert not env.success()  # the item lies on the table at reset
-    run = run_expert(env)
+    item = env.env.target
+    both_high = []  # both hands on the item, lifted: the right one must let go first
+
+    def check():
+        high = env.env.body_pos(item.root_body)[2] - env.env.table_top_z >= SUCCESS_HEIGHT
+        if high and grasps(env, "left", item) and grasps(env, "right", item):
+            both_high.append(env.success())
+
+    run = run_expert(env, on_control_step=check)
     assert run.error is None, run.error
     assert run.success
     assert {wp.arm for wp in run.waypoints} == {"right", "left", "both"}
     # While the right gripper still holds the item the condition must not hold.
     release = next(i for i, wp in enumerate(run.waypoints) if wp.note == "right: release")
     assert not any(r.success for r in run.results[:release])
+    assert both_high and not any(both_high)  # "the right hand lets go" matters
+    if seed == EXPERT_SEEDS[0]:
+        _take_away_each_part(env, opened, grasps)
+
+
+def _take_away_each_part(env, opened, grasps) -> None:
+    """From a handed-over item (left holds it ~25 cm up, right is empty), take away one part at a time."""
+    item, done = env.env.target, env.sim_state()
+    opened(env, "left")  # still up there, nobody holds it (the instant the hand opens)
+    assert not grasps(env, "left", item) and not env.success()
+    env.set_sim_state(done)
+    pos, mat = env.eef_pose("left")  # held, but lowered below the success height
+    height = env.env.body_pos(item.root_body)[2] - env.env.table_top_z
+    low = arm_action(
+        pos - (0.0, 0.0, height - SUCCESS_HEIGHT + 0.03), Rotation.from_matrix(mat).as_quat(), 0.0
+    )
+    assert env.step(BimanualAction({"right": hold(env, "right"), "left": low}), images=False).error is None
+    assert grasps(env, "left", item) and not grasps(env, "right", item)
+    assert env.env.body_pos(item.root_body)[2] - env.env.table_top_z < SUCCESS_HEIGHT
+    assert not env.success()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mgpp.sim.env import BimanualEnv
-from mgpp.sim.tasks.pick_laptop import LAPTOP_HALF_Z, STAND_HEIGHT, TEMPLATES, TILT
+from mgpp.sim.tasks.pick_laptop import LAPTOP_HALF_Z, STAND_HEIGHT, SUCCESS_HEIGHT, TEMPLATES, TILT
 
 TASK = "bimanual_pick_laptop"
 
@@ -38,6 +38,7 @@ def test_success_needs_height_and_the_left_grasp(env):
     x, y, z = env.env.body_pos("laptop_base")
     sim.data.set_joint_qpos("laptop_joint", np.array((x, y, z + 0.2, 1.0, 0.0, 0.0, 0.0)))
     sim.forward()
+    assert env.env.body_pos("laptop_base")[2] - env.env.table_top_z >= SUCCESS_HEIGHT
     assert not env.success()  # high enough, but nobody holds it
 
 
@@ -52,6 +53,11 @@ def test_pressing_the_overhang_tips_the_laptop_and_the_expert_lifts_it(env):
     tilt = np.arcsin(mat[2, 1])
     assert tilt == pytest.approx(TILT, abs=np.radians(5))  # the +y edge rose ~30 deg
     for wp in steps:
+        if wp.note == "left: lift":  # held by the left hand, right let go, ~7 cm up: not yet lifted
+            left = env.env.robots[1].gripper["right"]
+            assert env.env._check_grasp(gripper=left, object_geoms=env.env.laptop_geoms())
+            assert env.env.body_pos("laptop_base")[2] - env.env.table_top_z < SUCCESS_HEIGHT
+            assert not env.success()  # the height alone fails
         assert env.step(wp.action, images=False).error is None, wp.note
     assert env.success()
 

@@ -102,3 +102,58 @@ def test_expert_jitter_is_refused_where_the_task_takes_none_or_less():
         BimanualEnv("bimanual_push_box", resolution=16, cameras=["front"], expert_jitter=0.01)
     with pytest.raises(UserError, match="at most 0.02 m"):
         BimanualEnv("bimanual_lift_tray", resolution=16, cameras=["front"], expert_jitter=0.05)
+
+
+def _place(env, obj, xyz) -> None:
+    """Put a free object at ``xyz`` (upright), the scene computed again; no time passes."""
+    env.env.sim.data.set_joint_qpos(obj.joints[0], np.r_[xyz, 1.0, 0.0, 0.0, 0.0])
+    env.env.sim.forward()
+
+
+def test_each_part_of_the_success_condition_matters(env, opened, grasps):
+    """Scenes in which exactly one part of the task's condition fails, each judged a failure."""
+    task = env.env
+    env.reset(0, images=False)
+    if env.task == "bimanual_push_box":  # the box's centre inside the target square, resting on the table
+        from mgpp.sim.tasks.push_box import BOX_HALF, TARGET_HALF
+
+        target, table = task.target_xy(), task.table_top_z + BOX_HALF[2]
+        for dx, dy, dz, solved in (
+            (0.0, 0.0, 0.0, True),
+            (TARGET_HALF - 0.005, 0.0, 0.0, True),  # inside, near the edge
+            (TARGET_HALF + 0.005, 0.0, 0.0, False),  # just past it in x ...
+            (0.0, -TARGET_HALF - 0.005, 0.0, False),  # ... or in y
+            (0.0, 0.0, 0.03, False),  # over the square, off the table
+        ):
+            _place(env, task.box, (target[0] + dx, target[1] + dy, table + dz))
+            assert env.success() is solved, (dx, dy, dz)
+        return
+    from mgpp.sim.tasks.lift_tray import ITEM_HALF
+
+    handles = {"right": task.tray.handle1_geoms, "left": task.tray.handle0_geoms}
+    steps = task.expert(env)
+    for wp in steps:  # above the handles, grasp them: both held, the tray still on the table
+        assert env.step(wp.action, images=False).error is None, wp.note
+        if wp.note == "grasp handles":
+            break
+    assert all(grasps(env, arm, geoms) for arm, geoms in handles.items())
+    on_table = env.sim_state()
+    tray = task.body_pos(task.tray.root_body)
+    _place(env, task.item, tray + (0.0, 0.0, 0.25))  # the block up in the air, the tray not lifted
+    assert not env.success()
+    env.set_sim_state(on_table)
+    for wp in steps:  # lift
+        assert env.step(wp.action, images=False).error is None, wp.note
+    assert env.success()
+    lifted = env.sim_state()
+    tray = task.body_pos(task.tray.root_body)
+    _place(env, task.item, (tray[0] + 0.2, tray[1], task.table_top_z + ITEM_HALF[2]))  # fell off
+    assert all(grasps(env, arm, geoms) for arm, geoms in handles.items()) and not env.success()
+    for arm in handles:  # one hand opens where it holds the tray up
+        env.set_sim_state(lifted)
+        opened(env, arm)
+        other = "left" if arm == "right" else "right"
+        assert not grasps(env, arm, handles[arm]) and grasps(env, other, handles[other])
+        assert not env.success(), arm
+    env.set_sim_state(lifted)
+    assert env.success()  # the scenes were taken away from a success

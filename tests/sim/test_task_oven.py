@@ -7,7 +7,14 @@ import pytest
 
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
-from mgpp.sim.tasks.take_tray_out_of_oven import OVEN_HEIGHT, TEMPLATES, TRAY_HALF
+from mgpp.sim.tasks.take_tray_out_of_oven import (
+    BASE,
+    OVEN_HALF,
+    OVEN_HEIGHT,
+    RACK_HEIGHT,
+    TEMPLATES,
+    TRAY_HALF,
+)
 
 TASK = "bimanual_take_tray_out_of_oven"
 
@@ -69,6 +76,16 @@ def test_success_false_at_reset_and_true_with_the_tray_on_the_roof(env):
     task.sim.data.set_joint_qpos("tray_joint", np.r_[roof, 1.0, 0.0, 0.0, 0.0])
     task.sim.forward()
     assert env.success()
+    # near misses at the opening, on the rack's height: the tray's centre 5 mm inside fails, 5 mm out passes
+    for dx, solved in ((0.005, False), (-0.005, True)):
+        front = task.oven_origin() + (-OVEN_HALF[0] + dx, 0.0, BASE + RACK_HEIGHT + TRAY_HALF[2])
+        task.sim.data.set_joint_qpos("tray_joint", np.r_[front, 1.0, 0.0, 0.0, 0.0])
+        task.sim.forward()
+        assert env.success() is solved, dx
+    # a simulation that blew up (NaN poses) is never "out of the oven"
+    task.sim.data.set_joint_qpos("tray_joint", np.r_[np.full(3, np.nan), 1.0, 0.0, 0.0, 0.0])
+    task.sim.forward()
+    assert not env.success()
 
 
 def test_instruction_and_roles(env):
@@ -80,7 +97,19 @@ def test_instruction_and_roles(env):
 @pytest.mark.parametrize("seed", [8])  # one seed here: bench/experts.py runs 50
 def test_expert_takes_the_tray_out_and_both_hands_let_go(env, seed):
     env.reset(seed, images=False)
-    run = run_expert(env)
+    task = env.env
+    held_out = []  # the tray out of the oven while the left hand still holds it: not yet a success
+
+    def check():
+        left = task.robots[1].gripper["right"]
+        tray = task.body_pos("tray")
+        if task._check_grasp(
+            gripper=left, object_geoms=["tray_plate_col", "tray_tab_col"]
+        ) and not task.in_cavity(tray):
+            held_out.append(env.success())
+
+    run = run_expert(env, on_control_step=check)
+    assert held_out and not any(held_out)  # the empty hands matter
     assert run.error is None, run.error
     assert run.success
     assert not env.env.in_cavity(env.env.body_pos("tray"))

@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 from robosuite.environments.manipulation.two_arm_handover import TwoArmHandover
 from robosuite.environments.manipulation.two_arm_lift import TwoArmLift
+from scipy.spatial.transform import Rotation
 
 from mgpp.sim.env import BimanualEnv
-from mgpp.sim.experts import run_expert
+from mgpp.sim.experts import arm_action, hold, run_expert
 from mgpp.sim.tasks.robosuite_tasks import RobosuiteTwoArmHandover, RobosuiteTwoArmLift
+from mgpp.sim.types import BimanualAction
 
 RES = 32
 TASKS = {"robosuite_two_arm_lift": "pot", "robosuite_two_arm_handover": "hammer"}
@@ -79,14 +81,39 @@ def test_reset_scene(env):
 
 
 @pytest.mark.parametrize("seed", EXPERT_SEEDS)
-def test_expert_succeeds(env, seed):
+def test_expert_succeeds(env, seed, opened):
     env.reset(seed, images=False)
     start = object_pose(env)[:3]
-    run = run_expert(env)
+    handover = env.task == "robosuite_two_arm_handover"
+    both_high = []  # TwoArmHandover: both hands on the hammer, lifted: the right one must let go first
+
+    def check():
+        right, left, height, table = env.env._get_task_info()
+        if right and left and height - table > env.env.height_threshold:
+            both_high.append(env.success())
+
+    run = run_expert(env, on_control_step=check if handover else None)
     assert run.error is None, run.error
     assert run.success
     moved = object_pose(env)[:3] - start
     assert moved[2] > 0.1 and np.linalg.norm(moved) < 0.7, f"object moved implausibly: {moved}"
+    if handover:
+        assert both_high and not any(both_high)
+    if handover and seed == EXPERT_SEEDS[0]:  # robosuite's condition, each of its other two parts
+        done = env.sim_state()
+        opened(env, "left")  # still up there, nobody holds it
+        assert not env.env._get_task_info()[1] and not env.success()
+        env.set_sim_state(done)
+        _, _, height, table = env.env._get_task_info()
+        pos, mat = env.eef_pose("left")  # held by the left hand, lowered below the threshold
+        drop = height - table - env.env.height_threshold + 0.03
+        low = arm_action(pos - (0.0, 0.0, drop), Rotation.from_matrix(mat).as_quat(), 0.0)
+        assert (
+            env.step(BimanualAction({"right": hold(env, "right"), "left": low}), images=False).error is None
+        )
+        right, left, height, table = env.env._get_task_info()
+        assert left and not right and height - table <= env.env.height_threshold
+        assert not env.success()
 
 
 def test_mgpp_tasks_lists_the_papers_ten_rlbench2_tasks_and_robosuites_two(capsys):

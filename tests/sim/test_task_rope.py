@@ -8,7 +8,7 @@ import pytest
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
 from mgpp.sim.rope import planar_qpos
-from mgpp.sim.tasks.straighten_rope import ROPE, TARGET_Y, TEMPLATES
+from mgpp.sim.tasks.straighten_rope import ROPE, TARGET_HALF, TARGET_Y, TEMPLATES
 
 TASK = "bimanual_straighten_rope"
 
@@ -35,6 +35,15 @@ def test_reset_is_deterministic_and_curls_vary(env):
     assert np.abs(other - first).max() > 0.01
 
 
+def lay(env, qpos: np.ndarray) -> None:
+    """Set the whole rope's pose (``planar_qpos``), the scene computed again; no time passes."""
+    sim = env.env.sim
+    sim.data.set_joint_qpos(ROPE.free_joint, qpos[:7])
+    for k in range(1, ROPE.segments):
+        sim.data.set_joint_qpos(ROPE.joint(k), qpos[7 + 4 * (k - 1) : 11 + 4 * (k - 1)])
+    sim.forward()
+
+
 def test_success_false_at_reset_and_true_for_a_rope_laid_straight_across_the_squares(env):
     for seed in range(6):
         env.reset(seed)
@@ -43,10 +52,7 @@ def test_success_false_at_reset_and_true_for_a_rope_laid_straight_across_the_squ
     head = (*centres["head"], env.env.table_top_z + ROPE.radius)
     straight = planar_qpos(ROPE, head, np.full(ROPE.segments, -np.pi / 2))  # along -y: head to tail
     sim = env.env.sim
-    sim.data.set_joint_qpos(ROPE.free_joint, straight[:7])
-    for k in range(1, ROPE.segments):
-        sim.data.set_joint_qpos(ROPE.joint(k), straight[7 + 4 * (k - 1) : 11 + 4 * (k - 1)])
-    sim.forward()
+    lay(env, straight)
     tail_y = env.env.body_pos(ROPE.tail_block)[1]
     assert tail_y == pytest.approx(TARGET_Y - ROPE.length, abs=1e-6)  # inside the tail square
     assert env.success()
@@ -54,6 +60,27 @@ def test_success_false_at_reset_and_true_for_a_rope_laid_straight_across_the_squ
     shifted[1] += 0.12  # the same straight rope moved 12 cm along +y: the tail leaves its square
     sim.data.set_joint_qpos(ROPE.free_joint, shifted[:7])
     sim.forward()
+    assert not env.success()
+    # one end out of its square at a time: the straight rope turned about the other end until this one
+    # leaves its square (by 1 cm)
+    turn = np.arctan2(TARGET_HALF + 0.01, ROPE.length)
+    tail_first = np.r_[centres["tail"], 0.0] - ROPE.length * np.array(
+        (np.cos(-np.pi / 2 - turn), np.sin(-np.pi / 2 - turn), 0.0)
+    )
+    for start, heading, kept, moved in (
+        (head, -np.pi / 2 + turn, "head", "tail"),
+        ((*tail_first[:2], head[2]), -np.pi / 2 - turn, "tail", "head"),
+    ):
+        lay(env, planar_qpos(ROPE, start, np.full(ROPE.segments, heading)))
+        ends = {"head": env.env.body_pos(ROPE.head_block), "tail": env.env.body_pos(ROPE.tail_block)}
+        assert env.env._in_square(ends[kept], centres[kept]), kept
+        assert not env.env._in_square(ends[moved], centres[moved]), moved
+        assert not env.success(), moved
+    # both ends in their squares but below the table top (fallen through it)
+    lay(
+        env,
+        planar_qpos(ROPE, (*centres["head"], env.env.table_top_z - 0.05), np.full(ROPE.segments, -np.pi / 2)),
+    )
     assert not env.success()
 
 

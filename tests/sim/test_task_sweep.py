@@ -7,7 +7,7 @@ import pytest
 
 from mgpp.sim.env import BimanualEnv
 from mgpp.sim.experts import run_expert
-from mgpp.sim.tasks.sweep_to_dustpan import DIRT_RADIUS, TEMPLATES
+from mgpp.sim.tasks.sweep_to_dustpan import DIRT_RADIUS, PAN_FLOOR, PAN_WALL_HALF_HEIGHT, TEMPLATES
 
 TASK = "bimanual_sweep_to_dustpan"
 
@@ -45,9 +45,16 @@ def test_success_false_at_reset_and_true_with_the_dirt_placed_in_the_pan(env):
     task.sim.forward()
     assert env.success()
     last = task.dirt[-1]
-    task.sim.data.set_joint_qpos(last.joints[0], np.r_[origin + (0.0, 0.12, DIRT_RADIUS), 1.0, 0, 0, 0])
-    task.sim.forward()  # one particle just outside the mouth
-    assert not env.success()
+    _, mat = task.pan_frame()
+    for where in (
+        (0.0, 0.12, DIRT_RADIUS),  # one particle just outside the mouth
+        (PAN_FLOOR[0] + 0.01, 0.0, DIRT_RADIUS),  # beside a side wall
+        (0.0, 0.0, 2 * PAN_WALL_HALF_HEIGHT + 0.01),  # over the pan, above its walls
+    ):
+        spot = origin + mat @ np.array(where)
+        task.sim.data.set_joint_qpos(last.joints[0], np.r_[spot, 1.0, 0, 0, 0])
+        task.sim.forward()
+        assert not env.success(), where
 
 
 def test_instruction_and_roles(env):
