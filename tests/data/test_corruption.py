@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from mgpp.data.dataset import load_manifest, validate_dataset
 from mgpp.data.episode import EpisodeError, read_episode, validate_episode
 from mgpp.data.samples import SampleDataset, build_samples
+from mgpp.errors import UserError
 
 SETTINGS = settings(
     max_examples=60,
@@ -39,6 +40,12 @@ def real_dataset(tmp_path_factory) -> Path:
     return out
 
 
+def _samples(d: Path) -> list[dict]:
+    index = build_samples(d, ["front", "wrist_left"])
+    ds = SampleDataset(index, ["front", "wrist_left"])
+    return [ds[i] for i in range(len(index))]
+
+
 def _same(a, b) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
@@ -48,10 +55,18 @@ def _same(a, b) -> bool:
 
 
 def _one_line(e: BaseException, path: Path | None = None) -> None:
+    """One line, naming ``path`` (as given or resolved) if given."""
     msg = str(e)
     assert msg and "\n" not in msg, msg
     if path is not None:
-        assert str(path) in msg, msg
+        assert str(path) in msg or str(path.resolve()) in msg, msg
+
+
+def _user_error(e: BaseException, path: Path) -> None:
+    """The user's one-line error (exit 2 from the CLI, not an internal error) naming ``path``: a file, or
+    for a folder any file in it (the manifest, or the episode an entry names)."""
+    assert isinstance(e, UserError), f"{type(e).__name__}: {e}"
+    _one_line(e, path)
 
 
 def _damaged(src: Path, dst: Path, cut: int | None, flips: list[tuple[float, int]]) -> None:
@@ -82,13 +97,14 @@ def test_damaged_episode_is_an_error_or_unchanged(real_dataset, tmp_path_factory
         validate_episode(path)
     except EpisodeError as e:
         _one_line(e, path)
-        with pytest.raises((EpisodeError, ValueError)) as info:  # the training index refuses it as well ...
-            index = build_samples(d / "ds", ["front", "wrist_left"])
-            ds = SampleDataset(index, ["front", "wrist_left"])
-            for i in range(len(index)):  # ... at the latest when the broken sample is read
-                ds[i]
-        _one_line(info.value)
         assert any(str(path) in p for p in validate_dataset(d / "ds"))
+        try:  # the training index refuses it as well, at the latest when a broken sample is read ...
+            samples = _samples(d / "ds")
+        except Exception as e:  # noqa: BLE001 - whatever it is, it must be the user's error naming the file
+            _user_error(e, path)
+            return
+        # ... or no sample reads the damaged bytes (a frame between keyframes): every sample as it was
+        assert all(_same(a, b) for a, b in zip(samples, _samples(real_dataset), strict=True))
         return
     # accepted: then nothing may have changed
     assert _same(vars(read_episode(path)), vars(read_episode(real_dataset / "episodes" / path.name)))
@@ -103,8 +119,8 @@ def test_damaged_manifest_is_an_error_or_reported(real_dataset, tmp_path_factory
     _damaged(real_dataset / "manifest.json", d / "manifest.json", cut, flips)
     try:
         manifest = load_manifest(d)
-    except (ValueError, FileNotFoundError) as e:
-        _one_line(e)
+    except Exception as e:  # noqa: BLE001 - whatever it is, it must be the user's error naming the manifest
+        _user_error(e, d / "manifest.json")
         assert validate_dataset(d)
         return
     original = json.loads((real_dataset / "manifest.json").read_text())
@@ -115,6 +131,6 @@ def test_damaged_manifest_is_an_error_or_reported(real_dataset, tmp_path_factory
     assert problems, "changed manifest accepted by validate"
     for p in problems:
         _one_line(Exception(p))
-    with pytest.raises((EpisodeError, ValueError, FileNotFoundError)) as info:
+    with pytest.raises(Exception) as info:
         build_samples(d, ["front", "wrist_left"])
-    _one_line(info.value)
+    _user_error(info.value, d)  # the manifest, or the episode its changed entry names
