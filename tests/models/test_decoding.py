@@ -93,7 +93,8 @@ def _violations(cfg: DecodingConfig, agent: FakeAgent, idx: np.ndarray, current:
         sep, gap = cfg.min_arm_separation, cfg.arm_order_gap
         if sep is not None and np.linalg.norm((idx[b, 0] - idx[b, 1]) * metres) < sep - 1e-9:
             bad.append(f"row {b}: separation")
-        if gap is not None and idx[b, LEFT, 1] - idx[b, RIGHT, 1] < math.ceil(gap / metres[1] - 1e-6):
+        # the claim in metres between the chosen voxels' centres (not the decoder's own voxel count)
+        if gap is not None and (idx[b, LEFT, 1] - idx[b, RIGHT, 1]) * metres[1] < gap - 1e-9:
             bad.append(f"row {b}: order")
     return bad
 
@@ -138,6 +139,27 @@ def test_every_pair_of_repairs_keeps_every_active_constraint(pair, conditioned):
             was_noop = is_noop
         if noop and not fixed.any() and cfg.min_arm_separation is None and cfg.arm_order_gap is None:
             assert decoder.repairs["avoid_repeated_noop"] > 0  # the repair was exercised
+
+
+@pytest.mark.parametrize("conditioned", [False, True])
+@pytest.mark.parametrize("voxels", [0.75, 1.05, 2.01])  # the gap in voxels (of 13.4 cm along y)
+def test_the_arm_order_gap_is_kept_in_full(voxels, conditioned):
+    """Gaps under one, just over one and just over two voxels: the left target lies at least the whole gap
+    (metres between the voxel centres) on the +y side of the right one in every row that can have it (with
+    arm conditioning the right arm is chosen first, and may stand too far to +y), the repair used."""
+    metres = voxel_extent(make_config("peract2", "cpu").inputs.bounds, S)
+    gap = voxels * metres[1]
+    decoder = Decoder(replace(OFF, arm_order_gap=gap))
+    kept = 0
+    for seed in range(6):
+        agent = FakeAgent(seed, conditioned, peaky=True)
+        idx = _voxels(agent, decoder(agent, _batch(seed)))
+        dy = (idx[:, LEFT, 1] - idx[:, RIGHT, 1]) * metres[1]
+        ok = ~decoder.unsatisfiable.numpy()
+        assert (dy[ok] >= gap - 1e-9).all(), (seed, dy / metres[1])
+        kept += int(ok.sum())
+    assert kept >= 12 and decoder.repairs["arm_order_gap"] > 0  # the gap was binding, not kept by chance
+    assert math.ceil(voxels) == math.ceil(gap / metres[1] - 1e-6)  # (whole voxels, as the decoder counts)
 
 
 def test_in_place_keeps_the_actual_pose_and_flips_the_gripper():
