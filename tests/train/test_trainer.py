@@ -123,11 +123,29 @@ def test_nan_gradient_stops_before_the_update(tmp_path, tiny_config, tiny_datase
     run = tmp_path / "run"
     tc = TrainConfig(data=[str(tiny_dataset)], out=str(run), steps=6, save_every=2, num_workers=0,
                      image_every=0, progress=False, log_every=1)  # fmt: skip
+    trainer = Trainer(tiny_config("mgpp"), tc)
+    before: dict[str, torch.Tensor] = {}
+
+    def keep_weights(optimizer, args, kwargs):  # the weights each update left
+        before.update({k: v.detach().clone() for k, v in trainer.agent.state_dict().items()})
+
+    real_setup = Trainer._setup
+
+    def setup(self, dist):
+        real_setup(self, dist)
+        self.optimizer.register_step_post_hook(keep_weights)
+
+    monkeypatch.setattr(Trainer, "_setup", setup)
     with pytest.raises(TrainingError, match=r"step 3: gradient norm is nan .*last good checkpoint: .*000002"):
-        Trainer(tiny_config("mgpp"), tc).fit()
+        trainer.fit()
     assert [s for s, _ in list_checkpoints(run)] == [2]
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(math.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in rows)
+    # stopped before the update: the weights are those step 2's update left, every one finite
+    after = trainer.agent.state_dict()
+    assert before and after.keys() == before.keys()
+    for k, v in after.items():
+        assert torch.isfinite(v).all() and torch.equal(v, before[k]), k
 
 
 def test_existing_run_needs_resume_and_cli_reports_training_errors(
