@@ -39,6 +39,10 @@ def test_cpu_matches_torch_reference(tabletop, n, width, height, eps2d):
     for key, value in ref.items():
         assert value.norm() > 0, key
         assert rel_err(cpu[key], value) < 1e-4, (key, rel_err(cpu[key], value))
+    if eps2d != EPS2D:  # agreement alone would pass if both ignored eps2d: it changes the image (and each
+        # backend's falloff is checked against the analytic one: test_render_cases.py, isotropic Gaussian)
+        changed = rel_err(render_with_grads(g, viewmats, Ks, width, height, "cpu")["alpha"], cpu["alpha"])
+        assert changed > 0.05, changed  # (0.50 here)
 
 
 def test_cpu_backward_is_deterministic(tabletop):
