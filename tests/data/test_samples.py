@@ -272,7 +272,8 @@ def test_sample_augmentation_moves_actions_and_cameras_together(index):
 
 
 def test_sample_augmentation_ranges_bound_its_draws(index):
-    """The trainer's --aug-yaw / --aug-shift reach the draws: yaw and shift stay inside the given ranges."""
+    """SampleAugmentation's yaw and shift stay inside the given ranges (the trainer's flags reaching it:
+    tests/train/test_trainer.py::test_the_augmentation_flags_reach_the_draws)."""
     from mgpp.data.augment import TRANS_FRAC, SampleAugmentation
 
     extent = np.array(SCENE_BOUNDS[3:]) - np.array(SCENE_BOUNDS[:3])

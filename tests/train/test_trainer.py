@@ -489,6 +489,43 @@ def test_skip_actuating_reaches_the_sample_index(tmp_path, tiny_config, tiny_dat
     assert set(seen) == {False, True} and 0 < seen[True] < seen[False], seen
 
 
+def test_the_augmentation_flags_reach_the_draws(tmp_path, tiny_config, tiny_dataset, monkeypatch):
+    """--aug-yaw, --aug-shift and --no-augment, through the trainer's own dataset: its draws stay inside
+    the asked ranges and fill them (zero ranges and --no-augment: the identity)."""
+    import numpy as np
+
+    import mgpp.train.trainer as trainer_mod
+    from mgpp.data.augment import TRANS_FRAC
+
+    real, built = trainer_mod.SampleDataset, []
+
+    def recording(*args, **kwargs):
+        built.append(real(*args, **kwargs))
+        raise TrainingError("stop after the dataset")
+
+    monkeypatch.setattr(trainer_mod, "SampleDataset", recording)
+    cfg = tiny_config("mgpp")
+    lo, hi = np.array(cfg.inputs.bounds[:3]), np.array(cfg.inputs.bounds[3:])
+    for flags, yaw, shift in (
+        ({"aug_yaw": 10.0, "aug_shift": 0.5}, 10.0, 0.5),
+        ({"aug_yaw": 0.0, "aug_shift": 0.0}, 0.0, 0.0),
+        ({"augment": False, "aug_yaw": 10.0, "aug_shift": 0.5}, 0.0, 0.0),
+    ):
+        tc = TrainConfig(data=[str(tiny_dataset)], out=str(tmp_path / "r"), steps=1, **flags)
+        with pytest.raises(TrainingError, match="stop after the dataset"):
+            Trainer(cfg, tc).fit()
+        ds = built[-1]
+        yaws, moves = [], []
+        for d in range(40):
+            T = ds[(len(ds) // 2, d)]["augmentation"].astype(np.float64)
+            yaws.append(abs(np.degrees(np.arctan2(T[1, 0], T[0, 0]))))
+            moves.append(np.abs(T[:3, :3] @ ((lo + hi) / 2) + T[:3, 3] - (lo + hi) / 2))  # the centre's move
+        limit = shift * np.array(TRANS_FRAC) * (hi - lo)
+        assert max(yaws) <= yaw + 1e-6 and (np.array(moves) <= limit + 1e-6).all(), flags
+        if yaw:
+            assert max(yaws) >= yaw - 1e-6 and np.array(moves)[:, 0].max() > limit[0] / 2, flags
+
+
 def test_retarget_settled_and_keyframe_starts_reach_the_sample_index(tmp_path, tiny_config, monkeypatch):
     import mgpp.train.trainer as trainer_mod
 
