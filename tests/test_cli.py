@@ -186,10 +186,10 @@ def test_eval_and_render_on_a_device_that_is_absent(tmp_path):
 def test_a_reader_that_goes_away_is_not_an_internal_error():
     # `mgpp tasks | head -1`: the pipe closes before mgpp has imported the tasks and printed them
     proc = subprocess.Popen([*MGPP, "tasks"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    proc.stdout.close()
+    proc.stdout.close()  # before mgpp writes: its first write meets a closed pipe, every time
     err = proc.stderr.read()
-    assert proc.wait(timeout=300) in (0, 141)
-    assert "Traceback" not in err and "internal error" not in err, err[-2000:]
+    assert proc.wait(timeout=300) == 141, err[-2000:]  # what a shell shows for SIGPIPE; never "success"
+    assert err == ""  # not a traceback, nor Python's "Exception ignored ... BrokenPipeError" at exit
 
 
 @pytest.mark.parametrize(
