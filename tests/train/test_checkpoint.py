@@ -280,6 +280,18 @@ def test_missing_and_corrupt_files_name_the_path(tmp_path):
         load_checkpoint(folder, model, opt)
     one_line(e, opt_file)
     assert load_checkpoint(folder, model)["step"] == 4  # weights alone still load
+    # garbage where torch's state files were: one line naming the file (torch's own refusal is six lines)
+    save_checkpoint(tmp_path, 4, model, opt, {})
+    rng_file = folder / "training_state" / "rng_state.pt"
+    for garbage in (b"garbage", bytes(range(256)) * 2):
+        for file, optimizer in ((rng_file, None), (opt_file, opt)):
+            saved = file.read_bytes()
+            file.write_bytes(garbage)
+            with pytest.raises(CheckpointError) as e:
+                load_checkpoint(folder, model, optimizer, restore_rng=file == rng_file)
+            one_line(e, file)
+            assert "weights_only" not in str(e.value), str(e.value)
+            file.write_bytes(saved)
 
 
 def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(tmp_path):

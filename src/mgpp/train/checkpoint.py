@@ -428,9 +428,7 @@ def load_checkpoint(
             opt_state = torch.load(opt_file, map_location=map_location, weights_only=True)
             optimizer.load_state_dict(opt_state)
         except Exception as e:  # unpickling and param-group mismatches raise many types; one line either way
-            raise CheckpointError(
-                f"cannot load optimizer state {opt_file}: {type(e).__name__}: {e}"
-            ) from None
+            raise CheckpointError(f"cannot load optimizer state {opt_file}: {_reason(e)}") from None
 
     if restore_rng:
         rng_file = folder / STATE_DIR / RNG_FILE
@@ -439,8 +437,19 @@ def load_checkpoint(
         try:
             restore_rng_state(torch.load(rng_file, map_location="cpu", weights_only=True))
         except Exception as e:
-            raise CheckpointError(f"corrupt checkpoint file {rng_file}: {type(e).__name__}: {e}") from None
+            raise CheckpointError(f"corrupt checkpoint file {rng_file}: {_reason(e)}") from None
     return _read_json(folder / STATE_DIR / STEP_FILE)
+
+
+def _reason(e: BaseException) -> str:
+    """One line for why ``torch.load`` (or a load_state_dict) failed. torch's refusal of a file its safe
+    unpickler cannot read is six lines about weights_only; what it found is the line after
+    "WeightsUnpickler error:" (e.g. "Unsupported operand 59": the file is not a torch save)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    for i, ln in enumerate(lines[:-1]):
+        if ln.endswith("WeightsUnpickler error:"):
+            return f"not a file torch.save wrote ({type(e).__name__}: {lines[i + 1]})"
+    return f"{type(e).__name__}: {lines[0] if lines else repr(e)}"
 
 
 def export_release(src: Path, dst: Path, fp16: bool = True) -> Path:
