@@ -215,3 +215,32 @@ def test_an_episode_or_a_folder_given_twice_is_refused_not_counted_twice(dataset
     )
     with pytest.raises(UserError, match=re.escape(twice)):
         build_samples(dataset)
+
+
+def test_a_symlinked_episode_is_judged_by_where_it_points_and_listed_by_its_name(dataset, tmp_path_factory):
+    """Listed through a symlink: pointing outside the folder is one line (not also "not listed"), pointing
+    inside is fine; a second name for a listed file is not listed (it is not counted twice)."""
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    link = episode_path(dataset, 1)
+    outside = elsewhere / link.name
+    link.rename(outside)
+    link.symlink_to(outside)
+    (problems,) = validate_dataset(dataset)
+    assert "episode entry 1 points outside the dataset folder" in problems
+    inside = dataset / "kept" / "one.h5"
+    inside.parent.mkdir()
+    outside.rename(inside)
+    link.unlink()
+    link.symlink_to(inside)
+    assert validate_dataset(dataset) == []
+    alias = episode_path(dataset, 7)
+    alias.symlink_to(episode_path(dataset, 0))
+    assert validate_dataset(dataset) == [f"{alias}: not listed in manifest"]
+
+
+def test_a_mistyped_dataset_path_says_so(tmp_path):
+    with pytest.raises(ValueError, match=re.escape(f"{tmp_path / 'nope'}: no such folder")):
+        load_manifest(tmp_path / "nope")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match=re.escape(f"{tmp_path / 'file'}: not a folder")):
+        load_manifest(tmp_path / "file")

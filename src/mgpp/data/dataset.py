@@ -55,6 +55,9 @@ def episode_entry(index: int, rec: EpisodeRecord) -> dict:
 
 def load_manifest(dataset_dir: Path) -> dict:
     path = Path(dataset_dir) / MANIFEST
+    if not Path(dataset_dir).is_dir():  # a mistyped path: say so, not that a manifest is missing
+        what = "not a folder" if Path(dataset_dir).exists() else "no such folder"
+        raise UserError(f"{dataset_dir}: {what} (a dataset folder made by `mgpp collect`)")
     if not path.is_file():
         raise UserError(f"{path}: no manifest (is {dataset_dir} a folder made by `mgpp collect`?)")
     try:
@@ -293,16 +296,22 @@ def validate_dataset(dataset_dir: Path) -> list[str]:
         problems.append(f"{d / MANIFEST}: cannot load manifest ({e})")
         manifest = None
     files = {p.name: p for p in sorted((d / EPISODES).glob("*.h5"))}
-    listed: set[str] = set()
+    # an episode file is listed if an entry names it (a symlink by its own name, wherever it points): one
+    # that is listed but wrong gets its own line, not also "not listed"; a second name for a listed file is
+    # not listed (the file would be counted twice if it were)
+    named: set[str] = set()
+    listed: set[Path] = set()
     for entry in manifest["episodes"] if manifest else []:
+        if isinstance(entry, dict) and isinstance(entry.get("file"), str):
+            named.add(os.path.normpath(d / entry["file"]))
         try:
             path = entry_path(d, entry)
         except ValueError as e:
             problems.append(str(e))
             continue
-        if path.name in listed:
+        if path in listed:
             problems.append(f"{path}: listed twice in manifest")
-        listed.add(path.name)
+        listed.add(path)
         if path != episode_path(d, entry.get("index", -1)).resolve():
             problems.append(f"{path}: manifest index {entry.get('index')} does not match the file name")
         if not path.is_file():
@@ -318,8 +327,8 @@ def validate_dataset(dataset_dir: Path) -> list[str]:
             check_belongs(path, rec, manifest, entry)
         except EpisodeError as e:
             problems.append(str(e))
-    for name, path in files.items():
-        if name not in listed:
+    for path in files.values():
+        if os.path.normpath(path) not in named:
             try:
                 validate_episode(path)
                 problems.append(f"{path}: not listed in manifest")
