@@ -2,7 +2,7 @@
 
 Every module under src/mgpp is parsed with `ast` (nothing is imported or run). A module of one stage
 may import modules of its own or an earlier stage, never of a later one (top-level or inside a
-function, under TYPE_CHECKING too). The top-level helpers mgpp/{allocator,cache,cluster,errors,fileio,seeding}.py sit below
+function, under TYPE_CHECKING too). The top-level helpers mgpp/{allocator,cache,cluster,errors,fileio,processes,seeding}.py sit below
 every stage; the applications mgpp/{cli,quickstart}.py sit above them all. And nothing in src/ is a
 test or bench fixture: no fixture-like names, and every module is reached from the package's entry
 points (pyproject's scripts, the Makefile's `python -m mgpp....`) by imports inside src/mgpp, so a
@@ -30,6 +30,7 @@ BASE = (
     "mgpp.cluster",
     "mgpp.errors",
     "mgpp.fileio",
+    "mgpp.processes",
     "mgpp.seeding",
 )  # below every stage
 APPS = ("mgpp.cli", "mgpp.quickstart")  # above every stage

@@ -401,3 +401,27 @@ def test_a_killed_worker_loses_nothing(tmp_path):
         CollectConfig("bimanual_handover_item_easy", 3, ref, resolution=RES, cameras=CAMS, progress=False)
     )
     _same_datasets(ref, out)
+
+
+def test_ctrl_c_stops_a_pooled_collection_in_one_message(tmp_path):
+    """A terminal's Ctrl-C (SIGINT to the whole process group) while the two workers import (torch, mujoco:
+    seconds): the parent's one message, exit 130, no worker's traceback (each printed one from its
+    imports, "Exception in initializer"), no worker left, the folder valid."""
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([*_collect_cmd(out, 6), "--workers", "2"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    deadline, workers = time.time() + 300, []
+    while time.time() < deadline and proc.poll() is None:
+        workers = _pool_workers(proc.pid)
+        if len(workers) == 2:
+            break
+        time.sleep(0.05)
+    assert len(workers) == 2, "the pool's workers never appeared"
+    time.sleep(1.5)  # past the interpreter's start (where a signal kills silently), into the imports
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+    assert "interrupted; finished episodes are on disk" in err
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()]
+    assert validate_dataset(out) == []

@@ -20,6 +20,7 @@ from mgpp.allocator import keep_freed_memory
 from mgpp.cluster import WORKER_RETRIES  # reruns of an attempt whose worker died, before it counts as failed
 from mgpp.data.collect import WORKER_DIED, CollectConfig, attempt, make_env
 from mgpp.data.episode import read_episode
+from mgpp.processes import children_ignore_sigint, stop_processes
 
 _WORKER: dict = {}  # a worker process's env and job
 
@@ -52,7 +53,8 @@ def pooled_attempts(cfg: CollectConfig, first: int, stop: int, replays: list[Pat
             while k < stop:
                 ahead = 1 if reruns else 2 * cfg.workers
                 while len(pending) < ahead and k + len(pending) < stop:
-                    pending.append(pool.submit(_worker_attempt, k + len(pending)))
+                    with children_ignore_sigint():  # a submit may start a worker: Ctrl-C is the parent's
+                        pending.append(pool.submit(_worker_attempt, k + len(pending)))
                 try:
                     result = pending.popleft().result()
                 except BrokenProcessPool:
@@ -69,5 +71,8 @@ def pooled_attempts(cfg: CollectConfig, first: int, stop: int, replays: list[Pat
                     result = (seed, None, WORKER_DIED, 0.0)
                 k, reruns = k + 1, 0
                 yield result
+        except KeyboardInterrupt:  # the workers ignore it: end them now, not after their attempts
+            stop_processes(list(pool._processes.values()))  # (the executor's own table of its processes)
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)

@@ -34,6 +34,7 @@ from mgpp.models.decoding import (
     recommended_decoding,
     with_overrides,
 )
+from mgpp.processes import children_ignore_sigint
 from mgpp.sim.splits import eval_split
 from mgpp.sim.types import ARMS, Observation
 
@@ -498,7 +499,9 @@ def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
                 _WORKER.clear()
         else:
             ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
-            with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(cfg, resolution, threads)) as pool:
+            with children_ignore_sigint():  # Ctrl-C is the parent's: it leaves the `with`, which ends them
+                pool = ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(cfg, resolution, threads))
+            with pool:
                 for r in pool.imap_unordered(_worker_episode, jobs):
                     record(r)
     if bar is not None:
