@@ -44,6 +44,17 @@ def _positive_int(text: str) -> int:
     return _int_at_least(text, 1)
 
 
+MAX_PROCESSES = 64  # --workers of collect, eval and quickstart: each is a simulator process (and a policy)
+
+
+def _process_count(text: str) -> int:
+    """argparse type: a count of simulator processes, 1..MAX_PROCESSES (1000 would start 1000 simulators)."""
+    value = _int_at_least(text, 1)
+    if value > MAX_PROCESSES:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_PROCESSES} (one process each), got {value}")
+    return value
+
+
 def _non_negative_int(text: str) -> int:
     """argparse type: an integer >= 0 (`mgpp train --workers`: 0 = no worker processes)."""
     return _int_at_least(text, 0)
@@ -592,7 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--workers",
-        type=_positive_int,
+        type=_process_count,
         default=1,
         help="episode processes (one core each; default 1). Attempts are still stored in seed order, so the "
         "dataset equals a one-process collection's",
@@ -943,7 +954,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="write OUT/traces/<task>_<index>_seed<seed>.json per episode: each keyframe step's decoded target, "
         "gripper and collision flag per arm, where the arm was before it, and the executor's outcome",
     )
-    s.add_argument("--workers", type=_positive_int, default=1, help="parallel episode processes (default 1)")
+    s.add_argument(
+        "--workers",
+        type=_process_count,
+        default=1,
+        help="parallel episode processes (default 1; at most the episode count are started, and 64)",
+    )
     s.add_argument(
         "--device",
         default="cpu",
@@ -1081,7 +1097,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="mgpp", choices=_methods(), help="agent (default mgpp)")
     s.add_argument("--resolution", type=int, default=128, help="camera image size (default 128)")
     s.add_argument(
-        "--workers", type=_positive_int, default=2, help="collection and evaluation processes (default 2)"
+        "--workers", type=_process_count, default=2, help="collection and evaluation processes (default 2)"
     )
     s.add_argument(
         "--device",

@@ -31,6 +31,17 @@ def test_seed_checks_do_not_build_the_evaluation_range():
         check_seeds(full, [TASK], 2, 10**9)
 
 
+def test_a_task_the_checkpoint_never_trained_on_is_evaluated_with_a_warning(caplog):
+    full = {"dataset": {"tasks": {TASK: {"seeds": [0, 1, 2]}}}}
+    check_seeds(full, [TASK], 100_000, 10)
+    assert not caplog.records
+    check_seeds(full, [TASK, "bimanual_push_box"], 100_000, 10)
+    (said,) = [r.getMessage() for r in caplog.records]
+    assert said.startswith(
+        "the checkpoint was never trained on bimanual_push_box (its demos: bimanual_lift_tray)"
+    )
+
+
 def _info(tmp_path, name: str, crashed: int, n: int = 2) -> str:
     per_task = {TASK: {"pc_success": 0.0, "n_episodes": n, "successes": 0, "crashed": crashed,
                        "seeds": [100_000, 100_001]}}  # fmt: skip

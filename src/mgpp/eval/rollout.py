@@ -114,10 +114,17 @@ def resolve_decoding(full_config: dict, cfg: EvalConfig) -> DecodingConfig:
 
 
 def check_seeds(full_config: dict, tasks: Sequence[str], start_seed: int, episodes: int) -> None:
-    """Refuse evaluation seeds that were training demos of the same task (they would measure recall)."""
+    """Refuse evaluation seeds that were training demos of the same task (they would measure recall); warn
+    about a task the checkpoint never trained on."""
     if not (full_config.get("dataset") or {}).get("tasks"):
         log.warning("checkpoint config lists no training seeds; cannot check evaluation seeds for overlap")
     trained = (full_config.get("dataset") or {}).get("tasks", {})
+    untrained = [t for t in tasks if trained and t not in trained]
+    if untrained:  # allowed (transfer), but said: a rate there is not the task's learned one
+        log.warning(
+            "the checkpoint was never trained on %s (its demos: %s); a success rate there measures transfer",
+            ", ".join(untrained), ", ".join(sorted(trained)),
+        )  # fmt: skip
     for task in tasks:  # the training seeds inside the evaluation range: memory of the demos, not the range
         used = {s for s in trained.get(task, {}).get("seeds", []) if start_seed <= s < start_seed + episodes}
         if used:
