@@ -101,6 +101,32 @@ def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, ti
     assert result.failure == "crash: RuntimeError: a bug inside the policy"
 
 
+def test_the_users_setup_failing_inside_an_episode_stops_the_evaluation(tmp_path, tiny_config):
+    """A UserError in an episode (no OpenGL with this MUJOCO_GL, ...) is not a crash of that episode: every
+    episode would fail alike, so it ends the evaluation as the user's one line."""
+    from mgpp.eval import rollout
+    from mgpp.models.decoding import Decoder
+    from mgpp.models.language import LanguageEncoder
+    from mgpp.models.modeling_mgpp import MGPPAgent
+
+    agent = MGPPAgent(tiny_config("peract2")).eval()
+
+    def no_gl(batch):
+        raise UserError("MUJOCO_GL=osmesa: mujoco cannot make an OpenGL context with it here")
+
+    agent.encode = no_gl
+    cfg = EvalConfig("unused", [TASK], str(tmp_path), max_steps=1)
+    rollout._WORKER.update(agent=agent, language=LanguageEncoder(), envs={}, cfg=cfg, resolution=32,
+                           decoder=Decoder())  # fmt: skip
+    try:
+        with pytest.raises(UserError, match="MUJOCO_GL=osmesa"):
+            rollout._worker_episode((TASK, 0, 100_000))
+    finally:
+        for env in rollout._WORKER.get("envs", {}).values():
+            env.close()
+        rollout._WORKER.clear()
+
+
 HOLD = "import sys, time; from mgpp.fileio import writer_lock\nwith writer_lock(sys.argv[1], 'eval'):\n    print('held', flush=True); time.sleep(600)"
 
 

@@ -123,6 +123,39 @@ def test_unknown_task_and_camera_are_clear_errors():
         BimanualEnv("robosuite_two_arm_lift", cameras=["front", "side"])
 
 
+def test_an_opengl_context_that_cannot_be_made_is_the_users_one_line(env, monkeypatch):
+    """A MUJOCO_GL whose library is missing (mujoco's osmesa context fails as it is made, and again in its
+    own __del__): one UserError line naming the setting, and nothing printed after it."""
+    from mgpp.errors import UserError
+
+    class Missing:  # what mujoco.osmesa.GLContext does without libOSMesa
+        def __init__(self, width, height):
+            raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt\nmore lines")
+
+        def __del__(self):
+            self._context.free()  # never set
+
+    import gc
+    import sys
+
+    unraisable = []  # what Python would print as "Exception ignored in ..."
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(mujoco, "GLContext", Missing)
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    with pytest.raises(UserError) as e:
+        CameraRenderer(
+            env.env.sim.model._model, 16, 16, ["front"], np.zeros(env.env.sim.model.ngeom, np.int16)
+        )
+    said = str(e.value)
+    assert said.startswith(
+        "MUJOCO_GL=osmesa: mujoco cannot make an OpenGL context with it here (RuntimeError: "
+    )
+    assert "\n" not in said and "unset MUJOCO_GL" in said
+    del e
+    gc.collect()
+    assert unraisable == []
+
+
 def test_same_seed_same_scene():
     e = BimanualEnv("robosuite_two_arm_lift", resolution=16, cameras=["front"])
     try:

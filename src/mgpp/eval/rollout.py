@@ -361,6 +361,8 @@ def _worker_episode(job: tuple[str, int, int]) -> EpisodeResult:
             _WORKER["agent"], _WORKER["language"], envs[task], seed, index, cfg.max_steps, video,
             cfg.video_cameras, cfg.video_every, trace, _WORKER["decoder"],
         )  # fmt: skip
+    except UserError:  # the user's setup (no OpenGL with this MUJOCO_GL, ...): every episode would fail alike
+        raise
     except Exception as e:  # noqa: BLE001 - a crash in one episode is recorded, the evaluation goes on
         log.exception("episode %s/%d (seed %d) crashed", task, index, seed)
         failure = f"crash: {type(e).__name__}: {e}"

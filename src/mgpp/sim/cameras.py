@@ -10,7 +10,9 @@ and do not exist in the point clouds the agent consumes.
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib.util
+import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
@@ -18,6 +20,7 @@ import mujoco
 import numpy as np
 
 from mgpp.errors import UserError
+from mgpp.sim.gl import gl_unavailable
 from mgpp.sim.types import CAMERAS, CameraFrame
 
 # MuJoCo cameras look along -z with +y up; OpenCV cameras look along +z with +y down.
@@ -116,6 +119,19 @@ def extrinsics(data: mujoco.MjData, cam_id: int) -> np.ndarray:
     return pose.astype(np.float32)
 
 
+def _free_quietly(error: BaseException) -> None:
+    """Free what a failed GL context left, now: mujoco's half-made GLContext (its __init__ raised) fails
+    in its own __del__ on the attributes it never set, and Python would print that ("Exception ignored")
+    after mgpp's one line. Its frame is held by ``error``'s traceback only."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        error.__traceback__ = None
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
 def load_triton_before_gl() -> None:
     """Import triton (if installed) before the first GL context exists.
 
@@ -157,9 +173,14 @@ class CameraRenderer:
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         model.vis.quality.offsamples = 0  # no MSAA
         load_triton_before_gl()
-        self._gl = mujoco.GLContext(width, height)
-        self._gl.make_current()
-        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        try:
+            self._gl = mujoco.GLContext(width, height)
+            self._gl.make_current()
+            self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        except Exception as e:  # noqa: BLE001 - the machine's OpenGL, not mgpp: every render would fail alike
+            error = gl_unavailable(e)
+            _free_quietly(e)
+            raise error from None
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=10000)

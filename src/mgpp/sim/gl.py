@@ -12,6 +12,8 @@ import platform
 import subprocess
 import sys
 
+from mgpp.errors import UserError
+
 _PROBE = "from mujoco.rendering.classic import gl_context as g; c = g.GLContext(8, 8); c.make_current()"
 
 
@@ -37,6 +39,18 @@ def gl_setting_problem() -> str | None:
     return (
         f"environment variable MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a rendering backend mujoco knows "
         f"(headless: egl or osmesa); unset it and mgpp picks one"
+    )
+
+
+def gl_unavailable(error: BaseException) -> UserError:
+    """The one-line error for an OpenGL context mujoco could not make with this process's MUJOCO_GL: the
+    machine's setup (a backend asked for that is not installed, no GL at all), not a bug in mgpp."""
+    backend = os.environ.get("MUJOCO_GL", "")
+    reason = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}".rstrip(": ")
+    return UserError(
+        f"MUJOCO_GL={backend}: mujoco cannot make an OpenGL context with it here ({reason}); unset MUJOCO_GL "
+        "and mgpp picks one that works, or install it (EGL: libegl1, OSMesa: libosmesa6); "
+        "`python -m mgpp.sim.gl` checks"
     )
 
 
