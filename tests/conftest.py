@@ -170,6 +170,29 @@ class FullDisk:
         left = [str(Path(r, n).relative_to(folder)) for r, ds, fs in os.walk(folder) for n in ds + fs]
         return res.returncode, res.stderr, sorted(left)
 
+    def run_read_only(self, cmd: list[str], folder: Path, timeout: float = 300) -> tuple[int, str, str]:
+        """(exit status, stderr, the system's word for the refusal) of ``cmd`` with ``folder`` (made here)
+        on a read-only filesystem (a tmpfs mounted ``ro``, as above), or where none can be mounted and this
+        is not root, a folder without write permission; skipped where neither can be had."""
+        import os
+        import subprocess
+
+        folder.mkdir(parents=True)
+        if self.unshare:
+            script = 'mount -t tmpfs -o ro,size=64k tmpfs "$0" || exit 97; exec "$@"'
+            res = subprocess.run([*self.unshare, "sh", "-c", script, str(folder), *cmd],
+                                 capture_output=True, text=True, timeout=timeout)  # fmt: skip
+            assert res.returncode != 97, res.stderr
+            return res.returncode, res.stderr, "Read-only file system"
+        if os.geteuid() == 0:  # root writes through permissions
+            pytest.skip("no read-only mount here (unshare refused) and root ignores permissions")
+        folder.chmod(0o555)
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        finally:
+            folder.chmod(0o755)
+        return res.returncode, res.stderr, "Permission denied"
+
 
 @pytest.fixture(scope="session")
 def full_disk() -> FullDisk:

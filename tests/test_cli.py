@@ -214,6 +214,30 @@ def test_an_out_folder_that_cannot_be_made_is_one_line(tmp_path, capsys, args, o
     )
 
 
+READ_ONLY = """import sys
+from mgpp import cli
+d = sys.argv[1]
+codes = [cli.main([*args, "--out", d + "/out"]) for args in (
+    ["collect", "--task", "bimanual_push_box", "--episodes", "1"],
+    ["train", "--data", d, "--steps", "1"],
+    ["eval", "--checkpoint", d, "--task", "bimanual_push_box"],
+)]
+sys.exit(0 if codes == [2, 2, 2] else 1)
+"""
+
+
+def test_an_out_folder_on_a_read_only_disk_is_one_line(tmp_path, full_disk):
+    """collect, train and eval with --out on a read-only filesystem (or, as a user, in a folder without
+    write permission): each one line naming the folder and the system's refusal, exit 2, nothing run."""
+    disk = tmp_path / "ro"
+    rc, err, refusal = full_disk.run_read_only([sys.executable, "-c", READ_ONLY, str(disk)], disk)
+    assert rc == 0, err[-3000:]
+    assert err.splitlines() == [
+        f"mgpp {command}: error: cannot create folder {disk / 'out'} ({refusal})"
+        for command in ("collect", "train", "eval")
+    ], err[-3000:]
+
+
 def test_user_mistakes_that_gave_tracebacks_are_one_line(tmp_path, capsys, monkeypatch):
     import errno
 
