@@ -1,6 +1,7 @@
 import logging
 import os
 import re
+import signal
 import sys
 from pathlib import Path
 
@@ -17,6 +18,12 @@ keep_freed_memory()  # as every mgpp command does (tests/test_allocator.py check
 sys.path.append(str(Path(__file__).resolve().parents[1] / "bench"))
 
 import pytest  # noqa: E402
+
+# A suite started in the background by a shell without job control (`nohup make test &`) inherits SIGINT
+# ignored, and so would every command the tests start (Python installs no Ctrl-C handler then): the tests
+# that press Ctrl-C need a terminal's default. A handler set here is reset to the default in each child.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _tiny_config(method: str = "mgpp", seed: int = 0):

@@ -460,7 +460,12 @@ def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path
     res = subprocess.run([*MGPP, *_train_args(config_file, tmp_path / "data2", tmp_path / "r2", 2, "--workers", "2")],
                          capture_output=True, text=True, timeout=300)  # fmt: skip
     assert res.returncode == 2, res.stderr[-3000:]
-    lines = res.stderr.strip().splitlines()
+    # torch's own two-line warning where the host has fewer CPUs than the two workers (a 1-core machine)
+    lines = [
+        ln
+        for ln in res.stderr.strip().splitlines()
+        if "suggested max number of worker" not in ln and ln.strip() != "warnings.warn("
+    ]
     assert (
         len(lines) == 1 and lines[0].startswith("mgpp train: error: ") and ".h5: read failed" in lines[0]
     ), lines

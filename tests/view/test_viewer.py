@@ -128,7 +128,7 @@ def _refused(capsys, *argv: str) -> str:
 
 
 def test_a_missing_or_corrupt_episode_is_one_line_exit_2(tmp_path, capsys, tiny_dataset):
-    assert "no manifest" in _refused(capsys, "--data", str(tmp_path / "nowhere"))
+    assert "no such folder" in _refused(capsys, "--data", str(tmp_path / "nowhere"))
     assert "no episode 5 (2 listed)" in _refused(capsys, "--data", str(tiny_dataset), "--episode", "5")
     data = tmp_path / "data"
     shutil.copytree(tiny_dataset, data)

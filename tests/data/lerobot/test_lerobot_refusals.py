@@ -41,7 +41,7 @@ def _dataset(path, rec, task="bimanual_lift_tray"):
 
 
 def test_export_refusals(tmp_path, make_record, refused):
-    assert "no manifest" in refused(
+    assert "no such folder" in refused(
         "export", "--format", "lerobot", str(tmp_path / "nothing"), str(tmp_path / "o")
     )
     data = _dataset(tmp_path / "data", make_record(t=40))
