@@ -464,7 +464,7 @@ def test_bad_episode_stops_training_with_one_line_before_any_checkpoint(tmp_path
     lines = [
         ln
         for ln in res.stderr.strip().splitlines()
-        if "suggested max number of worker" not in ln and ln.strip() != "warnings.warn("
+        if "suggested max number of worker" not in ln and "check_worker_number_rationality" not in ln
     ]
     assert (
         len(lines) == 1 and lines[0].startswith("mgpp train: error: ") and ".h5: read failed" in lines[0]
