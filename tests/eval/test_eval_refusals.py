@@ -2,6 +2,7 @@
 into one folder, the same run twice in `compare`, an evaluation whose every episode crashed; the
 rollout's own crash path records a crash."""
 
+import contextlib
 import json
 import os
 import signal
@@ -75,8 +76,9 @@ def test_eval_exits_1_when_every_episode_crashed(tmp_path, monkeypatch, capsys):
     assert "every one of the 2 episodes crashed" in capsys.readouterr().err
 
 
-def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, tiny_config):
-    """The rollout's own exception path (not a hand-built result): the episode is a crash, with its reason."""
+@contextlib.contextmanager
+def _rollout_worker_whose_policy_raises(tmp_path, tiny_config, error: BaseException):
+    """The eval worker's state as its initializer leaves it, with a policy whose encoder raises ``error``."""
     from mgpp.eval import rollout
     from mgpp.models.decoding import Decoder
     from mgpp.models.language import LanguageEncoder
@@ -84,19 +86,27 @@ def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, ti
 
     agent = MGPPAgent(tiny_config("peract2")).eval()
 
-    def broken(batch):
-        raise RuntimeError("a bug inside the policy")
+    def raising(batch):
+        raise error
 
-    agent.encode = broken
+    agent.encode = raising
     cfg = EvalConfig("unused", [TASK], str(tmp_path), max_steps=1)
     rollout._WORKER.update(agent=agent, language=LanguageEncoder(), envs={}, cfg=cfg, resolution=32,
                            decoder=Decoder())  # fmt: skip
     try:
-        result = rollout._worker_episode((TASK, 0, 100_000))
+        yield rollout
     finally:
         for env in rollout._WORKER.get("envs", {}).values():
             env.close()
         rollout._WORKER.clear()
+
+
+def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, tiny_config):
+    """The rollout's own exception path (not a hand-built result): the episode is a crash, with its reason."""
+    with _rollout_worker_whose_policy_raises(
+        tmp_path, tiny_config, RuntimeError("a bug inside the policy")
+    ) as r:
+        result = r._worker_episode((TASK, 0, 100_000))
     assert result.crashed and not result.success
     assert result.failure == "crash: RuntimeError: a bug inside the policy"
 
@@ -104,27 +114,12 @@ def test_a_policy_that_raises_is_recorded_as_a_crash_by_the_rollout(tmp_path, ti
 def test_the_users_setup_failing_inside_an_episode_stops_the_evaluation(tmp_path, tiny_config):
     """A UserError in an episode (no OpenGL with this MUJOCO_GL, ...) is not a crash of that episode: every
     episode would fail alike, so it ends the evaluation as the user's one line."""
-    from mgpp.eval import rollout
-    from mgpp.models.decoding import Decoder
-    from mgpp.models.language import LanguageEncoder
-    from mgpp.models.modeling_mgpp import MGPPAgent
-
-    agent = MGPPAgent(tiny_config("peract2")).eval()
-
-    def no_gl(batch):
-        raise UserError("MUJOCO_GL=osmesa: mujoco cannot make an OpenGL context with it here")
-
-    agent.encode = no_gl
-    cfg = EvalConfig("unused", [TASK], str(tmp_path), max_steps=1)
-    rollout._WORKER.update(agent=agent, language=LanguageEncoder(), envs={}, cfg=cfg, resolution=32,
-                           decoder=Decoder())  # fmt: skip
-    try:
-        with pytest.raises(UserError, match="MUJOCO_GL=osmesa"):
-            rollout._worker_episode((TASK, 0, 100_000))
-    finally:
-        for env in rollout._WORKER.get("envs", {}).values():
-            env.close()
-        rollout._WORKER.clear()
+    error = UserError("MUJOCO_GL=osmesa: mujoco cannot make an OpenGL context with it here")
+    with (
+        _rollout_worker_whose_policy_raises(tmp_path, tiny_config, error) as r,
+        pytest.raises(UserError, match="MUJOCO_GL=osmesa"),
+    ):
+        r._worker_episode((TASK, 0, 100_000))
 
 
 HOLD = "import sys, time; from mgpp.fileio import writer_lock\nwith writer_lock(sys.argv[1], 'eval'):\n    print('held', flush=True); time.sleep(600)"
