@@ -3,7 +3,7 @@
 Every module under src/mgpp is parsed with `ast` (nothing is imported or run). A module of one stage
 may import modules of its own or an earlier stage, never of a later one (top-level or inside a
 function, under TYPE_CHECKING too). The top-level helpers mgpp/{allocator,cache,cluster,errors,fileio,processes,seeding}.py sit below
-every stage; the applications mgpp/{cli,quickstart}.py sit above them all. And nothing in src/ is a
+every stage; the applications mgpp/{cli,quickstart}.py and mgpp/commands/ sit above them all. And nothing in src/ is a
 test or bench fixture: no fixture-like names, and every module is reached from the package's entry
 points (pyproject's scripts, the Makefile's `python -m mgpp....`) by imports inside src/mgpp, so a
 module that only tests or bench/ import fails here.
@@ -33,7 +33,7 @@ BASE = (
     "mgpp.processes",
     "mgpp.seeding",
 )  # below every stage
-APPS = ("mgpp.cli", "mgpp.quickstart")  # above every stage
+APPS = ("mgpp.cli", "mgpp.commands", "mgpp.quickstart")  # above every stage (mgpp.commands with its modules)
 FIXTURE_NAME = re.compile(r"(^|_)(conftest|fixtures?|scenes|tests?|bench(mark)?s?)(_|$)")
 
 
@@ -50,10 +50,14 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
+def _is_app(module: str) -> bool:
+    return module in APPS or module.startswith("mgpp.commands.")
+
+
 def _rank(module: str) -> int:
     if module in BASE:
         return -1
-    if module in APPS:
+    if _is_app(module):
         return len(STAGES)
     stage = module.split(".")[1]
     assert stage in STAGES, f"{module}: in no stage; add it to STAGES, BASE or APPS in {__file__}"
@@ -116,7 +120,9 @@ def _entry_points() -> set[str]:
 def test_stages_cover_the_package() -> None:
     for module in MODULES:
         _rank(module)
-    assert {m.split(".")[1] for m in MODULES if m.count(".") >= 1 and m not in BASE + APPS} == set(STAGES)
+    assert {
+        m.split(".")[1] for m in MODULES if m.count(".") >= 1 and m not in BASE and not _is_app(m)
+    } == set(STAGES)
 
 
 def test_no_module_imports_a_later_stage() -> None:
