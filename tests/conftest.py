@@ -99,6 +99,31 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
+def _spawned_children(pid: int) -> list[int]:
+    """The multiprocessing spawn children of ``pid`` (not its resource tracker). A child that exits while
+    it is listed (a short-lived helper process) is skipped, as is a parent that just exited."""
+    found = []
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except FileNotFoundError:
+        return found
+    for child in children:
+        try:
+            cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if b"spawn_main" in cmd:
+            found.append(int(child))
+    return found
+
+
+@pytest.fixture(scope="session")
+def pool_workers():
+    """Factory: pool_workers(pid) -> pids of the worker processes a `--workers N` pool of process ``pid``
+    runs now (collect's, eval's)."""
+    return _spawned_children
+
+
 @pytest.fixture(scope="session")
 def ray_workers():
     """Factory: ray_workers(b"ray::NAME", simulating=False) -> pids of the workers of this process's

@@ -1,11 +1,15 @@
-"""Small synthetic episodes (2 cameras at 16x16) for the episode-store tests."""
+"""Small synthetic episodes (2 cameras at 16x16) for the episode-store tests, and the check that two
+collections stored the same dataset."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mgpp.data.episode import EpisodeRecord
+from mgpp.data.dataset import load_manifest
+from mgpp.data.episode import EpisodeRecord, read_episode
 
 
 def synthetic_record(
@@ -72,3 +76,29 @@ def record() -> EpisodeRecord:
 def make_record():
     """Factory: ``make_record(t=40, cameras=(...), res=16, seed=0)``."""
     return synthetic_record
+
+
+def _check_same_datasets(a: Path, b: Path) -> None:
+    """Same attempts (seed, outcome, error), each once, and the same episode files, array by array."""
+    ma, mb = load_manifest(a), load_manifest(b)
+    strip = lambda m: [{k: v for k, v in x.items() if k != "seconds"} for x in m["attempts"]]  # noqa: E731
+    assert strip(ma) == strip(mb)
+    seeds = [x["seed"] for x in mb["attempts"]]
+    assert len(seeds) == len(set(seeds))
+    assert ma["episodes"] == mb["episodes"]
+    for entry in ma["episodes"]:
+        ra, rb = read_episode(a / entry["file"]), read_episode(b / entry["file"])
+        assert np.array_equal(ra.dense["sim_state"], rb.dense["sim_state"])
+        assert np.array_equal(ra.keyframes, rb.keyframes) and np.array_equal(ra.frame_index, rb.frame_index)
+        for cam in ra.frames:
+            for name, value in ra.frames[cam].items():
+                assert np.array_equal(value, rb.frames[cam][name]), f"{entry['file']}: {cam} {name}"
+    assert sorted(p.name for p in (b / "episodes").iterdir()) == sorted(
+        p.name for p in (a / "episodes").iterdir()
+    )
+
+
+@pytest.fixture
+def same_datasets():
+    """Asserts that two dataset folders hold the same collection (a local one and a parallel or Ray one)."""
+    return _check_same_datasets

@@ -335,22 +335,7 @@ def test_replayed_collection_records_the_executor_states_with_the_sent_targets(t
     assert flag.returncode == 2 and "only applies with --replay-from" in flag.stderr
 
 
-def _same_datasets(a: Path, b: Path) -> None:
-    """Same attempts (seed, outcome, error) and the same episode files, array by array."""
-    ma, mb = load_manifest(a), load_manifest(b)
-    strip = lambda m: [{k: v for k, v in x.items() if k != "seconds"} for x in m["attempts"]]  # noqa: E731
-    assert strip(ma) == strip(mb)
-    assert ma["episodes"] == mb["episodes"]
-    for entry in ma["episodes"]:
-        ra, rb = read_episode(a / entry["file"]), read_episode(b / entry["file"])
-        assert np.array_equal(ra.dense["sim_state"], rb.dense["sim_state"])
-        assert np.array_equal(ra.keyframes, rb.keyframes) and np.array_equal(ra.frame_index, rb.frame_index)
-        for cam in ra.frames:
-            for name, value in ra.frames[cam].items():
-                assert np.array_equal(value, rb.frames[cam][name]), f"{entry['file']}: {cam} {name}"
-
-
-def test_two_workers_collect_the_one_process_dataset(tmp_path):
+def test_two_workers_collect_the_one_process_dataset(same_datasets, tmp_path):
     """`--workers 2` stores the same attempts and the same episodes, bit for bit, as one process."""
     one, two = tmp_path / "one", tmp_path / "two"
     collect(CollectConfig("bimanual_lift_tray", 3, one, resolution=RES, cameras=CAMS, progress=False))
@@ -358,28 +343,10 @@ def test_two_workers_collect_the_one_process_dataset(tmp_path):
         CollectConfig("bimanual_lift_tray", 3, two, resolution=RES, cameras=CAMS, progress=False, workers=2)
     )
     assert validate_dataset(two) == []
-    _same_datasets(one, two)
+    same_datasets(one, two)
 
 
-def _pool_workers(pid: int) -> list[int]:
-    """The multiprocessing spawn children of ``pid`` (not its resource tracker). A child that exits while
-    it is listed (a short-lived helper process) is skipped, as is a parent that just exited."""
-    found = []
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except FileNotFoundError:
-        return found
-    for child in children:
-        try:
-            cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        if b"spawn_main" in cmd:
-            found.append(int(child))
-    return found
-
-
-def test_a_killed_worker_loses_nothing(tmp_path):
+def test_a_killed_worker_loses_nothing(pool_workers, same_datasets, tmp_path):
     """SIGKILL one of two collection workers mid-run: its attempts are rerun, the dataset is complete and
     equal to a one-process collection's."""
     out, ref = tmp_path / "ds", tmp_path / "ref"
@@ -388,7 +355,7 @@ def test_a_killed_worker_loses_nothing(tmp_path):
     )
     deadline, killed = time.time() + 300, None
     while time.time() < deadline and killed is None and proc.poll() is None:
-        workers = _pool_workers(proc.pid)
+        workers = pool_workers(proc.pid)
         if len(workers) == 2 and (out / "manifest.json").exists():
             time.sleep(3.0)  # into the workers' first attempts
             os.kill(workers[0], signal.SIGKILL)
@@ -400,10 +367,10 @@ def test_a_killed_worker_loses_nothing(tmp_path):
     collect(
         CollectConfig("bimanual_handover_item_easy", 3, ref, resolution=RES, cameras=CAMS, progress=False)
     )
-    _same_datasets(ref, out)
+    same_datasets(ref, out)
 
 
-def test_ctrl_c_stops_a_pooled_collection_in_one_message(tmp_path):
+def test_ctrl_c_stops_a_pooled_collection_in_one_message(pool_workers, tmp_path):
     """A terminal's Ctrl-C (SIGINT to the whole process group) while the two workers import (torch, mujoco:
     seconds): the parent's one message, exit 130, no worker's traceback (each printed one from its
     imports, "Exception in initializer"), no worker left, the folder valid."""
@@ -412,7 +379,7 @@ def test_ctrl_c_stops_a_pooled_collection_in_one_message(tmp_path):
                             stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
     deadline, workers = time.time() + 300, []
     while time.time() < deadline and proc.poll() is None:
-        workers = _pool_workers(proc.pid)
+        workers = pool_workers(proc.pid)
         if len(workers) == 2:
             break
         time.sleep(0.05)

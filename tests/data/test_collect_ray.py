@@ -7,41 +7,17 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
-
-import numpy as np
 
 from mgpp.data.collect import CollectConfig, collect
-from mgpp.data.dataset import load_manifest, validate_dataset
-from mgpp.data.episode import read_episode
+from mgpp.data.dataset import validate_dataset
 from mgpp.sim.types import CAMERAS
 
 # the settings of conftest's tiny_dataset, the local collection compared with
 TASK, EPISODES, RES = "bimanual_lift_tray", 2, 32
 
 
-def same_datasets(a: Path, b: Path) -> None:
-    """Same attempts (seed, outcome, error), each once, and the same episode files, array by array."""
-    ma, mb = load_manifest(a), load_manifest(b)
-    strip = lambda m: [{k: v for k, v in x.items() if k != "seconds"} for x in m["attempts"]]  # noqa: E731
-    assert strip(ma) == strip(mb)
-    seeds = [x["seed"] for x in mb["attempts"]]
-    assert len(seeds) == len(set(seeds))
-    assert ma["episodes"] == mb["episodes"]
-    for entry in ma["episodes"]:
-        ra, rb = read_episode(a / entry["file"]), read_episode(b / entry["file"])
-        assert np.array_equal(ra.dense["sim_state"], rb.dense["sim_state"])
-        assert np.array_equal(ra.keyframes, rb.keyframes) and np.array_equal(ra.frame_index, rb.frame_index)
-        for cam in ra.frames:
-            for name, value in ra.frames[cam].items():
-                assert np.array_equal(value, rb.frames[cam][name]), f"{entry['file']}: {cam} {name}"
-    assert sorted(p.name for p in (b / "episodes").iterdir()) == sorted(
-        p.name for p in (a / "episodes").iterdir()
-    )
-
-
 def test_a_ray_collection_stores_the_local_dataset_also_when_a_worker_is_killed_mid_attempt(
-    ray_cluster, ray_workers, tiny_dataset, tmp_path
+    ray_cluster, ray_workers, tiny_dataset, same_datasets, tmp_path
 ):
     """tiny_dataset is the local collection (this process, no Ray) of the same settings."""
     out = tmp_path / "ds"

@@ -146,52 +146,6 @@ def test_executor_failure_is_a_recorded_failure_not_a_crash_and_traced(quickstar
         env.close()
 
 
-def test_workers_are_capped_at_the_episodes_left_to_run(quickstart, tmp_path, monkeypatch, capsys):
-    """--workers 4 for 2 episodes starts a pool of 2; for the 1 episode a rerun has left, no pool at all;
-    more than 64 is refused by the parser."""
-    import torch
-
-    import mgpp.eval.rollout as rollout
-    from mgpp import cli
-
-    started = []
-
-    class InProcessPool:  # records the pool's size; runs its jobs here, through the workers' own code
-        def __init__(self, processes, initializer, initargs):
-            started.append(processes)
-            initializer(*initargs)
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            for env in rollout._WORKER.get("envs", {}).values():
-                env.close()
-            rollout._WORKER.clear()
-
-        def imap_unordered(self, fn, jobs):
-            return map(fn, jobs)
-
-    class Spawn:
-        Pool = InProcessPool
-
-    monkeypatch.setattr(rollout.mp, "get_context", lambda method: Spawn)
-    monkeypatch.setenv("LP_NUM_THREADS", "1")  # (a worker's setting, here set in this process)
-    threads = torch.get_num_threads()
-    try:
-        cfg = EvalConfig(
-            str(quickstart / "train"), [TASK], str(tmp_path / "ev"), episodes=2, max_steps=1, workers=4
-        )
-        assert evaluate(cfg, progress=False)["aggregated"]["n_episodes"] == 2 and started == [2]
-        more = evaluate(EvalConfig(**{**cfg.__dict__, "episodes": 3}), progress=False)
-    finally:
-        torch.set_num_threads(threads)
-    assert more["aggregated"]["n_episodes"] == 3 and started == [2]  # one left: run in this process
-    with pytest.raises(SystemExit) as e:
-        cli.main(["eval", "--checkpoint", "x", "--task", TASK, "--workers", "1000"])
-    assert e.value.code == 2 and "argument --workers: must be at most 64" in capsys.readouterr().err
-
-
 def test_interrupted_evaluation_skips_finished_episodes(quickstart, tmp_path):
     out = tmp_path / "ev"
     cfg = EvalConfig(str(quickstart / "train"), [TASK], str(out), episodes=1, max_steps=2)

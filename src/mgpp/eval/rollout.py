@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Sequence
@@ -34,7 +33,6 @@ from mgpp.models.decoding import (
     recommended_decoding,
     with_overrides,
 )
-from mgpp.processes import children_ignore_sigint
 from mgpp.sim.splits import eval_split
 from mgpp.sim.types import ARMS, Observation
 
@@ -506,13 +504,11 @@ def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
                 for env in _WORKER.get("envs", {}).values():
                     env.close()
                 _WORKER.clear()
-        else:
-            ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
-            with children_ignore_sigint():  # Ctrl-C is the parent's: it leaves the `with`, which ends them
-                pool = ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(cfg, resolution, threads))
-            with pool:
-                for r in pool.imap_unordered(_worker_episode, jobs):
-                    record(r)
+        else:  # processes here that a dead worker loses nothing to
+            from mgpp.eval.rollout_pool import pooled_episodes
+
+            for r in pooled_episodes(cfg, resolution, threads, jobs):
+                record(r)
     if bar is not None:
         bar.close()
     info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0)
