@@ -148,6 +148,7 @@ def test_a_checkpoint_config_of_the_wrong_types_or_nan_weights_is_one_line(
 
 def test_only_a_user_error_is_one_line_anything_else_keeps_its_traceback(monkeypatch, capsys):
     from mgpp import cli
+    from mgpp.commands import data as data_commands  # where `mgpp tasks`' handler lives
     from mgpp.errors import UserError
 
     def mistake(args):
@@ -159,12 +160,12 @@ def test_only_a_user_error_is_one_line_anything_else_keeps_its_traceback(monkeyp
     def internal_value_error(args):
         raise ValueError("quat_multiply: a and b must be [..., 4]")  # a plain ValueError is a bug too
 
-    monkeypatch.setattr(cli, "_cmd_tasks", mistake)
+    monkeypatch.setattr(data_commands, "_cmd_tasks", mistake)
     assert cli.main(["tasks"]) == 2
     err = capsys.readouterr().err
     assert err == "mgpp tasks: error: data/x/manifest.json: no episode 7 (3 listed)\n"
     for broken, name in ((bug, "IndexError"), (internal_value_error, "ValueError")):
-        monkeypatch.setattr(cli, "_cmd_tasks", broken)
+        monkeypatch.setattr(data_commands, "_cmd_tasks", broken)
         assert cli.main(["tasks"]) == 1
         err = capsys.readouterr().err
         assert "Traceback" in err and f"{name}:" in err
@@ -242,6 +243,7 @@ def test_user_mistakes_that_gave_tracebacks_are_one_line(tmp_path, capsys, monke
     import errno
 
     from mgpp import cli
+    from mgpp.commands import data as data_commands
 
     # a negative count of DataLoader workers: refused by the parser, before the model is built
     with pytest.raises(SystemExit) as e:
@@ -261,7 +263,7 @@ def test_user_mistakes_that_gave_tracebacks_are_one_line(tmp_path, capsys, monke
     def full(args):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "metrics.jsonl"))
 
-    monkeypatch.setattr(cli, "_cmd_tasks", full)
+    monkeypatch.setattr(data_commands, "_cmd_tasks", full)
     assert cli.main(["tasks"]) == 2
     assert (
         capsys.readouterr().err

@@ -5,7 +5,7 @@
 #   bash docs/scripts/ten_task.sh collect              # 50 demos per task (seeds 0-...), ~25 min on 2 cores
 #   bash docs/scripts/ten_task.sh replay               # discretized replay of every demo: the ceiling
 #   bash docs/scripts/ten_task.sh train METHOD SEED    # runs/ten_task/METHOD_sSEED (--resume when it exists)
-#   bash docs/scripts/ten_task.sh eval METHOD SEED     # test split, 25 episodes per task
+#   bash docs/scripts/ten_task.sh eval METHOD SEED     # test split, 25 episodes per task (WORKERS=2 processes)
 #   bash docs/scripts/ten_task.sh table                # docs/results.md from the committed eval files
 set -euo pipefail
 MGPP=${MGPP:-.venv/bin/mgpp}
@@ -31,7 +31,7 @@ case ${1:-} in
     "$MGPP" train --method "$method" --seed "$seed" --data "${dirs[@]}" --steps "$(steps_for "$method")" --colour-swap \
       --save-every 500 --out "$out" --no-progress "${resume[@]}" ;;
   eval)
-    "$MGPP" eval --checkpoint "$RUNS/${2}_s$3" "${task_flags[@]}" --split test --episodes 25 --workers 2 \
+    "$MGPP" eval --checkpoint "$RUNS/${2}_s$3" "${task_flags[@]}" --split test --episodes 25 --workers "${WORKERS:-2}" \
       --no-progress --out "docs/evals/ten_task/${2}_s$3" ;;
   table)  # rewrites docs/results.md: update the README's results table from it (tests/docs/test_readme.py)
     "$MGPP" table docs/evals/ten_task/* --out docs/results.md --title "Ten tasks, one multi-task agent per method" ;;
