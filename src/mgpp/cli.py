@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # as typed: `mgpp train` keeps it in checkpoints
     if not getattr(args, "func", None):
         parser.print_help()
         return 0

@@ -68,3 +68,19 @@ def test_table_cli_writes_the_markdown(tmp_path):
     bad = subprocess.run([*MGPP, "table", str(paths[0]), str(paths[0]), "--out", str(out)],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_each_run_line_names_its_training_command_minutes_and_config(tmp_path):
+    """The eval file's `training` record (what the checkpoint kept) is printed per run; a checkpoint saved
+    before mgpp recorded it says so rather than showing nothing."""
+    recorded, old = _info(tmp_path, "mgpp", 0, {"lift": 20}), _info(tmp_path, "peract2", 0, {"lift": 15})
+    info = json.loads(recorded.read_text())
+    info["training"] = {"commands": ["mgpp train --data d --out r", "mgpp train --data d --out r --resume"],
+                        "train_seconds": 5400.0}  # fmt: skip
+    recorded.write_text(json.dumps(info))
+    md = markdown(gather([recorded, old]))
+    assert (
+        "trained by `mgpp train --data d --out r` (and 1 resume), 90 min of training; "
+        f"its config: `config` in `{recorded}`" in md
+    )
+    assert "training command not recorded, training minutes not recorded" in md

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -16,7 +17,7 @@ import pytest
 import torch
 
 from mgpp.errors import UserError
-from mgpp.train.checkpoint import list_checkpoints, load_checkpoint, resolve_checkpoint
+from mgpp.train.checkpoint import list_checkpoints, load_checkpoint, resolve_checkpoint, training_record
 from mgpp.train.trainer import TrainConfig, Trainer, TrainingError
 
 MGPP = [sys.executable, "-m", "mgpp.cli"]
@@ -82,6 +83,16 @@ def test_resume_after_kill_equals_an_uninterrupted_run(tmp_path, config_file, ti
         0.0 <= b[s]["aug_fallback"] <= 1.0 for s in b
     )  # augmented by default: the fall-backs are counted
     assert (cut / "checkpoints" / "last").resolve().name == f"{steps:06d}"
+    # each checkpoint keeps the commands that trained it (the first and the resume) and the seconds so far
+    first = training_record(cut / "checkpoints" / f"{killed_at:06d}")
+    last = training_record(cut / "checkpoints" / "last")
+    started = shlex.join(["mgpp", *_train_args(config_file, tiny_dataset, cut, 60, "--workers", "1")])
+    assert first["commands"] == [started] and last["commands"] == [
+        started,
+        shlex.join(["mgpp", *resumed.args[3:]]),
+    ]
+    assert 0 < first["train_seconds"] < last["train_seconds"]
+    assert training_record(whole / "checkpoints" / "last")["commands"] == [shlex.join(["mgpp", *args])]
 
 
 def test_nan_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(

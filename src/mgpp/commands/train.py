@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import textwrap
 from pathlib import Path
@@ -57,7 +58,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         cfg = make_config(args.method or "mgpp", args.preset or "cpu", seed=tc.seed)
     try:
-        summary = Trainer(cfg, tc, resume=args.resume, allow_new_data=args.allow_new_data, given=given).fit()
+        command = shlex.join(["mgpp", *getattr(args, "argv", [])])
+        trainer = Trainer(cfg, tc, args.resume, args.allow_new_data, given, command)
+        summary = trainer.fit()
     except KeyboardInterrupt:
         print("\ninterrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
         return 130

@@ -511,7 +511,9 @@ def _evaluate_locked(cfg: EvalConfig, progress: bool) -> dict[str, Any]:
                 record(r)
     if bar is not None:
         bar.close()
-    info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0)
+    from mgpp.train.checkpoint import training_record
+
+    info = eval_info(results, cfg, full, str(ckpt), step, time.perf_counter() - t0, training_record(ckpt))
     atomic_write_json(out / "eval_info.json", info)
     return info
 
@@ -540,7 +542,13 @@ def _rates(rs: list[EpisodeResult]) -> dict[str, Any]:
 
 
 def eval_info(
-    results: list[EpisodeResult], cfg: EvalConfig, full: dict, checkpoint: str, step: int, seconds: float
+    results: list[EpisodeResult],
+    cfg: EvalConfig,
+    full: dict,
+    checkpoint: str,
+    step: int,
+    seconds: float,
+    training: dict | None = None,
 ) -> dict[str, Any]:
     """LeRobot-style summary. A crashed episode (an exception inside mgpp, not a policy failure) counts as
     a failure in `pc_success`, and apart in `crashed`; leaving it out could only raise the rate."""
@@ -579,4 +587,5 @@ def eval_info(
         "per_episode": [asdict(r) for r in results],
         "eval_config": asdict(cfg),
         "config": full,
+        "training": training,  # the commands and training seconds that made the checkpoint
     }

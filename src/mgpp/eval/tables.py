@@ -44,7 +44,7 @@ def gather(paths: list[str | Path]) -> dict[str, Any]:
                 "give each training seed's evaluation once"
             )
         where[key] = str(path)
-        runs[info["method"]][info.get("train_seed")] = info
+        runs[info["method"]][info.get("train_seed")] = {**info, "_path": str(path)}
         tasks += [t for t in info["per_task"] if t not in tasks]
     if not runs:
         raise UserError("table: no eval_info.json given")
@@ -98,6 +98,20 @@ def _shown(path: str) -> str:  # a checkpoint path, relative to the working dire
         return path
 
 
+def _provenance(info: dict[str, Any]) -> str:
+    """How a row's checkpoint was trained, from its eval file: the command, the training minutes, where
+    the full config lies. Evaluations of checkpoints saved before mgpp recorded these say so."""
+    training = info.get("training") or {}
+    commands, seconds = training.get("commands") or [], training.get("train_seconds")
+    made = f"trained by `{commands[0]}`" if commands else "training command not recorded"
+    if len(commands) > 1:
+        made += f" (and {len(commands) - 1} resume{'s' if len(commands) > 2 else ''})"
+    minutes = (
+        f"{seconds / 60:.0f} min of training" if seconds is not None else "training minutes not recorded"
+    )
+    return f"{made}, {minutes}; its config: `config` in `{info['_path']}`"
+
+
 def markdown(table: dict[str, Any], title: str = "Success rate (%)", command: str | None = None) -> str:
     """The table as Markdown: a heading naming the split, one row per method, a line per run, and the
     ``command`` that wrote it."""
@@ -135,7 +149,7 @@ def markdown(table: dict[str, Any], title: str = "Success rate (%)", command: st
             n = info["aggregated"]["n_episodes"]
             lines.append(
                 f"- `{m}`, training seed {seed}: `{_shown(info['checkpoint'])}` (step {info.get('step')}), {n} episodes "
-                f"from seed {info.get('start_seed')}"
+                f"from seed {info.get('start_seed')}; {_provenance(info)}"
             )
     return "\n".join(lines) + "\n"
 

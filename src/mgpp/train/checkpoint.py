@@ -299,6 +299,19 @@ def _validate(folder: Path) -> Path:
     return folder
 
 
+def training_record(folder: Path) -> dict:
+    """How a (resolved) checkpoint was trained, from its training_step.json: the commands that trained it
+    (the first and each resume; [] where none were recorded) and its training seconds (None where a resume
+    crossed a checkpoint written before mgpp recorded them)."""
+    info = _read_json(Path(folder) / STATE_DIR / STEP_FILE)
+    seconds = info.get("train_seconds")
+    commands = info.get("commands")
+    return {
+        "commands": [c for c in commands if isinstance(c, str)] if isinstance(commands, list) else [],
+        "train_seconds": float(seconds) if isinstance(seconds, (int, float)) else None,
+    }
+
+
 def resolve_checkpoint(path: Path) -> Path:
     """The step folder meant by RUN, RUN/checkpoints, RUN/checkpoints/last or RUN/checkpoints/<step>.
 

@@ -140,8 +140,14 @@ class Trainer:
         resume: bool = False,
         allow_new_data: bool = False,  # --resume on other --data folders than the run's (no exact resume)
         given: Collection[str] = (),  # settings the user chose (see resume_conflicts): checked on --resume
+        command: str | None = None,  # the command line that started this process, kept in each checkpoint
     ) -> None:
         self.cfg, self.tc = agent_cfg, train_cfg
+        # What each checkpoint says of how it was made (training_step.json, copied into eval_info.json):
+        # the commands that trained it (the first and each resume) and its training seconds so far, None
+        # where a resumed checkpoint did not record them (written before mgpp kept them)
+        self.commands: list[str] = [command] if command else []
+        self.train_seconds_before: float | None = 0.0
         self.run = Path(train_cfg.out)
         self.start_step = 0
         self.world_size = 1  # processes of the current launch (set in fit)
@@ -275,6 +281,9 @@ class Trainer:
         if self._resume_from is not None:
             state = load_checkpoint(self._resume_from, self.agent, self.optimizer, map_location="cpu")
             self.start_step = int(state["step"])
+            before = state.get("train_seconds")
+            self.train_seconds_before = float(before) if isinstance(before, (int, float)) else None
+            self.commands = [*(c for c in state.get("commands", []) if isinstance(c, str)), *self.commands]
         self.agent.to(dist.device)
         _optimizer_to(self.optimizer, dist.device)
         # Unused parameters: the world model before its warm-up ends, the instance head before L_Task's.
@@ -375,7 +384,11 @@ class Trainer:
             if main and tc.image_every and done % tc.image_every == 0:
                 self._log_images(writer, inputs, step)
             if main and (done % tc.save_every == 0 or done == tc.steps):
-                extra = {"method": self.cfg.method}
+                extra = {"method": self.cfg.method, "commands": self.commands}
+                if self.train_seconds_before is not None:  # validation's seconds are not training's
+                    extra["train_seconds"] = (
+                        self.train_seconds_before + time.perf_counter() - t0 - self._val_s
+                    )
                 last_ckpt = save_checkpoint(
                     self.run, done, self.agent, self.optimizer, self.config_dict(), extra
                 )
