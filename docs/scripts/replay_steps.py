@@ -42,7 +42,9 @@ def main() -> None:
             cfg.discretize = discretize
             ep = replay_episode(env, rec, cfg)
             kind = "discretized" if discretize else "stored"
-            print(f"seed {rec.seed}, {kind}: success {ep.success} after {ep.steps} steps ({ep.failure or 'no error'})")
+            print(
+                f"seed {rec.seed}, {kind}: success {ep.success} after {ep.steps} steps ({ep.failure or 'no error'})"
+            )
         stored = replay_actions(rec, False, args.voxel_size, cfg.bounds, cfg.merge_pos_m)
         sent = replay_actions(rec, True, args.voxel_size, cfg.bounds, cfg.merge_pos_m)
         for k, (err, shift) in enumerate(zip(ep.pos_error_cm, ep.target_shift_cm, strict=True)):
