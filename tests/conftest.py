@@ -2,7 +2,9 @@ import logging
 import os
 import re
 import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 from mgpp.allocator import keep_freed_memory
@@ -122,6 +124,26 @@ def pool_workers():
     """Factory: pool_workers(pid) -> pids of the worker processes a `--workers N` pool of process ``pid``
     runs now (collect's, eval's)."""
     return _spawned_children
+
+
+@pytest.fixture(scope="session")
+def kill_pool_worker():
+    """Factory: kill_pool_worker(proc, into_s, ready=None) SIGKILLs one of the two pool workers of the
+    running `--workers 2` command ``proc``, ``into_s`` seconds after both appeared (and ``ready()`` holds),
+    and returns its pid; None if the command ended first or nothing appeared within 300 s."""
+
+    def kill(proc: subprocess.Popen, into_s: float, ready=None) -> int | None:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            workers = _spawned_children(proc.pid)
+            if len(workers) == 2 and (ready is None or ready()):
+                time.sleep(into_s)
+                os.kill(workers[0], signal.SIGKILL)
+                return workers[0]
+            time.sleep(0.2)
+        return None
+
+    return kill
 
 
 @pytest.fixture(scope="session")

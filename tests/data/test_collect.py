@@ -346,21 +346,14 @@ def test_two_workers_collect_the_one_process_dataset(same_datasets, tmp_path):
     same_datasets(one, two)
 
 
-def test_a_killed_worker_loses_nothing(pool_workers, same_datasets, tmp_path):
+def test_a_killed_worker_loses_nothing(kill_pool_worker, same_datasets, tmp_path):
     """SIGKILL one of two collection workers mid-run: its attempts are rerun, the dataset is complete and
     equal to a one-process collection's."""
     out, ref = tmp_path / "ds", tmp_path / "ref"
     proc = subprocess.Popen(
         [*_collect_cmd(out, 3), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
-    deadline, killed = time.time() + 300, None
-    while time.time() < deadline and killed is None and proc.poll() is None:
-        workers = pool_workers(proc.pid)
-        if len(workers) == 2 and (out / "manifest.json").exists():
-            time.sleep(3.0)  # into the workers' first attempts
-            os.kill(workers[0], signal.SIGKILL)
-            killed = workers[0]
-        time.sleep(0.2)
+    killed = kill_pool_worker(proc, 3.0, (out / "manifest.json").exists)  # into the workers' first attempts
     _, err = proc.communicate(timeout=600)
     assert killed is not None, "no pool worker to kill appeared"
     assert proc.returncode == 0, err.decode()[-2000:]

@@ -4,11 +4,8 @@ its episodes are rerun, one alone after a death, and recorded as crashed after `
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 
@@ -113,21 +110,14 @@ def test_an_error_in_a_workers_start_reaches_the_parent_as_itself(tmp_path):
         list(rollout_pool.pooled_episodes(cfg, 32, 1, [(TASK, 0, 1000), (TASK, 1, 1001)]))
 
 
-def test_a_killed_eval_worker_loses_no_episode(quickstart, pool_workers, tmp_path):
+def test_a_killed_eval_worker_loses_no_episode(quickstart, kill_pool_worker, tmp_path):
     """SIGKILL one of two evaluation workers mid-run: `mgpp eval` ends normally with every episode
     measured, none crashed (the killed worker's episode rerun)."""
     out = tmp_path / "ev"
     cmd = [*MGPP, "eval", "--checkpoint", str(quickstart / "train"), "--task", TASK, "--episodes", "4",
            "--max-steps", "2", "--workers", "2", "--no-progress", "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline, killed = time.time() + 300, None
-    while time.time() < deadline and killed is None and proc.poll() is None:
-        workers = pool_workers(proc.pid)
-        if len(workers) == 2:
-            time.sleep(8.0)  # past loading the agent, into the first episodes
-            os.kill(workers[0], signal.SIGKILL)
-            killed = workers[0]
-        time.sleep(0.2)
+    killed = kill_pool_worker(proc, 8.0)  # past loading the agent, into the first episodes
     _, err = proc.communicate(timeout=600)
     assert killed is not None, "no pool worker to kill appeared"
     assert proc.returncode == 0, err.decode()[-2000:]
