@@ -303,7 +303,11 @@ def training_record(folder: Path) -> dict:
     """How a (resolved) checkpoint was trained, from its training_step.json: the commands that trained it
     (the first and each resume; [] where none were recorded) and its training seconds (None where a resume
     crossed a checkpoint written before mgpp recorded them)."""
-    info = _read_json(Path(folder) / STATE_DIR / STEP_FILE)
+    return step_training_record(_read_json(Path(folder) / STATE_DIR / STEP_FILE))
+
+
+def step_training_record(info: dict) -> dict:
+    """`training_record` of a training_step.json already read (``load_checkpoint``'s result)."""
     seconds = info.get("train_seconds")
     commands = info.get("commands")
     return {

@@ -48,6 +48,7 @@ from mgpp.train.checkpoint import (
     read_config,
     resolve_checkpoint,
     save_checkpoint,
+    step_training_record,
 )
 from mgpp.train.distributed import (
     DistInfo,
@@ -281,9 +282,9 @@ class Trainer:
         if self._resume_from is not None:
             state = load_checkpoint(self._resume_from, self.agent, self.optimizer, map_location="cpu")
             self.start_step = int(state["step"])
-            before = state.get("train_seconds")
-            self.train_seconds_before = float(before) if isinstance(before, (int, float)) else None
-            self.commands = [*(c for c in state.get("commands", []) if isinstance(c, str)), *self.commands]
+            record = step_training_record(state)
+            self.train_seconds_before = record["train_seconds"]
+            self.commands = [*record["commands"], *self.commands]
         self.agent.to(dist.device)
         _optimizer_to(self.optimizer, dist.device)
         # Unused parameters: the world model before its warm-up ends, the instance head before L_Task's.
