@@ -18,6 +18,12 @@ from mgpp.commands.argtypes import (
 from mgpp.errors import UserError
 
 
+def _interrupted() -> int:
+    """A Ctrl-C in collect, export or import: their finished episodes are kept, the same command resumes."""
+    print("\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr)
+    return 130
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from mgpp.sim.tasks import task_info, task_names
 
@@ -63,10 +69,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     try:
         collect(cfg)
     except KeyboardInterrupt:
-        print(
-            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
-        )
-        return 130
+        return _interrupted()
     print(format_summary(summarize(cfg.out)))
     print(f"collected in {time.time() - t0:.0f} s -> {cfg.out}")
     return 0
@@ -142,10 +145,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             fast_render=not args.no_fast_render,
         )
     except KeyboardInterrupt:
-        print(
-            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
-        )
-        return 130
+        return _interrupted()
     print(
         f"exported {info['total_episodes']} episodes, {info['total_frames']} frames at {info['fps']} fps, "
         f"as a LeRobot {info['codebase_version']} dataset in {time.time() - t0:.0f} s -> {args.out}"
@@ -188,10 +188,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
     try:
         import_lerobot(args.src, args.out, progress=not args.no_progress)
     except KeyboardInterrupt:
-        print(
-            "\ninterrupted; finished episodes are on disk. Rerun the same command to resume.", file=sys.stderr
-        )
-        return 130
+        return _interrupted()
     print(format_summary(summarize(Path(args.out))))
     return 0
 
