@@ -11,26 +11,19 @@
 # oriented Gaussians), mgpp (+ the hierarchical world model). Two runs fit side by side on two cores, each
 # pinned to a core with one thread: taskset -c 0|1 env OMP_NUM_THREADS=1 bash docs/scripts/ablation.sh ...
 set -euo pipefail
-MGPP=${MGPP:-.venv/bin/mgpp}
+source "$(dirname "$0")/recipe.sh"  # MGPP, steps_for, train_run, eval_test
 DATA=${DATA:-data/ten}
 RUNS=${RUNS:-runs/ablation}
-# Optimizer steps per run: the same training minutes for every method (peract2's step costs ~0.8x the
-# Gaussian methods', so it gets 1.2x the steps, as in ten_task.sh)
-STEPS=${STEPS:-4000}
-steps_for() { case $1 in peract2) echo $((STEPS * 6 / 5)) ;; *) echo "$STEPS" ;; esac; }
+STEPS=${STEPS:-4000}  # the Gaussian methods' optimizer steps per run (peract2: the same minutes, recipe.sh)
 TASKS=(sweep_to_dustpan handover_item push_box)
 dirs=(); task_flags=()
 for t in "${TASKS[@]}"; do dirs+=("$DATA/$t"); task_flags+=(--task "bimanual_$t"); done
 
 case ${1:-} in
   train)
-    method=$2 seed=$3 out="$RUNS/${2}_s$3"
-    resume=(); [ -e "$out/checkpoints/last" ] && resume=(--resume)
-    "$MGPP" train --method "$method" --seed "$seed" --data "${dirs[@]}" --steps "$(steps_for "$method")" --colour-swap \
-      --save-every 500 --out "$out" --no-progress "${resume[@]}" ;;
+    train_run "$2" "$STEPS" "$RUNS/${2}_s$3" --seed "$3" --data "${dirs[@]}" ;;
   eval)
-    "$MGPP" eval --checkpoint "$RUNS/${2}_s$3" "${task_flags[@]}" --split test --episodes 25 --workers "${WORKERS:-2}" \
-      --no-progress --out "docs/evals/ablation/${2}_s$3" ;;
+    eval_test "$RUNS/${2}_s$3" "docs/evals/ablation/${2}_s$3" "${task_flags[@]}" ;;
   table)
     "$MGPP" table docs/evals/ablation/* --out docs/results_ablation.md \
       --title "Ablation: sweep_to_dustpan, handover_item, push_box" ;;

@@ -10,11 +10,10 @@
 #
 # TASK: two_arm_lift or two_arm_handover; METHOD: peract2 or mgpp.
 set -euo pipefail
-MGPP=${MGPP:-.venv/bin/mgpp}
+source "$(dirname "$0")/recipe.sh"  # MGPP, steps_for, train_run, eval_test
 DATA=${DATA:-data/robosuite}
 RUNS=${RUNS:-runs/robosuite}
-STEPS=${STEPS:-4500}  # the Gaussian method's steps; peract2 gets 1.2x, the same minutes (ten_task.sh)
-steps_for() { case $1 in peract2) echo $((STEPS * 6 / 5)) ;; *) echo "$STEPS" ;; esac; }
+STEPS=${STEPS:-4500}  # the Gaussian method's optimizer steps per run (peract2: the same minutes, recipe.sh)
 
 case ${1:-} in
   collect)
@@ -22,13 +21,9 @@ case ${1:-} in
       "$MGPP" collect --task "robosuite_$t" --episodes 50 --out "$DATA/$t" --workers 2
     done ;;
   train)
-    method=$2 task=$3 out="$RUNS/${2}_$3"
-    resume=(); [ -e "$out/checkpoints/last" ] && resume=(--resume)
-    "$MGPP" train --method "$method" --data "$DATA/$task" --steps "$(steps_for "$method")" --colour-swap \
-      --save-every 500 --out "$out" --no-progress "${resume[@]}" ;;
+    train_run "$2" "$STEPS" "$RUNS/${2}_$3" --data "$DATA/$3" ;;
   eval)
-    "$MGPP" eval --checkpoint "$RUNS/${2}_$3" --task "robosuite_$3" --split test --episodes 25 \
-      --workers "${WORKERS:-2}" --no-progress --out "docs/evals/robosuite/${2}_$3" ;;
+    eval_test "$RUNS/${2}_$3" "docs/evals/robosuite/${2}_$3" --task "robosuite_$3" ;;
   table)  # one table per task: a method's row holds one training seed here
     for t in two_arm_lift two_arm_handover; do
       "$MGPP" table docs/evals/robosuite/*_"$t" --out "docs/results_robosuite_$t.md" --title "robosuite $t"
