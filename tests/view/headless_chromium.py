@@ -12,10 +12,12 @@ Run as a script to picture a running `mgpp view` (how docs/assets/viewer.png was
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -105,11 +107,13 @@ def screenshot(
     binary = chromium()
     if binary is None:
         raise FileNotFoundError("chromium is not installed (Debian: apt-get install chromium)")
-    with tempfile.TemporaryDirectory(prefix="mgpp-chromium-") as profile:
+    # chromium's helper processes (crashpad, renderers) can outlive the browser by a moment and still write
+    # to the profile: the whole process group is ended, and a file written after that does not fail the test
+    with tempfile.TemporaryDirectory(prefix="mgpp-chromium-", ignore_cleanup_errors=True) as profile:
         proc = subprocess.Popen(
             [binary, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0",
              f"--window-size={size[0]},{size[1]}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )  # fmt: skip
         try:
             port = _devtools_port(Path(profile), proc, timeout)
@@ -131,12 +135,13 @@ def screenshot(
             finally:
                 page.close()
         finally:
-            proc.terminate()
-            try:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            with contextlib.suppress(ProcessLookupError):  # helpers still there: ended now
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_bytes(png)
     return picture
