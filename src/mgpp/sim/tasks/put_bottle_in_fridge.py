@@ -40,21 +40,21 @@ LID_OPEN_MAX = np.radians(100)  # the hinge's range
 LID_DAMPING = 0.05  # N m s / rad: it swings shut slowly, it does not slam
 LID_SPRING = 0.05  # N m / rad toward closed, on top of gravity
 HANDLE_RADIUS = 0.01  # a round bar 2 cm thick ...
-HANDLE_HALF_LENGTH = 0.04  # ... and 8 cm long, along y
+HANDLE_HALF_LENGTH = 0.06  # ... and 12 cm long, along y: a hand a voxel off along it still holds it
 HANDLE_OUT = (
     0.06  # bar axis this far in front of the lid's front edge: the open fingers (8.6 cm apart) clear it
 )
 HANDLE_Y = -0.09  # bar centre along y in the lid frame: toward the right arm
 HANDLE_DAMPING = 0.002  # the swivel
-BOTTLE_RADIUS = 0.025
+BOTTLE_RADIUS = 0.02
 BOTTLE_HALF_HEIGHT = 0.05  # a 10 cm bottle
 BOTTLE_DENSITY = 400.0  # ~0.08 kg
 BOTTLE_FRICTION = (1.5, 0.005, 0.0001)
 FRIDGE_X_RANGE = (0.0, 0.06)  # box centre, table frame
 FRIDGE_Y_RANGE = (-0.12, -0.07)
 BOTTLE_X_RANGE = (-0.12, 0.0)
-BOTTLE_Y_RANGE = (0.15, 0.22)
-OPEN_ANGLES = np.radians((25.0, 50.0, 75.0))  # the right hand's arc, in three straight moves (at 60 deg the
+BOTTLE_Y_RANGE = (0.17, 0.23)
+OPEN_ANGLES = np.radians((25.0, 50.0, 65.0, 75.0))  # the right hand's arc, in four straight moves (at 60 deg the
 # lid leans over the left wrist as it lowers the bottle)
 APPROACH = 0.07  # m above a grasp before closing in
 BOTTLE_GRIP_BELOW_TOP = 0.025  # grip site this far below the bottle's top
