@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mgpp.data.collect import CollectConfig, collect
+from mgpp.data.collect import CollectConfig, collect, record_episode
 from mgpp.data.dataset import load_manifest
 from mgpp.data.episode import read_episode
 from mgpp.data.replayed import replay_actions
 from mgpp.data.samples import action_keyframes
-from mgpp.eval.replay import ReplayConfig, replay
+from mgpp.eval.replay import ReplayConfig, replay, replay_episode
 from mgpp.geometry.voxel import SCENE_BOUNDS
+from mgpp.sim.env import BimanualEnv
 from mgpp.sim.executor import WORKSPACE_BOUNDS
 from mgpp.sim.tasks import task_names
 
@@ -71,3 +72,24 @@ def test_replay_cli_prints_per_task_success(one_demo_per_task, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert "bimanual_push_box: 100.0% (1/1)" in res.stdout
     assert (tmp_path / "replay_info.json").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "task, seed",  # seeds whose discretized replay failed before each expert kept a voxel of margin
+    [
+        ("bimanual_put_bottle_in_fridge", 8),  # the handle slipped out of the pinch on the last arc move
+        ("bimanual_take_tray_out_of_oven", 1),  # the tab's pinch 9 mm shallower slipped on the pull
+        ("bimanual_pick_laptop", 1),  # the press 5 mm shallower tipped the laptop less, the pinch missed
+        ("bimanual_sweep_to_dustpan", 4),  # the dragged broom tilted and left the dirt at the mouth
+    ],
+)
+def test_discretized_replay_keeps_a_voxel_of_margin(task, seed):
+    env = BimanualEnv(task, resolution=16, cameras=["front"])
+    try:
+        rec, error = record_episode(env, seed)
+        assert rec.success, error
+        ep = replay_episode(env, rec, ReplayConfig([], "unused", discretize=True))
+        assert ep.success, ep.failure
+    finally:
+        env.close()

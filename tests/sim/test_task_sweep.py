@@ -71,3 +71,20 @@ def test_expert_sweeps_all_dirt_in_with_rlbench2s_arm_labels(env, seed):
     assert run.success
     arms = [wp.arm for wp in run.waypoints]
     assert arms[5:8] == ["right"] * 3 and set(arms[:5] + arms[8:]) == {"left"}
+
+
+def test_the_broom_stays_upright_in_the_fingers_through_the_stroke(env):
+    # The head hovers the mat's 4 mm over the table (BROOM_MAT): a head dragged on the table tilted the
+    # broom ~20 deg back in the fingers and left the dirt at the pan's mouth.
+    env.reset(4)
+    task = env.env
+    body = task.sim.model.body_name2id(task.broom.root_body)
+    tilts = []
+
+    def track() -> None:
+        upright = np.array(task.sim.data.body_xmat[body]).reshape(3, 3)[2, 2]
+        tilts.append(np.degrees(np.arccos(np.clip(upright, -1.0, 1.0))))
+
+    run = run_expert(env, on_control_step=track)
+    assert run.success, run.error
+    assert max(tilts) < 8.0, max(tilts)

@@ -35,10 +35,13 @@ STAND_HALF_X = 0.18  # longer than the laptop (0.15) along x, so its ends show i
 LAPTOP_X_RANGE = (-0.04, 0.04)  # laptop centre, table frame
 LAPTOP_Y_RANGE = (-0.04, 0.02)
 TILT = np.arcsin(STAND_HEIGHT / OVERHANG)  # 30 deg once the -y edge touches the table
-PRESS_INSET = 0.02  # the right hand presses this far in from the -y edge
+PRESS_INSET = 0.04  # the right hand presses this far in from the -y edge: a hold decoded a y voxel (2.7 cm)
+# toward the edge still presses on the laptop (at 2 cm, such a hold slid off and flipped it to 70 deg)
 FINGERTIP_DROP = 0.009  # closed fingertips sit this far below the grip site
-PRESS_EXTRA = 0.006  # and press this much further than the table allows
-GRIP_DEPTH = 0.02  # the left grip site this far in from the raised edge (along the laptop)
+PRESS_EXTRA = 0.012  # and press this much further than the table allows: a press decoded half a z bin
+# (7 mm) shallower still tips the laptop fully, one as much deeper stays inside the 2 cm reach tolerance
+GRIP_DEPTH = 0.015  # the left grip site this far in from the raised edge (along the laptop): pinches
+# decoded ~1 cm deeper (3 cm in) lost the laptop on the lift
 PREGRASP = 0.08  # back off this far along the approach before closing in
 LIFT = 0.20  # the left lifts this far at the end
 RELEASE_RISE = 0.08  # the right hand rises this far after letting go

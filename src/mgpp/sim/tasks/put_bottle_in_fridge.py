@@ -54,9 +54,11 @@ FRIDGE_X_RANGE = (0.0, 0.06)  # box centre, table frame
 FRIDGE_Y_RANGE = (-0.12, -0.07)
 BOTTLE_X_RANGE = (-0.12, 0.0)
 BOTTLE_Y_RANGE = (0.17, 0.23)
-OPEN_ANGLES = np.radians((25.0, 50.0, 65.0, 75.0))  # the right hand's arc, in four straight moves (at 60 deg the
+OPEN_ANGLES = np.radians((25.0, 50.0, 75.0))  # the right hand's arc, in three straight moves (at 60 deg the
 # lid leans over the left wrist as it lowers the bottle)
 APPROACH = 0.07  # m above a grasp before closing in
+HANDLE_GRIP_LOW = 0.01  # the right grip site this far below the bar's axis: the bar sits up in the fingers,
+# with finger below it (at the axis, the bar slid down out of the pinch at 75 deg in 2 of 20 seeds)
 BOTTLE_GRIP_BELOW_TOP = 0.025  # grip site this far below the bottle's top
 BOTTLE_SLOT = (-0.05, 0.06)  # where the bottle goes: box-frame x, y (front half, away from the lid)
 CARRY_CLEARANCE = 0.05  # the bottle's bottom this far over the rim while carried over
@@ -179,10 +181,14 @@ class PutBottleInFridge(BimanualTaskEnv):
         hinge = self.fridge_origin() + (BOX_HALF[0], 0.0, BOX_HEIGHT)
         return about_hinge(hinge, -2 * BOX_HALF[0] - LID_OVERHANG - HANDLE_OUT, LID_HALF_Z, HANDLE_Y, angle)
 
+    def handle_grip(self, angle: float) -> np.ndarray:
+        """Where the right hand's grip site goes to hold the handle with the lid open by `angle` (rad)."""
+        return self.handle_position(angle) - (0.0, 0.0, HANDLE_GRIP_LOW)
+
     def expert(self, env):
         up = np.array((0.0, 0.0, APPROACH))
         q_handle = topdown_quat(np.pi / 2)  # fingers along x, across the bar
-        closed = self.handle_position(0.0)
+        closed = self.handle_grip(0.0)
         yield waypoint(
             arm_action(closed + up, q_handle, 1.0), hold(env, "left"), "right", "right: above the handle"
         )
@@ -190,7 +196,7 @@ class PutBottleInFridge(BimanualTaskEnv):
             arm_action(closed, q_handle, 0.0), hold(env, "left"), "right", "right: grasp the handle"
         )
         for angle in OPEN_ANGLES:
-            right = arm_action(self.handle_position(angle), q_handle, 0.0)
+            right = arm_action(self.handle_grip(angle), q_handle, 0.0)
             yield waypoint(
                 right, hold(env, "left"), "right", f"right: lift the lid to {np.degrees(angle):.0f} deg"
             )

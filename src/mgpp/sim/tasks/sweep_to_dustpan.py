@@ -15,10 +15,13 @@ dustpan, the stabilizing arm), every other one the left arm's (it takes the broo
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
+
 import numpy as np
 from robosuite.models.objects import BallObject, CompositeObject
 
 from mgpp.sim.experts import arm_action, hold, topdown_quat, waypoint
+from mgpp.sim.mjcf import solid_box
 from mgpp.sim.scene import BimanualTaskEnv, TaskInfo
 
 TEMPLATES = [  # RLBench2's seven descriptions, in its order (the first is the instruction)
@@ -36,8 +39,9 @@ DIRT_DENSITY = 800.0  # kg/m^3 (~1 g each)
 DIRT_FRICTION = (0.6, 0.005, 0.002)  # sliding, torsional, rolling (condim 6: rolling resistance)
 DIRT_MIN_GAP = 0.02  # particle centres at least this far apart at reset
 PAN_FLOOR = (0.095, 0.065, 0.001)  # half sizes of the pan's inside: 19 cm wide (x), 13 cm deep (y); its
-# 2 mm floor plate covers the back half only, so a broom head sliding on the table meets no edge (a
-# real pan's thin front lip lies flush on the floor; a 2 mm step stopped the head and piled the dirt)
+# 2 mm floor plate covers the back PLATE_DEPTH only, so a broom head sliding on the table meets no edge
+# (a real pan's thin front lip lies flush on the floor; a 2 mm step stopped the head and piled the dirt)
+PLATE_DEPTH = 0.03  # the plate's depth along y: 10 cm of table in front of it (see INTO_PAN)
 PAN_WALL = 0.004  # wall half thickness
 PAN_WALL_HALF_HEIGHT = 0.02  # 4 cm walls
 PAN_HANDLE = (0.01, 0.045, 0.01)  # handle bar half sizes: 2 x 9 x 2 cm, along y behind the back wall
@@ -53,16 +57,18 @@ PAN_Y_RANGE = (-0.19, -0.15)  # dustpan centre y (its mouth faces +y)
 DIRT_DX = 0.04  # dirt x within +- this of the dustpan's centre x (the broom head covers 14 cm)
 DIRT_Y_RANGE = (-0.02, 0.06)  # dirt y (world), between the dustpan and the broom
 BROOM_DX = 0.02  # broom x within +- this of the dustpan's
-BROOM_Y_RANGE = (0.13, 0.17)  # broom centre y
-GRIP_BELOW_POST_TOP = 0.023  # the left grip site this far below the post's top: 111 mm over the table,
-# a 50^3 voxel centre, and the stroke runs at the same height (BROOM_HOVER 0), so a policy's bin-centre
-# decode of the grasp and the stroke sweeps as the expert did. (Grasped at 106 mm, the decode took the
-# post 5 mm higher, the broom hung lower and `mgpp replay --discretize` solved 4/10; with the stroke
-# decoded 6 mm high the head passed over the dirt: 0/25.)
-BROOM_HOVER = 0.0  # the broom head's bottom this far above the table while sweeping: on it
+BROOM_Y_RANGE = (0.16, 0.20)  # broom centre y: its mat clear of where the stroke starts
+GRIP_BELOW_POST_TOP = 0.027  # the left grip site this far below the post's top: 111 mm over the table,
+# a 50^3 voxel centre (a grasp decoded across a bin boundary took the post 5 mm higher: replays 4/10)
+BROOM_MAT = (0.08, 0.025, 0.002)  # half sizes of the rubber mat the broom stands on: 4 mm thick. The
+# stroke runs with the hand at its grasp height, so the head hovers the mat's thickness over the table
+# whichever bin a policy's decode puts the two at (a grasp and a stroke decoded to one bin centre keep
+# the head as high over the table as it stood when grasped). On the table itself the head dragged,
+# tilted ~20 deg back in the fingers and left the dirt at the pan's mouth (replays 84%); a stroke one
+# z bin (14 mm) higher passes over the 14 mm dirt.
 BEHIND_DIRT = 0.035  # start the stroke with the head's front face this far behind the rearmost dirt
-INTO_PAN = 0.06  # end the stroke with the head's front face this far past the mouth, short of the floor
-# plate (6.5 cm in)
+INTO_PAN = 0.06  # end the stroke with the head's front face this far past the mouth: a y voxel (2.7 cm)
+# shorter still takes the dirt in, a voxel longer stops short of the plate
 APPROACH = 0.08  # approach this far above a grasp point
 CARRY = 0.03  # lift the broom this far to carry it over to the start of the stroke
 PRESS = 0.003  # the right hand holds the handle this far below where it grasped it (keeps the pan down)
@@ -75,7 +81,7 @@ def dustpan() -> CompositeObject:
     w, h = PAN_WALL, PAN_WALL_HALF_HEIGHT
     hx, hy, hz = PAN_HANDLE
     geoms = [  # (name, half size, centre)
-        ("floor", (fx, fy / 2, fz), (0.0, -fy / 2, fz)),  # the back half: see PAN_FLOOR
+        ("floor", (fx, PLATE_DEPTH / 2, fz), (0.0, -fy + PLATE_DEPTH / 2, fz)),  # see PLATE_DEPTH
         ("back", (fx, w, h), (0.0, -fy - w, h)),
         ("side_l", (w, fy, h), (-fx - w, 0.0, h)),
         ("side_r", (w, fy, h), (fx + w, 0.0, h)),
@@ -153,6 +159,10 @@ class SweepToDustpan(BimanualTaskEnv):
                     geom.set("condim", "6")  # rolling friction
         return [self.dustpan, self.broom, *self.dirt], None
 
+    def _extra_worldbody(self, worldbody: ET.Element) -> None:
+        mat = ET.SubElement(worldbody, "body", name="broom_mat", pos=f"0 0 {self.table_top_z}")
+        solid_box(mat, "broom_mat", BROOM_MAT, (0, 0, BROOM_MAT[2]), "0.2 0.2 0.22 1")
+
     def task_objects(self) -> dict[str, list[str]]:
         return {obj.name: [obj.root_body] for obj in self.objects}
 
@@ -170,7 +180,8 @@ class SweepToDustpan(BimanualTaskEnv):
         # CompositeObject's body frame is its bounding box's centre.
         self._set_pose(self.dustpan, np.r_[pan, table] + self._pan_offset())
         broom = (pan[0] + rng.uniform(-BROOM_DX, BROOM_DX), rng.uniform(*BROOM_Y_RANGE))
-        self._set_pose(self.broom, (*broom, table + BROOM_HEAD[2] + BROOM_POST[2]))
+        self.sim.model.body_pos[self.sim.model.body_name2id("broom_mat")] = (*broom, table)
+        self._set_pose(self.broom, (*broom, table + 2 * BROOM_MAT[2] + BROOM_HEAD[2] + BROOM_POST[2]))
         placed: list[np.ndarray] = []
         for ball in self.dirt:
             while True:
@@ -211,9 +222,8 @@ class SweepToDustpan(BimanualTaskEnv):
         table = self.table_top_z
         up = np.array((0.0, 0.0, APPROACH))
         broom = self.body_pos(self.broom.root_body)
-        post_top = table + 2 * BROOM_HEAD[2] + 2 * BROOM_POST[2]
+        post_top = table + 2 * BROOM_MAT[2] + 2 * BROOM_HEAD[2] + 2 * BROOM_POST[2]
         grip = np.array((broom[0], broom[1], post_top - GRIP_BELOW_POST_TOP))
-        head_to_grip = grip[2] - table  # grip height above the head's bottom
         q_broom = topdown_quat(0.0)  # fingers along y, across the post
         origin, _ = self.pan_frame()
         handle = origin + (0.0, -PAN_FLOOR[1] - 2 * PAN_WALL - PAN_HANDLE[1], PAN_HANDLE_Z)
@@ -222,7 +232,7 @@ class SweepToDustpan(BimanualTaskEnv):
         start_y = dirt_y + DIRT_RADIUS + BEHIND_DIRT + BROOM_HEAD[1]
         mouth_y = origin[1] + PAN_FLOOR[1]
         end_y = mouth_y - INTO_PAN + BROOM_HEAD[1]
-        sweep_z = table + BROOM_HOVER + head_to_grip
+        sweep_z = grip[2]  # see BROOM_MAT
         x = origin[0]
 
         def left(pos, grip_open):

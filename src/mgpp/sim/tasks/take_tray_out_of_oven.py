@@ -55,15 +55,17 @@ TAB_HALF = (0.015, 0.03, 0.005)  # the tab on its front edge: 3 cm out, 6 cm wid
 TAB_Y = 0.06  # ... toward the left arm: centred, the left forearm met the right wrist holding the door
 TRAY_DENSITY = 400.0  # ~0.1 kg
 TRAY_FRICTION = "0.4 0.005 0.0001"  # it slides off the rack
-TRAY_BACK_GAP = 0.085  # the tray's back edge this far from the cavity's back wall: its tab ends 1.5 cm
-# inside the cavity, so the left palm (21 cm tall) pinching it stays clear of the roof's front edge
+TRAY_BACK_GAP = 0.093  # the tray's back edge this far from the cavity's back wall: its tab ends 0.7 cm
+# inside the cavity (clear of the shut door), so the left palm (21 cm tall) pinching it at TAB_DEPTH stays
+# clear of the roof's front edge
 OVEN_X_RANGE = (0.09, 0.14)  # oven centre, table frame (its front faces the robots, -x)
 OVEN_Y_RANGE = (0.0, 0.06)  # a little toward the left arm, which works at its +y side
 OPEN_ANGLES = np.radians((30.0, 55.0, 80.0))  # the right hand's arc, in three straight moves
 APPROACH = 0.07  # m above the handle before closing in
 LEFT_CLEAR = np.array((-0.20, 0.30, 1.15))  # the left hand waits here (world, as it was turned) while the
 # door swings down: its rest pose is in the door's way
-TAB_DEPTH = 0.015  # the left grip site this far into the tab from its front edge
+TAB_DEPTH = 0.023  # the left grip site this far into the tab from its front edge: a pinch decoded an x
+# voxel's half (9 mm) shallower still holds 1.4 cm of it (at 1.5 cm, 0.8 cm held slipped on the pull)
 LINE_UP = 0.08  # line up this far in front of the tab before reaching in
 PULL_OUT = 0.175  # pull the tray this far toward the robots: clear of the cavity, short of the right hand ...
 PULL_ASIDE = 0.03  # ... and this far toward the left arm (+y): straight back, the left forearm met the right
@@ -133,8 +135,13 @@ class TakeTrayOutOfOven(BimanualTaskEnv):
                 oven, f"oven_{side}", (hx, t / 2, CAVITY_HEIGHT / 2), (0, y, BASE + CAVITY_HEIGHT / 2), dark
             )
         rail_z = BASE + RACK_HEIGHT - 0.004
+        # The rails run from the back wall to 1 cm behind the tray's front edge: a lower finger pinching
+        # the tab a voxel deeper than the expert met rails that ran on to the cavity's front
+        rail_back = hx - t
+        rail_front = rail_back - TRAY_BACK_GAP - 2 * TRAY_HALF[0] + 0.01
+        rail_half_x, rail_x = (rail_back - rail_front) / 2, (rail_back + rail_front) / 2
         for side, y in (("l", TRAY_HALF[1] - 0.02), ("r", -TRAY_HALF[1] + 0.02)):
-            solid_box(oven, f"oven_rail_{side}", (hx - t, 0.006, 0.004), (0, y, rail_z), steel)
+            solid_box(oven, f"oven_rail_{side}", (rail_half_x, 0.006, 0.004), (rail_x, y, rail_z), steel)
         # The door: hinged on the cavity's bottom front edge, its inner face on the cavity's front plane.
         door = ET.SubElement(oven, "body", name="oven_door", pos=f"{-hx:g} 0 {BASE:g}")
         ET.SubElement(
