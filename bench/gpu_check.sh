@@ -16,6 +16,7 @@
 #   render      bench/render.py on CUDA: the rasterizer's speed per backend at 16k Gaussians, 128 px
 #   collect     one lift_tray demo, six cameras at 128 px (MuJoCo on EGL)
 #   paper       three `mgpp train --preset paper --device cuda` steps on it (the upstream network sizes)
+#   paper_bf16  the same with --precision bf16 (the forward autocast to bfloat16, the rasterizer in fp32)
 #   quickstart  `mgpp quickstart --device cuda` at a small size: collect, train, evaluate, report
 #   eval        `mgpp eval --device cuda` of that run, two episodes
 #   torchrun    `torchrun --nproc_per_node 1 -m mgpp.cli train --device cuda` (nccl), three steps
@@ -53,6 +54,8 @@ check render "$PY" bench/render.py --sizes 16384 --resolutions 128
 check collect "${MGPP[@]}" collect --task bimanual_lift_tray --episodes 1 --out "$OUT/data" --resolution 128
 check paper "${MGPP[@]}" train --data "$OUT/data" --out "$OUT/paper" --preset paper --device cuda --steps 3 \
   --workers 0
+check paper_bf16 "${MGPP[@]}" train --data "$OUT/data" --out "$OUT/paper_bf16" --preset paper --device cuda \
+  --steps 3 --workers 0 --precision bf16
 check quickstart "${MGPP[@]}" quickstart --device cuda --demos 2 --steps 50 --episodes 2 --workers 1 \
   --out "$OUT/quickstart"
 check eval "${MGPP[@]}" eval --checkpoint "$OUT/quickstart/train" --task bimanual_lift_tray --episodes 2 \

@@ -7,7 +7,10 @@ process so the peak resident memory is that configuration's alone. Data loading 
 by bench/samples.py (workers overlap it with the step).
 
 .venv/bin/python bench/train_step.py [--methods ...] [--paper-methods mgpp peract2] [--steps 5] [--optimizer lamb]
-    [--malloc kept default]
+    [--malloc kept default] [--precision fp32 bf16]
+
+--precision bf16 times `mgpp train --precision bf16`'s step: the forward under a bfloat16 autocast, the
+backward and optimizer outside it, as the trainer runs them.
 
 Page faults per step are printed beside the time: the allocator's effect (mgpp/allocator.py) without the
 noise of a shared host's wall clock.
@@ -31,7 +34,7 @@ from _machine import machine
 from mgpp.allocator import DISABLE_ENV
 
 
-def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer: str) -> dict:
+def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer: str, precision: str) -> dict:
     import torch
 
     from mgpp.allocator import keep_freed_memory
@@ -62,7 +65,8 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
         raw = collate([ds[step % len(ds)]])
         t = time.perf_counter()
         batch = build_inputs(raw, cfg.inputs, language)
-        loss, _ = agent(batch, step)
+        with torch.autocast("cpu", torch.bfloat16, enabled=precision == "bf16"):
+            loss, _ = agent(batch, step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -81,6 +85,7 @@ def one(data: str, method: str, preset: str, steps: int, warmup: int, optimizer:
         "rss_before_gb": rss0 / 1e6,
         "threads": torch.get_num_threads(),
         "optimizer": optimizer,
+        "precision": precision,
         "malloc": f"kept (mmap threshold {malloc >> 20} MiB)" if malloc else "glibc default",
     }
 
@@ -104,11 +109,20 @@ def main() -> None:
         choices=["kept", "default"],
         help="allocator settings to time: kept (mgpp's, mgpp/allocator.py) and/or glibc's default",
     )
-    ap.add_argument("--_one", nargs=5, help=argparse.SUPPRESS)  # child: data method preset steps warmup
+    ap.add_argument(
+        "--precision",
+        nargs="+",
+        default=["fp32"],
+        choices=["fp32", "bf16"],
+        help="as `mgpp train` (default fp32)",
+    )
+    ap.add_argument(
+        "--_one", nargs=6, help=argparse.SUPPRESS
+    )  # child: data method preset steps warmup precision
     args = ap.parse_args()
     if args._one:
-        data, method, preset, steps, warmup = args._one
-        print(json.dumps(one(data, method, preset, int(steps), int(warmup), args.optimizer)))
+        data, method, preset, steps, warmup, precision = args._one
+        print(json.dumps(one(data, method, preset, int(steps), int(warmup), args.optimizer, precision)))
         return
     from mgpp.data.collect import CollectConfig, collect  # also selects the GL backend (MUJOCO_GL)
 
@@ -119,18 +133,24 @@ def main() -> None:
         collect(CollectConfig(args.task, 1, data, resolution=128, progress=False))
         runs = [(m, "cpu", args.steps, 2) for m in args.methods]
         runs += [(m, "paper", args.paper_steps, 1) for m in args.paper_methods]
-        print("method        preset  params   s/step (median, min)   peak RSS   faults/step   malloc")
-        for (method, preset, steps, warmup), malloc in itertools.product(runs, args.malloc):
+        print(
+            "method        preset  precision  params   s/step (median, min)   peak RSS   faults/step   malloc"
+        )
+        for (method, preset, steps, warmup), malloc, precision in itertools.product(
+            runs, args.malloc, args.precision
+        ):
             cmd = [sys.executable, __file__, "--_one", str(data), method, preset, str(steps), str(warmup),
-                   "--optimizer", args.optimizer]  # fmt: skip
+                   precision, "--optimizer", args.optimizer]  # fmt: skip
             env = {**os.environ, DISABLE_ENV: "1" if malloc == "default" else "0"}
             res = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if res.returncode:
-                print(f"{method:13s} {preset:6s}  failed: {res.stderr.strip().splitlines()[-1]}")
+                print(
+                    f"{method:13s} {preset:6s}  {precision:9s}  failed: {res.stderr.strip().splitlines()[-1]}"
+                )
                 continue
             r = json.loads(res.stdout.strip().splitlines()[-1])
             print(
-                f"{method:13s} {preset:6s}  {r['params_m']:5.1f}M   {r['s_per_step']:6.2f} s ({r['min_s']:.2f})"
+                f"{method:13s} {preset:6s}  {precision:9s}  {r['params_m']:5.1f}M   {r['s_per_step']:6.2f} s ({r['min_s']:.2f})"
                 f"  x{r['steps']}   {r['peak_rss_gb']:5.2f} GB   {r['faults_per_step']:9.0f}   ({r['threads']} threads)"
                 f"   {r['malloc']}"
             )

@@ -80,3 +80,31 @@ def test_gradcheck_float64(backend, eps2d):
     with torch.no_grad():  # the out-of-frustum one really shows up
         assert fn(*inputs)[2][0, :, -1].max() > 0.05
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["cpu", "torch"])
+def test_bf16_autocast_renders_in_fp32(tabletop, backend):
+    """Under a bf16 autocast (`mgpp train --precision bf16`: the forward autocast, backward outside it)
+    splatting still computes in fp32: fp32 inputs give fp32's images and gradients to the bit, and a bf16
+    input (as a bf16 layer gives) is rendered in fp32 and gets its gradient in bf16."""
+    g, viewmats, Ks = tabletop(2048, 64, 48)
+    runs = {}
+    for cast, colors_dtype in ((False, torch.float32), (True, torch.float32), (True, torch.bfloat16)):
+        params = {k: g[k].clone().requires_grad_() for k in INPUTS}
+        params["colors"] = g["colors"].detach().to(colors_dtype).clone().requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cast):
+            out, depth, alpha = rasterize(**params, viewmats=viewmats, Ks=Ks, width=64, height=48,
+                                          backend=backend)  # fmt: skip
+        gen = torch.Generator().manual_seed(3)
+        weights = [torch.randn(t.shape, generator=gen) for t in (out, depth, alpha)]
+        sum((t * w).sum() for t, w in zip((out, depth, alpha), weights, strict=True)).backward()
+        outputs = {"out": out, "depth": depth, "alpha": alpha} | {
+            f"grad_{k}": p.grad for k, p in params.items()
+        }
+        runs[cast, colors_dtype] = outputs
+    plain, cast, bf16 = runs.values()
+    for key, value in plain.items():
+        assert value.abs().sum() > 0, key
+        assert torch.equal(cast[key], value), key
+        assert bf16[key].dtype == (torch.bfloat16 if key == "grad_colors" else torch.float32), key
+        assert rel_err(bf16[key].float(), value) < 0.02, key  # the colours' bf16 rounding alone

@@ -365,6 +365,7 @@ def test_bad_arguments_are_refused_before_the_model_is_built(
         ({"num_workers": 1000}, "--workers must be between 0 .* and 64, got 1000"),
         ({"save_every": 0}, "--save-every must be >= 1, got 0"),
         ({"log_every": 0}, "--log-every must be >= 1, got 0"),
+        ({"precision": "fp16"}, "--precision must be one of fp32, bf16, got 'fp16'"),
         ({"data": [str(tiny_dataset), str(link)]}, f"--data: {tiny_dataset} and {link} are one folder"),
         ({"val_data": [str(link), str(link)]}, f"--val-data: {link} is given twice"),
     ):
@@ -621,6 +622,25 @@ def test_kept_memory_trains_the_same_loss_curve(tmp_path, config_file, tiny_data
     assert [[m[k] for k in keys if k in m] for m in runs["1"].values()] == [
         [m[k] for k in keys if k in m] for m in runs["0"].values()
     ]
+
+
+def test_bf16_trains_the_fp32_curve_within_bf16_rounding_and_is_recorded(tmp_path, config_file, tiny_dataset):
+    """`--precision bf16` autocasts the forward (the rasterizer stays fp32): the first step's losses are
+    fp32's within bfloat16's rounding, every logged loss stays finite, and the run's config records it."""
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        out = tmp_path / precision
+        res = subprocess.run([*MGPP, *_train_args(config_file, tiny_dataset, out, 3, "--workers", "0",
+                                                  "--precision", precision)],
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-2000:]
+        runs[precision] = _metrics(out)
+        assert json.loads((out / "config.json").read_text())["train"]["precision"] == precision
+    first = {p: runs[p][min(runs[p])] for p in runs}
+    for key in ("loss_bc", "loss_recon"):
+        assert first["bf16"][key] == pytest.approx(first["fp32"][key], rel=0.05), key
+        assert first["bf16"][key] != first["fp32"][key], f"{key}: bf16 changed nothing"
+    assert all(math.isfinite(m["loss"]) for m in runs["bf16"].values())
 
 
 def test_one_train_per_run_folder_a_second_exits_at_once_and_a_killed_one_never_blocks(

@@ -235,6 +235,14 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("--device", default=None, help="auto (cuda if available), cpu, cuda, cuda:N")
     s.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default=None,
+        help="fp32 (default) or bf16: the forward pass autocast to bfloat16 (convolutions, matmuls; the "
+        "rasterizer and losses stay fp32; weights and optimizer fp32): faster steps on CUDA and on a CPU "
+        "with AVX512-BF16 or AMX (`lscpu | grep bf16`), slower elsewhere; not bit-identical to fp32",
+    )
+    s.add_argument(
         "--resume",
         action="store_true",
         help="continue RUN from its last checkpoint with its recipe: a flag given that differs from the run's is "

@@ -153,6 +153,12 @@ def rasterize(
     (0 where alpha is 0), with w_i = alpha_i prod_{j<i} (1 - alpha_j) over Gaussians in view-depth order.
     Gradients flow to means, quats, scales, opacities, colors (and backgrounds).
     """
+    if torch.is_autocast_enabled(means.device.type):  # a bf16 forward (`mgpp train --precision bf16`):
+        # splatting stays fp32 as gsplat's does (depth sorting and alpha compositing lose too much in bf16)
+        with torch.autocast(means.device.type, enabled=False):
+            tensors = (means, quats, scales, opacities, colors, viewmats, Ks)
+            rest = backgrounds.float() if backgrounds is not None else None
+            return rasterize(*(t.float() for t in tensors), width, height, rest, near_plane, backend, eps2d)
     validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     if not (math.isfinite(eps2d) and eps2d > 0):
         raise RenderInputError(f"rasterize: eps2d must be a finite number > 0 (px^2), got {eps2d!r}")

@@ -53,6 +53,9 @@ class TrainConfig:
     save_every: int = 500  # steps between checkpoints (the last step is always saved)
     keep_checkpoints: int = 3  # step folders kept (older ones pruned); 0 = keep all
     device: str = "auto"  # auto (cuda if available), cpu, cuda, cuda:N
+    precision: str = "fp32"  # fp32 | bf16: the forward pass autocast to bfloat16 (convolutions and matmuls;
+    # the rasterizer and the losses stay fp32), weights and optimizer fp32: faster steps on a CPU with
+    # AVX512-BF16 or AMX and on CUDA (bench/train_step.py --precision), not bit-identical to fp32
     progress: bool = True  # tqdm progress bar on rank 0
     val_data: list[str] = field(default_factory=list)  # held-out dataset folders for open-loop validation
     val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never
@@ -67,6 +70,7 @@ SAFE_ON_RESUME = frozenset(
     {"steps", "device", "num_workers", "progress", "log_every", "image_every", "save_every", "keep_checkpoints",
      "val_data", "val_every", "val_samples"}
 )  # fmt: skip
+PRECISIONS = ("fp32", "bf16")  # TrainConfig.precision
 MAX_LOADER_WORKERS = 64  # DataLoader processes per rank: more only multiply the memory (each holds the index)
 # TrainConfig field -> the `mgpp train` flag that sets it, where the two differ
 FLAGS = {"num_workers": "--workers", "warmup_steps": "--warmup", "augment": "--no-augment",
@@ -127,6 +131,8 @@ def check_counts(tc: TrainConfig) -> None:
         raise UserError(
             f"--workers must be between 0 (no worker processes) and {MAX_LOADER_WORKERS}, got {tc.num_workers}"
         )
+    if tc.precision not in PRECISIONS:
+        raise UserError(f"--precision must be one of {', '.join(PRECISIONS)}, got {tc.precision!r}")
     for name in ("log_every", "save_every"):
         if getattr(tc, name) < 1:
             raise UserError(f"{flag_name(name)} must be >= 1, got {getattr(tc, name)}")

@@ -349,7 +349,9 @@ class Trainer:
                 drawn += len(batch["augment_fallback"])
                 fell_back += int(batch["augment_fallback"].sum())
             inputs = build_inputs(batch, self.cfg.inputs, self.language, dist.device)
-            loss, info = self.model(inputs, step)
+            with torch.autocast(dist.device.type, torch.bfloat16, enabled=tc.precision == "bf16"):
+                loss, info = self.model(inputs, step)
+            loss = loss.float()
             if drawn:  # share of samples since this process started whose every draw left the grid
                 info["aug_fallback"] = fell_back / drawn
             if not math.isfinite(float(loss.detach())):
