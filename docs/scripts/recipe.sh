@@ -3,18 +3,20 @@
 MGPP=${MGPP:-.venv/bin/mgpp}
 
 # Optimizer steps of METHOD for the Gaussian methods' STEPS: the same training minutes. peract2's step costs
-# ~0.8x the Gaussian methods' (docs/training.md, "Step time": 0.47 s against 0.57-0.60 s), so 1.2x the steps.
+# ~0.8x the Gaussian methods' (docs/training.md, "Step time": 0.47 s against 0.57-0.60 s in fp32, 0.44 against
+# 0.55 s at --precision bf16), so 1.2x the steps.
 steps_for() { case $1 in peract2) echo $(($2 * 6 / 5)) ;; *) echo "$2" ;; esac; }
 
 # train_run METHOD STEPS OUT FLAGS...: `mgpp train` with the recipe (FLAGS: --seed, --data), resumed
-# (--resume) when OUT already holds a checkpoint
+# (--resume) when OUT already holds a checkpoint. bf16: 1.3-1.5x the steps a minute on the AVX512-BF16 host,
+# open loop as good as fp32 at equal steps (docs/experiments.md, "bfloat16 training")
 train_run() {
   local method=$1 steps=$2 out=$3
   shift 3
   local resume=()
   [ -e "$out/checkpoints/last" ] && resume=(--resume)
   "$MGPP" train --method "$method" "$@" --steps "$(steps_for "$method" "$steps")" --colour-swap \
-    --save-every 500 --out "$out" --no-progress "${resume[@]}"
+    --precision bf16 --save-every 500 --out "$out" --no-progress "${resume[@]}"
 }
 
 # eval_test CHECKPOINT OUT TASK_FLAGS...: the test split, 25 episodes per task, WORKERS processes (default 2)

@@ -11,7 +11,8 @@ set -euo pipefail
 source "$(dirname "$0")/recipe.sh"  # MGPP, steps_for, train_run, eval_test
 DATA=${DATA:-data/ten}
 RUNS=${RUNS:-runs/ten_task}
-STEPS=${STEPS:-12000}  # the Gaussian methods' optimizer steps per run (peract2: the same minutes, recipe.sh)
+STEPS=${STEPS:-24000}  # the Gaussian methods' optimizer steps per run, ~2,400 per task as the five-task release had
+# (peract2: the same minutes, recipe.sh); 12,000 (seed-0 runs on the old demos) gave 5-8% on the dev split
 TASKS=(lift_tray push_box dual_push_buttons handover_item handover_item_easy straighten_rope
   sweep_to_dustpan pick_laptop put_bottle_in_fridge take_tray_out_of_oven)
 dirs=(); task_flags=()
