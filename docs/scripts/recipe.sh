@@ -8,15 +8,16 @@ MGPP=${MGPP:-.venv/bin/mgpp}
 steps_for() { case $1 in peract2) echo $(($2 * 6 / 5)) ;; *) echo "$2" ;; esac; }
 
 # train_run METHOD STEPS OUT FLAGS...: `mgpp train` with the recipe (FLAGS: --seed, --data), resumed
-# (--resume) when OUT already holds a checkpoint. bf16: 1.3-1.5x the steps a minute on the AVX512-BF16 host,
-# open loop as good as fp32 at equal steps (docs/experiments.md, "bfloat16 training")
+# (--resume) when OUT already holds a checkpoint. bf16 (PRECISION=fp32 on a CPU without bf16 instructions):
+# ~1.5x the steps a minute on the AVX512-BF16 host, as accurate as fp32 at equal steps within a training
+# seed pair's spread (docs/experiments.md, "bfloat16 training")
 train_run() {
   local method=$1 steps=$2 out=$3
   shift 3
   local resume=()
   [ -e "$out/checkpoints/last" ] && resume=(--resume)
   "$MGPP" train --method "$method" "$@" --steps "$(steps_for "$method" "$steps")" --colour-swap \
-    --precision bf16 --save-every 500 --out "$out" --no-progress "${resume[@]}"
+    --precision "${PRECISION:-bf16}" --save-every 500 --out "$out" --no-progress "${resume[@]}"
 }
 
 # eval_test CHECKPOINT OUT TASK_FLAGS...: the test split, 25 episodes per task, WORKERS processes (default 2)

@@ -198,6 +198,19 @@ def test_regressor_init_state() -> None:
     assert GaussianRegressor(cfg, 4, 0)(vol, anchors, (0, 0, 0, 0.5, 0.5, 0.5)).logits is None
 
 
+def test_regressor_keeps_fp32_geometry_under_a_bf16_autocast() -> None:
+    # `--precision bf16`: the volume and the MLP run in bf16, but a mean rounded to bf16 would move by up to
+    # 4 mm at 1 m; the anchors (world points of the scene bounds) and the means stay fp32.
+    cfg = small_cfg()
+    reg = GaussianRegressor(cfg, 4, 2)
+    anchors = torch.tensor(SCENE_BOUNDS[:3]) + torch.rand(1, 64, 3) * 0.5  # 0.78-1.3 m in z
+    vol = torch.randn(1, 4, 6, 6, 6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        g = reg(vol.bfloat16(), anchors, SCENE_BOUNDS)
+    assert g.means.dtype == torch.float32
+    torch.testing.assert_close(g.means, anchors, rtol=0, atol=1e-6)  # the zero-initialized offsets
+
+
 def test_regressor_outputs_stay_in_range_for_extreme_weights() -> None:
     cfg = small_cfg()
     reg = GaussianRegressor(cfg, 4, 2)

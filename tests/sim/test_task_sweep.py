@@ -40,7 +40,7 @@ def test_success_false_at_reset_and_true_with_the_dirt_placed_in_the_pan(env):
     task = env.env
     origin, _ = task.pan_frame()
     for i, ball in enumerate(task.dirt):
-        spot = origin + (0.03 * (i - 2), 0.0, 0.002 + DIRT_RADIUS)  # a row across the pan's floor
+        spot = origin + (0.03 * (i - 2), 0.0, 0.002 + DIRT_RADIUS)  # a row across the pan, mid-depth
         task.sim.data.set_joint_qpos(ball.joints[0], np.r_[spot, 1.0, 0.0, 0.0, 0.0])
     task.sim.forward()
     assert env.success()

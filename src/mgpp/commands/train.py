@@ -238,9 +238,10 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
         "--precision",
         choices=["fp32", "bf16"],
         default=None,
-        help="fp32 (default) or bf16: the forward pass autocast to bfloat16 (convolutions, matmuls; the "
-        "rasterizer and losses stay fp32; weights and optimizer fp32): faster steps on CUDA and on a CPU "
-        "with AVX512-BF16 or AMX (`lscpu | grep bf16`), slower elsewhere; not bit-identical to fp32",
+        help="fp32 (default) or bf16: the forward pass autocast to bfloat16 (convolutions, matmuls; "
+        "geometry, the rasterizer and losses stay fp32; weights and optimizer fp32): ~1.5x faster steps on "
+        "a CPU with AVX512-BF16 or AMX (`lscpu | grep bf16`), slower on one without; on CUDA not measured "
+        "yet; not bit-identical to fp32",
     )
     s.add_argument(
         "--resume",

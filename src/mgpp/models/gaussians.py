@@ -104,6 +104,8 @@ def sample_volume(
         raise shape_error("sample_volume", "volume", "[B, C, X, Y, Z]", volume)
     if points.dim() != 3 or points.shape[-1] != 3 or points.shape[0] != volume.shape[0]:
         raise shape_error("sample_volume", "points", f"[{volume.shape[0]}, N, 3]", points)
+    # At the volume's precision: under `--precision bf16` the sampling positions round to ~0.1 voxel, which
+    # moves only where features are read; the points themselves (Gaussian means) keep theirs.
     g = normalize_points(points.to(volume.dtype), bounds)
     # grid_sample's last grid dim is (x, y, z) = (W, H, D), i.e. the volume's LAST three dims reversed:
     # our [x, y, z] layout needs the coordinates as (z, y, x).
@@ -288,7 +290,7 @@ class GaussianRegressor(nn.Module):
         if anchors.dim() != 3 or anchors.shape[-1] != 3 or anchors.shape[0] != volume.shape[0]:
             raise shape_error("GaussianRegressor", "anchors", f"[{volume.shape[0]}, N, 3]", anchors)
         cfg = self.cfg
-        anchors = anchors.to(volume.dtype)
+        anchors = anchors.to(torch.promote_types(anchors.dtype, volume.dtype))  # geometry never below fp32
         feat = sample_volume(volume, anchors, bounds)  # [B, N, C]
         pe = positional_encoding(normalize_points(anchors, bounds), cfg.pe_freqs)
         out = self.net(torch.cat([feat, pe], dim=-1))  # [B, N, 14 + K]
@@ -338,8 +340,8 @@ def render_gaussians(
         raise shape_error("render_gaussians", "viewmats", f"[{b}, V, 4, 4]", viewmats)
     if tuple(Ks.shape) != (b, viewmats.shape[1], 3, 3):
         raise shape_error("render_gaussians", "Ks", f"[{b}, {viewmats.shape[1]}, 3, 3]", Ks)
-    dtype = g.means.dtype
-    colors = g.colors if g.logits is None else torch.cat([g.colors, g.logits.to(dtype)], dim=-1)
+    dtype = torch.promote_types(g.means.dtype, viewmats.dtype)  # cameras are never rounded down
+    colors = g.colors if g.logits is None else torch.cat([g.colors, g.logits.to(g.colors.dtype)], dim=-1)
     bg = colors.new_zeros(viewmats.shape[1], colors.shape[-1])
     bg[:, :3] = background
     if background_logits is not None and g.logits is not None:

@@ -197,8 +197,11 @@ class MGPPAgent(nn.Module):
         voxels = batch["voxels"] if self.cfg.policy.language_match == "column" else None
         own = None
         if self.cfg.policy.in_place_head:  # each arm's end effector now, in continuous grid coordinates
+            pos = batch["pose"]["pos"]  # kept at >= fp32 under a bf16 autocast (a voxel is 1.4-2.7 cm)
             own = world_to_grid(
-                batch["pose"]["pos"].to(v.dtype), self.cfg.inputs.bounds, self.cfg.inputs.voxel_size
+                pos.to(torch.promote_types(pos.dtype, v.dtype)),
+                self.cfg.inputs.bounds,
+                self.cfg.inputs.voxel_size,
             )
         return self.policy(
             v, batch["lang_tokens"], batch["lang_mask"], batch["proprio"], trans_index, voxels, own

@@ -157,8 +157,11 @@ def rasterize(
         # splatting stays fp32 as gsplat's does (depth sorting and alpha compositing lose too much in bf16)
         with torch.autocast(means.device.type, enabled=False):
             tensors = (means, quats, scales, opacities, colors, viewmats, Ks)
-            rest = backgrounds.float() if backgrounds is not None else None
-            return rasterize(*(t.float() for t in tensors), width, height, rest, near_plane, backend, eps2d)
+            dtype = torch.float32  # or float64 where an input is (bf16/fp16 inputs are cast up to it)
+            for t in (*tensors, backgrounds):
+                dtype = dtype if t is None else torch.promote_types(dtype, t.dtype)
+            rest = backgrounds.to(dtype) if backgrounds is not None else None
+            return rasterize(*(t.to(dtype) for t in tensors), width, height, rest, near_plane, backend, eps2d)
     validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     if not (math.isfinite(eps2d) and eps2d > 0):
         raise RenderInputError(f"rasterize: eps2d must be a finite number > 0 (px^2), got {eps2d!r}")

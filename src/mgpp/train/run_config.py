@@ -54,8 +54,8 @@ class TrainConfig:
     keep_checkpoints: int = 3  # step folders kept (older ones pruned); 0 = keep all
     device: str = "auto"  # auto (cuda if available), cpu, cuda, cuda:N
     precision: str = "fp32"  # fp32 | bf16: the forward pass autocast to bfloat16 (convolutions and matmuls;
-    # the rasterizer and the losses stay fp32), weights and optimizer fp32: faster steps on a CPU with
-    # AVX512-BF16 or AMX and on CUDA (bench/train_step.py --precision), not bit-identical to fp32
+    # geometry, the rasterizer and the losses stay fp32), weights and optimizer fp32: ~1.5x faster steps
+    # on a CPU with AVX512-BF16 or AMX (bench/train_step.py --precision), not bit-identical to fp32
     progress: bool = True  # tqdm progress bar on rank 0
     val_data: list[str] = field(default_factory=list)  # held-out dataset folders for open-loop validation
     val_every: int = 0  # steps between open-loop validations (RUN/val.jsonl, TensorBoard val/); 0 = never

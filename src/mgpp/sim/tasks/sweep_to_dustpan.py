@@ -1,11 +1,10 @@
 """bimanual_sweep_to_dustpan (RLBench2): one arm holds a dustpan on the table, the other sweeps dirt into it.
 
 Objects, all free bodies built from boxes and spheres:
-- a dustpan: a back wall, two side walls, a 2 mm floor under its back half, its mouth open toward +y,
-  and a handle
-  bar sticking out of the back wall toward -y (the right arm's);
-- a broom: a 14 cm head lying along x with an upright post on it (the left arm pinches the post from
-  above, like a joystick, and drags the head over the table);
+- a dustpan: a back wall, two side walls, a 2 mm floor under its back 3 cm, its mouth open toward +y,
+  and a handle bar sticking out of the back wall toward -y (the right arm's);
+- a broom: a 14 cm head lying along x with an upright post on it, standing on a 4 mm mat (the left arm
+  pinches the post from above, like a joystick, and pushes the head along 4 mm over the table);
 - five dirt particles: 7 mm spheres (they roll where cubes would snag);
   rolling friction stops them rolling on once the broom stops.
 
@@ -50,7 +49,7 @@ PAN_DENSITY = 500.0
 BROOM_HEAD = (0.07, 0.015, 0.012)  # half sizes: 14 cm along x, 3 cm deep, 2.4 cm tall
 BROOM_POST = (0.01, 0.01, 0.055)  # half sizes of the upright post on the head's centre
 BROOM_DENSITY = 500.0
-BROOM_HEAD_FRICTION = (0.3, 0.005, 0.0001)  # the head slides over the table
+BROOM_HEAD_FRICTION = (0.3, 0.005, 0.0001)  # where the head touches the table or the mat
 BROOM_POST_FRICTION = (2.0, 0.01, 0.0001)  # the post does not turn in the fingers
 PAN_X_RANGE = (-0.03, 0.05)  # dustpan centre x (table frame)
 PAN_Y_RANGE = (-0.19, -0.15)  # dustpan centre y (its mouth faces +y)
